@@ -1,0 +1,70 @@
+"""Exceptions of :mod:`handkin`: one root, subclasses that carry the offending data."""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigurationError",
+    "DimensionError",
+    "HandkinError",
+    "JointLimitError",
+    "UnknownJointError",
+    "URDFError",
+    "VoxelFileError",
+]
+
+
+class HandkinError(Exception):
+    """Root of every error raised by :mod:`handkin`."""
+
+
+class ConfigurationError(HandkinError, ValueError):
+    """A configuration vector q has the wrong shape, non-finite entries or a non-unit quaternion."""
+
+
+class DimensionError(HandkinError, ValueError):
+    """Hand dimensions that are not positive and finite (a scale <= 0, a negative radius...)."""
+
+
+class UnknownJointError(HandkinError, KeyError):
+    """A joint or segment name that the hand does not have.
+
+    Attributes
+    ----------
+    name : str
+        The name asked for.
+    known : tuple of str
+        The names that exist.
+    """
+
+    def __init__(self, name: str, known: tuple[str, ...]):
+        self.name = name
+        self.known = tuple(known)
+        super().__init__(f"unknown name {name!r}; expected one of {', '.join(self.known)}")
+
+    def __str__(self) -> str:  # KeyError quotes its argument; keep the message readable
+        return self.args[0]
+
+
+class JointLimitError(HandkinError, ValueError):
+    """A joint value outside its limits.
+
+    Attributes
+    ----------
+    joint : str
+    value, lower, upper : float
+        Radians for revolute joints.
+    """
+
+    def __init__(self, joint: str, value: float, lower: float, upper: float):
+        self.joint, self.value, self.lower, self.upper = joint, float(value), float(lower), float(upper)
+        super().__init__(
+            f"joint {joint!r} = {self.value:.6g} rad is outside its limits [{self.lower:.6g}, {self.upper:.6g}]"
+        )
+
+
+class URDFError(HandkinError, ValueError):
+    """A URDF file that is missing, is not XML, or lacks what the hand model needs."""
+
+
+class VoxelFileError(HandkinError, ValueError):
+    """A voxel image, sequence or pose file that is missing or malformed (names the file and the key)."""
