@@ -35,8 +35,8 @@ import numpy as np
 from handkin.exceptions import UnknownJointError, VoxelFileError
 
 __all__ = [
-    "REQUIRED_META_KEYS",
     "PoseTrack",
+    "REQUIRED_META_KEYS",
     "Sequence",
     "SequenceWriter",
     "VoxelImage",
