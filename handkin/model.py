@@ -1,0 +1,468 @@
+"""The 27-DOF hand over Pinocchio: configurations, segment frames, Gaussian components, Jacobians, joint specs.
+
+The URDF (see :mod:`handkin.urdf`) is loaded with a free-flyer root, so ``q`` is Pinocchio's configuration:
+``q[0:3]`` the palm link's position (metres), ``q[3:7]`` its orientation as a quaternion (x, y, z, w), then one
+angle (radians) per revolute joint in Pinocchio's (tree) order, :attr:`HandModel.joint_names`. Velocities and
+Jacobian columns are Pinocchio's tangent space, ``nv = 27``: the palm's linear and angular velocity in its
+own (local) frame, then the 21 joint rates. Always go from one configuration to the next with
+:meth:`HandModel.integrate` (``pin.integrate``) and :meth:`HandModel.difference`, never by adding vectors.
+
+Each segment's Gaussian component sits in the segment's inertial frame ("component frame"): its centroid is
+the inertial origin and its covariance ``R Lambda R^T`` with ``Lambda`` the second moments of the segment's
+solids, recovered from the URDF's mass and inertia as ``Lambda = (tr(I)/2 - I) / m`` (for any body,
+``int x x^T dm = tr(I)/2 * 1 - I``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .dimensions import HandDimensions
+from .exceptions import ConfigurationError, JointLimitError, UnknownJointError, URDFError
+from .joints import JointSpec, JointType
+from .rotations import chain_angles, euler_to_matrix, matrix_to_euler
+from .urdf import SEGMENT_NAMES, HandDescription, build_description, read_urdf, urdf_string
+
+__all__ = ["HandModel", "Solid"]
+
+# Anatomical joints -> (type, URDF chain). Order here is the order of HandModel.joint_specs.
+_JOINT_CHAINS: tuple[tuple[str, JointType, tuple[str, ...]], ...] = (
+    ("thumb_cmc", JointType.BALL, ("thumb_cmc_flexion", "thumb_cmc_abduction", "thumb_cmc_rotation")),
+    ("thumb_mcp", JointType.REVOLUTE, ("thumb_mcp_flexion",)),
+    ("thumb_ip", JointType.REVOLUTE, ("thumb_ip_flexion",)),
+) + tuple(
+    item
+    for f in ("index", "middle", "ring", "little")
+    for item in (
+        (f"{f}_mcp", JointType.HARDY_SPICER, (f"{f}_mcp_abduction", f"{f}_mcp_flexion")),
+        (f"{f}_pip", JointType.REVOLUTE, (f"{f}_pip_flexion",)),
+        (f"{f}_dip", JointType.REVOLUTE, (f"{f}_dip_flexion",)),
+    )
+)
+_FINGERTIP_SEGMENTS = ("thumb_distal", "index_distal", "middle_distal", "ring_distal", "little_distal")
+
+
+@dataclass(frozen=True)
+class Solid:
+    """A cylinder of a segment, in that segment's component frame.
+
+    Attributes
+    ----------
+    segment : int
+        Index into :attr:`HandModel.segment_names`.
+    radius, length : float, metres
+    centre : (3,) float, metres
+    axis : (3,) float, unit
+    """
+
+    segment: int
+    radius: float
+    length: float
+    centre: np.ndarray
+    axis: np.ndarray
+
+
+class HandModel:
+    """The hand: a Pinocchio model of 16 segments and 27 DOF with the paper's Gaussian components.
+
+    Parameters
+    ----------
+    urdf : path-like, optional
+        A hand URDF; default :data:`handkin.URDF_PATH`.
+    description : HandDescription, optional
+        Build from a description in memory instead (e.g. :meth:`from_dimensions`).
+
+    Examples
+    --------
+    >>> hand = HandModel()
+    >>> q = hand.neutral()
+    >>> means, covariances = hand.gaussians(q)
+    >>> means.shape, covariances.shape
+    ((16, 3), (16, 3, 3))
+    """
+
+    def __init__(self, urdf: str | os.PathLike | None = None, *, description: HandDescription | None = None):
+        if description is None:
+            from . import URDF_PATH
+
+            description = read_urdf(Path(urdf) if urdf is not None else URDF_PATH)
+        self.description = description
+        try:
+            self.model = pin.buildModelFromXML(urdf_string(description), pin.JointModelFreeFlyer())
+        except (RuntimeError, ValueError) as exc:  # Pinocchio's parser reports problems as RuntimeError
+            raise URDFError(f"Pinocchio could not load the hand URDF: {exc}") from exc
+        self.data = self.model.createData()
+        names = set(self.model.names)
+        for seg in SEGMENT_NAMES:
+            if not self.model.existFrame(seg):
+                raise URDFError(f"the URDF has no link {seg!r} (segments: {', '.join(SEGMENT_NAMES)})")
+        for _, _, chain in _JOINT_CHAINS:
+            for j in chain:
+                if j not in names:
+                    raise URDFError(f"the URDF has no joint {j!r}")
+
+        self.segment_names: tuple[str, ...] = SEGMENT_NAMES
+        self.joint_names: tuple[str, ...] = tuple(self.model.names[2:])
+        self._joint_id = {n: self.model.getJointId(n) for n in self.joint_names}
+        self._idx_q = {n: self.model.joints[i].idx_q for n, i in self._joint_id.items()}
+        self._idx_v = {n: self.model.joints[i].idx_v for n, i in self._joint_id.items()}
+        urdf_joint = {j.name: j for j in description.joints}
+
+        # Component frames: the inertial frame of each segment link, added as operational frames.
+        self._component_offsets = []  # (p, R) of the component frame in the link frame
+        self._component_frames = []
+        variances = []
+        for seg in SEGMENT_NAMES:
+            inertial = description.link(seg).inertial
+            p, R = inertial.origin.xyz, inertial.origin.rotation
+            self._component_offsets.append((p, R))
+            body = self.model.getFrameId(seg, pin.BODY)
+            fb = self.model.frames[body]
+            frame = pin.Frame(f"{seg}_component", fb.parentJoint, body, fb.placement * pin.SE3(R, p), pin.OP_FRAME)
+            self._component_frames.append(self.model.addFrame(frame, False))
+            I = inertial.inertia
+            variances.append(np.diag(np.trace(I) / 2.0 * np.eye(3) - I) / inertial.mass)
+        self.data = self.model.createData()
+        #: (16, 3) float, m^2: the diagonal of each component's Lambda (variances along its axes).
+        self.component_variances = np.array(variances)
+        self.component_variances.setflags(write=False)
+
+        lower = self.model.lowerPositionLimit.copy()
+        upper = self.model.upperPositionLimit.copy()
+        lower[:3], upper[:3] = -np.inf, np.inf
+        lower[3:7], upper[3:7] = -1.0, 1.0
+        #: (nq,) lower and upper bounds of q (the palm position is unbounded, the quaternion in [-1, 1]).
+        self.lower, self.upper = lower, upper
+        self.joint_lower = np.array([lower[self._idx_q[n]] for n in self.joint_names])
+        self.joint_upper = np.array([upper[self._idx_q[n]] for n in self.joint_names])
+
+        # The first joint of each chain carries the rest rotation; the others must have none, so that the
+        # relative rotation of the chain's end links is a product of rotations about its axes.
+        self._chains = []
+        for name, jtype, chain in _JOINT_CHAINS:
+            for j in chain[1:]:
+                if not np.allclose(urdf_joint[j].origin.rotation, np.eye(3), atol=1e-12):
+                    raise URDFError(f"joint {j!r} inside the {name} chain must not rotate its frame")
+            axes = []
+            for j in chain:
+                a = urdf_joint[j].axis
+                k = int(np.argmax(np.abs(a)))
+                if not np.isclose(abs(a[k]), 1.0, atol=1e-12):
+                    raise URDFError(f"joint {j!r} axis {a} is not along a frame axis")
+                axes.append((k, float(np.sign(a[k]))))
+            parent = urdf_joint[chain[0]].parent
+            child = urdf_joint[chain[-1]].child
+            self._chains.append((name, jtype, chain, parent, child, urdf_joint[chain[0]].origin.rotation, axes))
+
+    # ------------------------------------------------------------------ construction helpers
+
+    @property
+    def chains(self) -> tuple:
+        """Per anatomical joint: (name, type, URDF joints, parent link, child link, rest rotation (3, 3) of the
+        first joint in the parent link, axes [(k, sign)]). The data :mod:`handkin.constraints` builds from."""
+        return tuple(self._chains)
+
+    @property
+    def component_offsets(self) -> tuple:
+        """Per segment: (p (3,), R (3, 3)) of the component frame in the segment's link frame."""
+        return tuple(self._component_offsets)
+
+    @classmethod
+    def from_dimensions(cls, dims: HandDimensions) -> HandModel:
+        """A model of a hand of the given dimensions (scale, side), built in memory."""
+        return cls(description=build_description(dims))
+
+    @property
+    def nq(self) -> int:
+        """Length of q: 7 (palm position and quaternion) + 21 joint angles = 28."""
+        return self.model.nq
+
+    @property
+    def nv(self) -> int:
+        """Degrees of freedom: 6 (free-flying palm) + 21 = 27."""
+        return self.model.nv
+
+    def joint_index(self, name: str) -> int:
+        """Index of a revolute joint's angle in q (Pinocchio order)."""
+        try:
+            return self._idx_q[name]
+        except KeyError:
+            raise UnknownJointError(name, self.joint_names) from None
+
+    def velocity_index(self, name: str) -> int:
+        """Index of a revolute joint's rate in v and of its column in the Jacobians."""
+        try:
+            return self._idx_v[name]
+        except KeyError:
+            raise UnknownJointError(name, self.joint_names) from None
+
+    def segment_index(self, name: str) -> int:
+        try:
+            return self.segment_names.index(name)
+        except ValueError:
+            raise UnknownJointError(name, self.segment_names) from None
+
+    # ------------------------------------------------------------------ configurations
+
+    def validate(self, q) -> np.ndarray:
+        """q as a float array, checked: shape (nq,), finite, unit quaternion (to 1e-6).
+
+        Raises
+        ------
+        ConfigurationError
+        """
+        try:
+            q = np.asarray(q, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ConfigurationError(f"q must be an array of {self.nq} floats, got {type(q).__name__}") from exc
+        if q.shape != (self.nq,):
+            raise ConfigurationError(f"q must have shape ({self.nq},), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            bad = np.flatnonzero(~np.isfinite(q)).tolist()
+            raise ConfigurationError(f"q must be finite, got NaN or inf at indices {bad}")
+        norm = np.linalg.norm(q[3:7])
+        if abs(norm - 1.0) > 1e-6:
+            raise ConfigurationError(f"q[3:7] must be a unit quaternion (x, y, z, w), got norm {norm:.6g}")
+        return q
+
+    def neutral(self) -> np.ndarray:
+        """The paper's reference pose: palm at the origin, fingers straight and spread, thumb abducted."""
+        return pin.neutral(self.model)
+
+    def configuration(self, *, position=(0.0, 0.0, 0.0), rotation=None, joints: dict | None = None) -> np.ndarray:
+        """Build q from a palm pose and joint angles by name.
+
+        Parameters
+        ----------
+        position : (3,) float, metres
+            Palm link origin (the wrist centre).
+        rotation : (3, 3) float, optional
+            Palm link orientation in the world; identity by default.
+        joints : dict of str -> float, radians
+            Joint angles by URDF joint name; the others are 0.
+        """
+        q = self.neutral()
+        q[:3] = np.asarray(position, dtype=float).reshape(3)
+        if rotation is not None:
+            q[3:7] = pin.Quaternion(np.asarray(rotation, dtype=float)).coeffs()
+        for name, value in (joints or {}).items():
+            q[self.joint_index(name)] = float(value)
+        return q
+
+    def joint_angles(self, q) -> dict[str, float]:
+        """The 21 joint angles of q by name, radians."""
+        q = self.validate(q)
+        return {n: float(q[self._idx_q[n]]) for n in self.joint_names}
+
+    def random_configuration(self, rng: np.random.Generator, *, position_range: float = 0.1,
+                             margin: float = 0.0) -> np.ndarray:
+        """A configuration with joint angles uniform within their limits.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+        position_range : float, metres
+            The palm position is uniform in ``[-position_range, position_range]^3``; its orientation uniform.
+        margin : float, radians
+            Keep this far inside every joint limit.
+        """
+        q = self.neutral()
+        q[:3] = rng.uniform(-position_range, position_range, 3)
+        quat = rng.normal(size=4)
+        q[3:7] = quat / np.linalg.norm(quat)
+        for n, lo, hi in zip(self.joint_names, self.joint_lower, self.joint_upper, strict=True):
+            q[self._idx_q[n]] = rng.uniform(lo + margin, hi - margin)
+        return q
+
+    def check_limits(self, q, *, tol: float = 1e-9) -> None:
+        """Raise :class:`JointLimitError` for the first joint of q outside its limits (by more than ``tol``)."""
+        q = self.validate(q)
+        for n, lo, hi in zip(self.joint_names, self.joint_lower, self.joint_upper, strict=True):
+            v = q[self._idx_q[n]]
+            if v < lo - tol or v > hi + tol:
+                raise JointLimitError(n, v, lo, hi)
+
+    def within_limits(self, q, *, tol: float = 1e-9) -> bool:
+        """True when every joint angle of q is within its limits (to ``tol``)."""
+        try:
+            self.check_limits(q, tol=tol)
+        except JointLimitError:
+            return False
+        return True
+
+    def clip_to_limits(self, q) -> np.ndarray:
+        """A copy of q with every joint angle clipped into its limits."""
+        q = np.array(self.validate(q))
+        idx = [self._idx_q[n] for n in self.joint_names]
+        q[idx] = np.clip(q[idx], self.joint_lower, self.joint_upper)
+        return q
+
+    def integrate(self, q, v) -> np.ndarray:
+        """``q (+) v``: move along the tangent vector v (nv,) from q (``pin.integrate``)."""
+        return pin.integrate(self.model, self.validate(q), np.asarray(v, dtype=float))
+
+    def difference(self, q0, q1) -> np.ndarray:
+        """The tangent vector v with ``q0 (+) v = q1`` (``pin.difference``)."""
+        return pin.difference(self.model, self.validate(q0), self.validate(q1))
+
+    # ------------------------------------------------------------------ kinematics
+
+    def segment_frames(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Component centroids and orientations of the 16 segments.
+
+        Returns
+        -------
+        positions : (16, 3) float, metres
+        rotations : (16, 3, 3) float
+            World from component frame.
+        """
+        q = self.validate(q)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self._read_components()
+
+    def _read_components(self) -> tuple[np.ndarray, np.ndarray]:
+        oMf = self.data.oMf
+        positions = np.array([oMf[f].translation for f in self._component_frames])
+        rotations = np.array([oMf[f].rotation for f in self._component_frames])
+        return positions, rotations
+
+    def link_placements(self, q) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """World (position, rotation) of every URDF link frame, virtual links included, by link name."""
+        q = self.validate(q)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        out = {}
+        for link in self.description.links:
+            M = self.data.oMf[self.model.getFrameId(link.name, pin.BODY)]
+            out[link.name] = (M.translation.copy(), M.rotation.copy())
+        return out
+
+    def gaussians(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """The 16 Gaussian components at q.
+
+        Returns
+        -------
+        means : (16, 3) float, metres
+        covariances : (16, 3, 3) float, m^2
+            ``R_i Lambda_i R_i^T``.
+        """
+        mu, R = self.segment_frames(q)
+        return mu, np.einsum("sij,sj,skj->sik", R, self.component_variances, R)
+
+    def jacobians(self, q) -> np.ndarray:
+        """Jacobians of the 16 component frames, (16, 6, nv).
+
+        Rows 0-2 are d(centroid)/dv (metres per unit of v), rows 3-5 the world angular velocity; the frame is
+        Pinocchio's ``LOCAL_WORLD_ALIGNED`` (origin at the centroid, axes of the world).
+        """
+        q = self.validate(q)
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        return np.array([
+            pin.getFrameJacobian(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED) for f in self._component_frames
+        ])
+
+    def frames_and_jacobians(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``segment_frames(q)`` and ``jacobians(q)`` from one kinematics pass (what estimators need)."""
+        q = self.validate(q)
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        mu, R = self._read_components()
+        J = np.array([
+            pin.getFrameJacobian(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED) for f in self._component_frames
+        ])
+        return mu, R, J
+
+    @cached_property
+    def _tip_offsets(self) -> list[tuple[int, np.ndarray]]:
+        """(segment index, tip point in the component frame) of each fingertip."""
+        out = []
+        for seg in _FINGERTIP_SEGMENTS:
+            c = self.description.link(seg).collisions[0]
+            tip_link = c.origin.xyz + c.origin.rotation[:, 2] * c.length / 2
+            p, R = self._component_offsets[self.segment_index(seg)]
+            out.append((self.segment_index(seg), R.T @ (tip_link - p)))
+        return out
+
+    def fingertips(self, q) -> np.ndarray:
+        """(5, 3) world positions (metres) of the tips of thumb, index, middle, ring and little finger."""
+        mu, R = self.segment_frames(q)
+        return np.array([mu[s] + R[s] @ off for s, off in self._tip_offsets])
+
+    @cached_property
+    def solids(self) -> tuple[Solid, ...]:
+        """The 20 cylinders of the hand (the URDF's collision solids) in their segments' component frames."""
+        out = []
+        for s, seg in enumerate(self.segment_names):
+            p, R = self._component_offsets[s]
+            for c in self.description.link(seg).collisions:
+                out.append(Solid(s, c.radius, c.length, R.T @ (c.origin.xyz - p), R.T @ c.origin.rotation[:, 2]))
+        return tuple(out)
+
+    # ------------------------------------------------------------------ the paper's maximal coordinates
+
+    @cached_property
+    def joint_specs(self) -> tuple[JointSpec, ...]:
+        """The paper's E: 15 joints (1 ball, 4 Hardy-Spicer, 10 revolute), vectors in component frames."""
+        q0 = self.neutral()
+        mu, R = self.segment_frames(q0)
+        pin.forwardKinematics(self.model, self.data, q0)
+        urdf_joint = {j.name: j for j in self.description.joints}
+        specs = []
+        for name, jtype, chain, parent, child, _, _ in self._chains:
+            i, j = self.segment_index(parent), self.segment_index(child)
+            first, last = self.data.oMi[self._joint_id[chain[0]]], self.data.oMi[self._joint_id[chain[-1]]]
+            centre = last.translation
+            a_ij, a_ji = R[i].T @ (centre - mu[i]), R[j].T @ (centre - mu[j])
+            if jtype is JointType.BALL:
+                q_ij = q_ji = None
+            else:
+                q_ij = R[i].T @ (first.rotation @ urdf_joint[chain[0]].axis)
+                q_ji = R[j].T @ (last.rotation @ urdf_joint[chain[-1]].axis)
+            for v in (a_ij, a_ji, q_ij, q_ji):
+                if v is not None:
+                    v.setflags(write=False)
+            specs.append(JointSpec(name, jtype, parent, child, i, j, a_ij, a_ji, q_ij, q_ji, chain))
+        return tuple(specs)
+
+    def to_maximal(self, q) -> np.ndarray:
+        """The paper's maximal coordinates of q: (16, 6) rows ``(mu_x, mu_y, mu_z, theta_x, theta_y, theta_z)``.
+
+        Metres and radians, ``R_i = Rz(theta_z) Ry(theta_y) Rx(theta_x)`` (eq. 1).
+        """
+        mu, R = self.segment_frames(q)
+        return np.hstack([mu, matrix_to_euler(R)])
+
+    def from_maximal(self, x) -> np.ndarray:
+        """Reduced coordinates q from maximal coordinates, exact on the constraint manifold.
+
+        The palm's pose is read from its own component; each joint's angles from the relative rotation of its
+        two segments (positions of the other segments are implied by the kinematic chain). Off the manifold this
+        is the q whose joint rotations best explain the relative orientations; joint angles are not clipped.
+
+        Parameters
+        ----------
+        x : (16, 6) or (96,) float
+        """
+        x = np.asarray(x, dtype=float)
+        if x.size != 96 or not np.all(np.isfinite(x)):
+            raise ConfigurationError(f"maximal coordinates must be 96 finite floats ((16, 6)), got shape {x.shape}")
+        return self.from_frames(x.reshape(16, 6)[:, :3], euler_to_matrix(x.reshape(16, 6)[:, 3:]))
+
+    def from_frames(self, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+        """Reduced coordinates q from component centroids (16, 3) and rotations (16, 3, 3); see from_maximal."""
+        links = np.einsum("sij,skj->sik", rotations, np.array([R for _, R in self._component_offsets]))
+        p0, _ = self._component_offsets[0]
+        q = self.neutral()
+        q[:3] = positions[0] - links[0] @ p0
+        q[3:7] = pin.Quaternion(links[0]).normalized().coeffs()
+        for _, _, chain, parent, child, rest, axes in self._chains:
+            rel = rest.T @ links[self.segment_index(parent)].T @ links[self.segment_index(child)]
+            for j, angle in zip(chain, chain_angles(rel, axes), strict=True):
+                q[self._idx_q[j]] = angle
+        return q
