@@ -11,7 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["chain_angles", "euler_to_matrix", "geodesic_angle", "hat", "matrix_to_euler", "project_to_rotation", "rotvec_to_matrix"]
+__all__ = [
+    "chain_angles",
+    "euler_to_matrix",
+    "geodesic_angle",
+    "hat",
+    "matrix_to_euler",
+    "project_to_rotation",
+    "rotvec_to_matrix",
+]
 
 
 def euler_to_matrix(theta: np.ndarray) -> np.ndarray:
