@@ -28,6 +28,7 @@ import zipfile
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import IO, Any
 
 import numpy as np
@@ -76,8 +77,8 @@ _RESERVED = frozenset(
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _shape(value: Any) -> str:
-    shape = np.shape(value) if not isinstance(value, np.ndarray) else value.shape
+def _shape(value: np.ndarray) -> str:
+    shape = value.shape
     return "(" + ", ".join(str(n) for n in shape) + (",)" if len(shape) == 1 else ")")
 
 
@@ -417,7 +418,7 @@ class PoseTrack:
         Whether the estimate of each frame converged.
     extras : mapping of str to (T, ...) array, optional
         Further per-frame numeric or bool arrays, saved under their own key (an identifier that is not one of
-        the names above).
+        the names above). Stored as a read-only mapping.
 
     Raises
     ------
@@ -510,7 +511,7 @@ def _validate_pose_fields(track: PoseTrack, label: Callable[[str], str], error: 
         if array.dtype.kind == "f":
             _check_finite(array, label(key), error)
         extras[key] = _frozen(array)
-    set_(track, "extras", extras)
+    set_(track, "extras", MappingProxyType(extras))
 
 
 def save_poses(path: str | os.PathLike[str], track: PoseTrack) -> None:
