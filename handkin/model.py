@@ -305,7 +305,11 @@ class HandModel:
 
     def integrate(self, q, v) -> np.ndarray:
         """``q (+) v``: move along the tangent vector v (nv,) from q (``pin.integrate``)."""
-        return pin.integrate(self.model, self.validate(q), np.asarray(v, dtype=float))
+        v = np.asarray(v, dtype=float)
+        if v.shape != (self.nv,) or not np.all(np.isfinite(v)):
+            raise ConfigurationError(f"v must be {self.nv} finite floats, shape ({self.nv},), got shape {v.shape}"
+                                     + ("" if v.shape != (self.nv,) else " with NaN or inf"))
+        return pin.integrate(self.model, self.validate(q), v)
 
     def difference(self, q0, q1) -> np.ndarray:
         """The tangent vector v with ``q0 (+) v = q1`` (``pin.difference``)."""
