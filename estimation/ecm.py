@@ -1,0 +1,342 @@
+"""Expectation-Constrained Maximization: the kinematically constrained Gaussian mixture fitted to a voxel image.
+
+The loop lives once, in :meth:`ECM.fit`; the two methods differ in their M-step and projection hooks:
+
+``method="paper"`` (Cheng & Trivedi, sections 3-4)
+    E-step; closed-form priors alpha and means mu; orientations theta by steepest ascent with Lambda fixed
+    (eq. 4, :func:`estimation.gmm.paper_orientation_step`); then the projection onto valid poses, Newton on
+    C(Theta) = 0 (the paper's) or IPOPT with the joint limits. Terminates when the log-likelihood changes by less
+    than 1 or after 20 iterations.
+
+``method="joint"`` (default; beyond the paper)
+    The M-step maximises the expected complete-data log-likelihood directly over the 27 joint-space coordinates q
+    within the joint limits (the paper's suggested fix, "constrained optimization in the M-Step ... to limit the
+    range of angles at the joints"), so every iterate is a valid pose and no projection is needed. It is a
+    bounded Levenberg-Marquardt on the residuals whose squares sum to ``sum_s 1/2 tr(Lambda_s^-1 R_s^T S_s R_s)``,
+    with Pinocchio's frame Jacobians; it needs only each segment's sufficient statistics, so its cost does not
+    grow with the voxels. Options: fixed priors from the segments' volumes, a uniform outlier component, a
+    temporal prior toward a predicted pose.
+
+Non-convergence is a :class:`ConvergenceWarning`, never an exception.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from handkin.constraints import Constraints
+from handkin.io import VoxelImage
+from handkin.model import HandModel
+from handkin.rotations import euler_to_matrix, hat
+
+from .gmm import e_step, paper_orientation_step, quadratic_features
+from .projection import IpoptProjection, NewtonProjection
+
+__all__ = ["ECM", "ConvergenceWarning", "FitResult", "VoxelInputError"]
+
+log = logging.getLogger(__name__)
+
+
+class ConvergenceWarning(UserWarning):
+    """ECM stopped at its iteration limit before the log-likelihood settled."""
+
+
+class VoxelInputError(ValueError):
+    """A voxel image the estimator cannot use (empty, degenerate, non-finite)."""
+
+
+@dataclass
+class FitResult:
+    """The fitted pose of one voxel image.
+
+    Attributes
+    ----------
+    q : (nq,) pose (Pinocchio order)
+    means : (16, 3) metres, covariances : (16, 3, 3) m^2, weights : (16,) priors alpha
+    log_likelihood : (n_iter + 1,) trace, the first entry at the initial pose
+    n_iter : int
+    converged : bool
+    constraint_residual : float
+        max |C(to_maximal(q))| (metres for position rows): 0 to rounding for the joint method and after
+        ``from_maximal`` for the paper's.
+    flags : set of str
+        "not-converged", "projection-failed", "nan-likelihood", "far-from-initial".
+    timings : dict of seconds spent in "e_step", "m_step", "projection"
+    """
+
+    q: np.ndarray
+    means: np.ndarray
+    covariances: np.ndarray
+    weights: np.ndarray
+    log_likelihood: np.ndarray
+    n_iter: int
+    converged: bool
+    constraint_residual: float
+    flags: set = field(default_factory=set)
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        """True when the fit is unusable (NaN likelihood or failed projection)."""
+        return bool(self.flags & {"projection-failed", "nan-likelihood"})
+
+
+def _points_of(image) -> np.ndarray:
+    points = image.points if isinstance(image, VoxelImage) else np.asarray(image, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise VoxelInputError(f"voxels must be (N, 3) float metres, got shape {points.shape}")
+    if len(points) == 0:
+        raise VoxelInputError("the voxel image is empty: nothing to fit")
+    if not np.all(np.isfinite(points)):
+        raise VoxelInputError("voxel coordinates must be finite, got NaN or inf")
+    if len(points) < 16 or np.ptp(points, axis=0).max() <= 0:
+        raise VoxelInputError(f"the voxel image is degenerate ({len(points)} voxels spanning "
+                              f"{np.ptp(points, axis=0).max():.3g} m): 16 components need a spread-out volume")
+    return points
+
+
+class ECM:
+    """Fit the hand's constrained Gaussian mixture to voxel images.
+
+    Parameters
+    ----------
+    hand : HandModel
+    method : {"joint", "paper"}
+    projection : {"newton", "ipopt"}
+        The paper method's projection step.
+    max_iter : int
+        ECM iterations (the paper: 20).
+    tol : float
+        Stop when the log-likelihood changes by less than this (the paper: 1; a sum over voxels, so its scale
+        grows with their number).
+    update_weights : bool
+        Re-estimate the priors alpha in closed form (the paper) or keep them at the segments' volume shares.
+    outlier_weight : float
+        Prior of a uniform outlier component over the voxels' bounding box (0: none).
+    paper_step, paper_gradient_tol, paper_gradient_iter :
+        The paper's steepest ascent for orientation: step 0.0005, stop at gradient norm 0.25 or 50 iterations.
+    newton_step_tol, newton_max_iter :
+        The paper's Newton projection: step norm (mm, rad) below 1 or 10 iterations.
+    lm_iter : int
+        Levenberg-Marquardt iterations per M-step of the joint method.
+    prior_sigma : float or None, radians
+        Joint method: a Gaussian prior of this spread on each joint angle around the prior pose handed to
+        :meth:`fit` (the tracker's prediction); None for no prior.
+    """
+
+    def __init__(self, hand: HandModel, *, method: str = "joint", projection: str = "newton", max_iter: int = 20,
+                 tol: float = 1.0, update_weights: bool | None = None, outlier_weight: float = 0.0,
+                 paper_step: float = 0.0005, paper_gradient_tol: float = 0.25, paper_gradient_iter: int = 50,
+                 newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
+                 prior_sigma: float | None = None, far_threshold: float = 0.05):
+        if method not in ("joint", "paper"):
+            raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
+        if projection not in ("newton", "ipopt"):
+            raise ValueError(f"projection must be 'newton' or 'ipopt', got {projection!r}")
+        if not 0.0 <= outlier_weight < 1.0:
+            raise ValueError(f"outlier_weight must be in [0, 1), got {outlier_weight!r}")
+        self.hand = hand
+        self.method = method
+        self.projection_name = projection
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.update_weights = (method == "paper") if update_weights is None else bool(update_weights)
+        self.outlier_weight = float(outlier_weight)
+        self.paper_step, self.paper_gradient_tol = float(paper_step), float(paper_gradient_tol)
+        self.paper_gradient_iter = int(paper_gradient_iter)
+        self.lm_iter = int(lm_iter)
+        self.prior_sigma = prior_sigma
+        self.far_threshold = float(far_threshold)
+        self.lam = hand.component_variances  # (16, 3) Lambda diagonals, m^2
+        volumes = np.zeros(16)
+        for s in hand.solids:
+            volumes[s.segment] += np.pi * s.radius**2 * s.length
+        self.volume_weights = volumes / volumes.sum()
+        self._projection = None
+        if method == "paper":
+            if projection == "newton":
+                self._projection = NewtonProjection(hand, step_tol=newton_step_tol, max_iter=newton_max_iter)
+            else:
+                self._projection = IpoptProjection(hand)
+        #: The paper's constraint equations, to report each fit's residual.
+        self.constraints = self._projection.constraints if self._projection is not None else Constraints(hand)
+        joint_v = np.array([hand.velocity_index(n) for n in hand.joint_names])
+        self._joint_v = joint_v
+        self._joint_q = np.array([hand.joint_index(n) for n in hand.joint_names])
+
+    # ------------------------------------------------------------------ the loop
+
+    def fit(self, image, q0, *, q_prior=None) -> FitResult:
+        """Fit the model to one voxel image, starting from pose ``q0``.
+
+        Parameters
+        ----------
+        image : VoxelImage or (N, 3) array, metres
+        q0 : (nq,) initial pose (the previous frame's estimate when tracking)
+        q_prior : (nq,), optional
+            Centre of the joint-angle prior (``prior_sigma``); default q0.
+        """
+        points = _points_of(image)
+        q = self.hand.validate(q0).copy()
+        q_prior = q if q_prior is None else self.hand.validate(q_prior)
+        ref = points.mean(axis=0)
+        features = quadratic_features(points - ref)
+        outlier = None
+        if self.outlier_weight > 0:
+            box = np.prod(np.ptp(points, axis=0) + 0.02)  # metres^3, 1 cm margin
+            outlier = (np.log(self.outlier_weight), -np.log(box))
+        weights = self.volume_weights.copy()
+        timings = {"e_step": 0.0, "m_step": 0.0, "projection": 0.0}
+        flags: set[str] = set()
+        trace = []
+        x = self.hand.to_maximal(q) if self.method == "paper" else None
+        converged = False
+        n_iter = 0
+        mu0, _ = self.hand.segment_frames(q)
+        if np.linalg.norm(points.mean(axis=0) - mu0.mean(axis=0)) > self.far_threshold:
+            flags.add("far-from-initial")
+            log.warning("the voxels' centroid is %.0f mm from the initial pose's; the fit may not converge",
+                        1000 * np.linalg.norm(points.mean(axis=0) - mu0.mean(axis=0)))
+        for n_iter in range(1, self.max_iter + 2):  # noqa: B007
+            t0 = time.perf_counter()
+            if self.method == "paper":
+                means, R = x[:, :3], euler_to_matrix(x[:, 3:])
+            else:
+                means, R = self.hand.segment_frames(q)
+            cov = np.einsum("sij,sj,skj->sik", R, self.lam, R)
+            log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
+            E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
+                       outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref)
+            timings["e_step"] += time.perf_counter() - t0
+            if not np.isfinite(E.log_likelihood):
+                flags.add("nan-likelihood")
+                break
+            trace.append(E.log_likelihood)
+            if len(trace) > 1 and abs(trace[-1] - trace[-2]) < self.tol:
+                converged = True
+                break
+            if n_iter > self.max_iter:
+                break
+            if self.update_weights:
+                weights = np.maximum(E.counts, 1e-9) / max(E.counts.sum(), 1e-9)
+            if self.method == "paper":
+                x, ok = self._paper_step(x, E, timings)
+                if not ok:
+                    flags.add("projection-failed")
+                    break
+            else:
+                t1 = time.perf_counter()
+                q = self._joint_m_step(q, E, q_prior)
+                timings["m_step"] += time.perf_counter() - t1
+        n_iter = len(trace) - 1 if trace else 0
+        if self.method == "paper" and "projection-failed" not in flags and "nan-likelihood" not in flags:
+            q = self.hand.from_maximal(x)
+        if not converged:
+            flags.add("not-converged")
+            if not flags & {"projection-failed", "nan-likelihood"}:
+                warnings.warn(f"ECM stopped after {self.max_iter} iterations without the log-likelihood settling "
+                              f"(last change {abs(trace[-1] - trace[-2]) if len(trace) > 1 else float('nan'):.3g})",
+                              ConvergenceWarning, stacklevel=2)
+        if "nan-likelihood" in flags or "projection-failed" in flags:
+            q = self.hand.validate(q0).copy()
+        residual = float(np.abs(self.constraints(self.hand.to_maximal(q))).max())
+        means, R = self.hand.segment_frames(q)
+        cov = np.einsum("sij,sj,skj->sik", R, self.lam, R)
+        return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings)
+
+    # ------------------------------------------------------------------ the paper's M-step and projection
+
+    def _paper_step(self, x: np.ndarray, E, timings: dict) -> tuple[np.ndarray, bool]:
+        t1 = time.perf_counter()
+        mu = E.means
+        S = E.scatter_about(mu)
+        theta, _ = paper_orientation_step(x[:, 3:], 1.0 / self.lam, S, step=self.paper_step,
+                                          gradient_tol=self.paper_gradient_tol, max_iter=self.paper_gradient_iter)
+        # A component that lost all its voxels keeps its previous place.
+        empty = E.counts < 1e-6
+        mu = np.where(empty[:, None], x[:, :3], mu)
+        x_hat = np.hstack([mu, theta])
+        t2 = time.perf_counter()
+        timings["m_step"] += t2 - t1
+        result = self._projection(x_hat, np.maximum(E.counts, 1e-3))
+        timings["projection"] += time.perf_counter() - t2
+        if not result.success or not np.all(np.isfinite(result.x)):
+            return x, False
+        return self.hand.to_maximal(result.q), True
+
+    # ------------------------------------------------------------------ the joint-space M-step
+
+    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None):
+        """Residuals r (and Jacobian J, (n, 27)) with 1/2 |r|^2 = -(expected log-likelihood) + const."""
+        if with_jacobian:
+            mu, R, Jf = self.hand.frames_and_jacobians(q)
+        else:
+            mu, R = self.hand.segment_frames(q)
+        n = np.sqrt(np.maximum(E.counts, 0.0))  # (16,)
+        inv_sqrt_lam = 1.0 / np.sqrt(self.lam)  # (16, 3)
+        d = E.means - mu  # (16, 3)
+        Rt_d = np.einsum("sji,sj->si", R, d)
+        r_pos = (n[:, None] * inv_sqrt_lam) * Rt_d  # (16, 3)
+        U = R * inv_sqrt_lam[:, None, :]  # columns u_k = R e_k / sqrt(lambda_k)
+        r_ori = n[:, None, None] * (C_half @ U)  # (16, 3, 3), column k = C^1/2 u_k
+        parts = [r_pos.reshape(-1), r_ori.reshape(-1)]
+        if q_prior is not None and self.prior_sigma:
+            parts.append((q[self._joint_q] - q_prior[self._joint_q]) / self.prior_sigma)
+        r = np.concatenate(parts)
+        if not with_jacobian:
+            return r
+        Jv, Jw = Jf[:, :3, :], Jf[:, 3:, :]
+        # d(R^T d) = R^T (-Jv + [d]x Jw) dv
+        J_pos = (n[:, None, None] * inv_sqrt_lam[:, :, None]) * np.einsum(
+            "sji,sjv->siv", R, -Jv + hat(d) @ Jw)
+        # d(C^1/2 u_k) = -C^1/2 [u_k]x Jw dv
+        uk = np.swapaxes(U, 1, 2)  # (16, 3 k, 3)
+        J_ori = -n[:, None, None, None] * np.einsum("sab,skbc,scv->sakv", C_half, hat(uk), Jw)
+        blocks = [J_pos.reshape(-1, self.hand.nv), J_ori.reshape(-1, self.hand.nv)]
+        if q_prior is not None and self.prior_sigma:
+            Jp = np.zeros((len(self._joint_v), self.hand.nv))
+            Jp[np.arange(len(self._joint_v)), self._joint_v] = 1.0 / self.prior_sigma
+            blocks.append(Jp)
+        return r, np.vstack(blocks)
+
+    def _joint_m_step(self, q, E, q_prior):
+        vals, vecs = np.linalg.eigh(E.scatter)
+        C_half = (vecs * np.sqrt(np.clip(vals, 0.0, None))[:, None, :]) @ np.swapaxes(vecs, 1, 2)
+        prior = q_prior if self.prior_sigma else None
+        lam = 1e-3
+        r, J = self._residuals(q, E, C_half, True, prior)
+        f = 0.5 * r @ r
+        lower, upper = self.hand.joint_lower, self.hand.joint_upper
+        for _ in range(self.lm_iter):
+            g = J.T @ r
+            H = J.T @ J
+            # Joints at a limit whose descent direction points outward are held (bounded LM, active set).
+            free = np.ones(self.hand.nv, bool)
+            qj = q[self._joint_q]
+            at_lo = (qj <= lower + 1e-10) & (g[self._joint_v] > 0)
+            at_hi = (qj >= upper - 1e-10) & (g[self._joint_v] < 0)
+            free[self._joint_v[at_lo | at_hi]] = False
+            accepted = False
+            for _ in range(6):
+                Hf = H[np.ix_(free, free)]
+                A = Hf + lam * (np.diag(np.diag(Hf)) + 1e-9 * np.eye(len(Hf)))
+                step = np.zeros(self.hand.nv)
+                step[free] = -np.linalg.solve(A, g[free])
+                q_new = self.hand.clip_to_limits(self.hand.integrate(q, step))
+                r_new = self._residuals(q_new, E, C_half, False, prior)
+                f_new = 0.5 * r_new @ r_new
+                if f_new < f:
+                    q, f = q_new, f_new
+                    lam = max(lam / 3.0, 1e-7)
+                    accepted = True
+                    break
+                lam *= 4.0
+            if not accepted:
+                break
+            r, J = self._residuals(q, E, C_half, True, prior)
+        return q

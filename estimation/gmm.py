@@ -1,0 +1,232 @@
+"""The Gaussian mixture over the voxels: E-step in log space, sufficient statistics, the paper's M-step.
+
+The E-step of every estimator here returns, besides the membership weights, each component's sufficient
+statistics (weighted count, first and second moments) from one matrix product ``resp.T @ features`` with the
+quadratic features ``(1, x, y, z, x^2, y^2, z^2, xy, xz, yz)`` of the voxels. So the M-step's cost does not grow
+with the number of voxels: the expected complete-data log-likelihood of component s at any pose is
+
+    Q_s = -1/2 tr(Sigma_s^-1 S_s(mu_s)) - N_s/2 log det(2 pi Sigma_s),   S_s(mu) = sum_n r_ns (x_n - mu)(x_n - mu)^T
+
+which needs only ``N_s``, ``sum r x`` and ``sum r x x^T``. Coordinates are shifted by a reference point (the
+voxels' centroid) before squaring, so far-away world coordinates cost no precision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from handkin.rotations import euler_to_matrix, hat
+
+__all__ = [
+    "EStep",
+    "e_step",
+    "log_densities",
+    "orientation_gradient",
+    "paper_orientation_step",
+    "quadratic_features",
+]
+
+_LOG_2PI = np.log(2.0 * np.pi)
+
+
+def quadratic_features(points: np.ndarray) -> np.ndarray:
+    """(N, 10) features ``(1, x, y, z, x^2, y^2, z^2, xy, xz, yz)`` of (N, 3) points."""
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    return np.column_stack([np.ones(len(points)), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z])
+
+
+def _coefficients(means: np.ndarray, precisions: np.ndarray, log_norm: np.ndarray) -> np.ndarray:
+    """(10, K) so that ``quadratic_features(x) @ W`` is each component's log-density at x."""
+    Pm = np.einsum("kij,kj->ki", precisions, means)
+    W = np.empty((10, len(means)))
+    W[0] = log_norm - 0.5 * np.einsum("ki,ki->k", means, Pm)
+    W[1:4] = Pm.T
+    W[4] = -0.5 * precisions[:, 0, 0]
+    W[5] = -0.5 * precisions[:, 1, 1]
+    W[6] = -0.5 * precisions[:, 2, 2]
+    W[7] = -precisions[:, 0, 1]
+    W[8] = -precisions[:, 0, 2]
+    W[9] = -precisions[:, 1, 2]
+    return W
+
+
+def log_densities(points: np.ndarray, means: np.ndarray, covariances: np.ndarray) -> np.ndarray:
+    """Gaussian log-densities (N, K) of (N, 3) points under K components (metres; densities per m^3)."""
+    points = np.asarray(points, float)
+    ref = points.mean(axis=0)
+    precisions = np.linalg.inv(covariances)
+    _, logdet = np.linalg.slogdet(covariances)
+    W = _coefficients(means - ref, precisions, -0.5 * (3 * _LOG_2PI + logdet))
+    return quadratic_features(points - ref) @ W
+
+
+@dataclass
+class EStep:
+    """Result of an E-step.
+
+    Attributes
+    ----------
+    resp : (N, K) float
+        Membership weights of the K components (rows sum to 1 minus the outlier share).
+    log_likelihood : float
+        ``sum_n log sum_k alpha_k p_k(x_n)`` (outlier component included when used).
+    counts : (K,) float
+        ``N_s = sum_n r_ns``.
+    means : (K, 3) float, metres
+        Weighted means ``sum r x / N_s`` (the closed-form M-step for mu; the reference point added back).
+    scatter : (K, 3, 3) float, m^2
+        Weighted covariance about those means, ``sum r (x - m)(x - m)^T / N_s``.
+    outlier : (N,) float or None
+        Membership weight of the uniform outlier component.
+    """
+
+    resp: np.ndarray
+    log_likelihood: float
+    counts: np.ndarray
+    means: np.ndarray
+    scatter: np.ndarray
+    outlier: np.ndarray | None = None
+
+    def scatter_about(self, mu: np.ndarray) -> np.ndarray:
+        """``S_s(mu_s) = sum_n r_ns (x_n - mu_s)(x_n - mu_s)^T`` (K, 3, 3) for other centres mu (K, 3)."""
+        d = self.means - mu
+        return self.counts[:, None, None] * (self.scatter + d[:, :, None] * d[:, None, :])
+
+
+def e_step(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, log_weights: np.ndarray, *,
+           outlier_log_weight: float | None = None, outlier_log_density: float | None = None,
+           features: np.ndarray | None = None, reference: np.ndarray | None = None) -> EStep:
+    """E-step in log space (stable for voxels far from every component).
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres
+    means : (K, 3), covariances : (K, 3, 3)
+    log_weights : (K,) log priors alpha (they need not sum to 1 when an outlier component takes a share)
+    outlier_log_weight, outlier_log_density : float, optional
+        A uniform outlier component: log of its prior and of its density (per m^3).
+    features, reference : optional
+        ``quadratic_features(points - reference)`` and ``reference``, when the caller caches them across
+        iterations (the voxels do not change within a frame).
+    """
+    if reference is None:
+        reference = points.mean(axis=0)
+    if features is None:
+        features = quadratic_features(points - reference)
+    precisions = np.linalg.inv(covariances)
+    _, logdet = np.linalg.slogdet(covariances)
+    W = _coefficients(means - reference, precisions, -0.5 * (3 * _LOG_2PI + logdet))
+    log_p = features @ W + log_weights
+    top = log_p.max(axis=1, keepdims=True)
+    if outlier_log_weight is not None:
+        lo = outlier_log_weight + outlier_log_density
+        top = np.maximum(top, lo)
+        e = np.exp(log_p - top)
+        eo = np.exp(lo - top[:, 0])
+        total = e.sum(axis=1) + eo
+        resp = e / total[:, None]
+        outlier = eo / total
+    else:
+        e = np.exp(log_p - top)
+        total = e.sum(axis=1)
+        resp = e / total[:, None]
+        outlier = None
+    log_likelihood = float(np.sum(np.log(total) + top[:, 0]))
+    stats = resp.T @ features  # (K, 10): counts, first and second moments, all from one product
+    counts = stats[:, 0]
+    safe = np.maximum(counts, 1e-12)
+    m = stats[:, 1:4] / safe[:, None]
+    second = np.empty((len(counts), 3, 3))
+    second[:, 0, 0], second[:, 1, 1], second[:, 2, 2] = stats[:, 4], stats[:, 5], stats[:, 6]
+    second[:, 0, 1] = second[:, 1, 0] = stats[:, 7]
+    second[:, 0, 2] = second[:, 2, 0] = stats[:, 8]
+    second[:, 1, 2] = second[:, 2, 1] = stats[:, 9]
+    scatter = second / safe[:, None, None] - m[:, :, None] * m[:, None, :]
+    return EStep(resp, log_likelihood, counts, m + reference, scatter, outlier)
+
+
+_E = np.eye(3)
+
+
+def orientation_gradient(theta: np.ndarray, inv_lambda: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Gradient of the expected log-likelihood with respect to each component's Euler angles.
+
+    ``L_s(theta) = -1/2 tr(R Lambda^-1 R^T S_s)`` with ``R = Rz Ry Rx`` (eq. 1) and S_s the scatter about the
+    updated mean, so ``dL/dtheta_k = -tr(dR/dtheta_k Lambda^-1 R^T S_s)`` (R Lambda^-1 R^T is symmetric), with
+    ``dR/dtheta_x = Rz Ry [e_x] Rx``, ``dR/dtheta_y = Rz [e_y] Ry Rx``, ``dR/dtheta_z = [e_z] Rz Ry Rx``. This is
+    eq. 5 of the paper derived again: as printed, eq. 5 uses Lambda for Lambda^-1 and drops the sign and the trace
+    over voxels. The log-likelihood is a sum over voxels of Mahalanobis terms, so the gradient is dimensionless
+    (per radian) whatever the length unit, and grows with the number of voxels in the component.
+
+    Parameters
+    ----------
+    theta : (K, 3) radians
+    inv_lambda : (K, 3) 1 / Lambda diagonal (any length unit, the same as S)
+    S : (K, 3, 3) scatter matrices ``sum r (x - mu)(x - mu)^T``
+
+    Returns
+    -------
+    (K, 3) float
+    """
+    tx, ty, tz = theta[:, 0], theta[:, 1], theta[:, 2]
+    Rx = euler_to_matrix(np.column_stack([tx, 0 * tx, 0 * tx]))
+    Ry = euler_to_matrix(np.column_stack([0 * ty, ty, 0 * ty]))
+    Rz = euler_to_matrix(np.column_stack([0 * tz, 0 * tz, tz]))
+    R = Rz @ Ry @ Rx
+    A = (inv_lambda[:, :, None] * np.swapaxes(R, 1, 2)) @ S  # Lambda^-1 R^T S
+    dRx = Rz @ Ry @ hat(_E[0]) @ Rx
+    dRy = Rz @ hat(_E[1]) @ Ry @ Rx
+    dRz = hat(_E[2]) @ R
+    return -np.stack([np.einsum("kij,kji->k", dR, A) for dR in (dRx, dRy, dRz)], axis=1)
+
+
+def _orientation_objective(theta: np.ndarray, inv_lambda: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """``L_s = -1/2 tr(R Lambda^-1 R^T S_s)`` per component (K,)."""
+    R = euler_to_matrix(theta)
+    return -0.5 * np.einsum("kij,kj,klj,kli->k", R, inv_lambda, R, S)
+
+
+def paper_orientation_step(theta: np.ndarray, inv_lambda: np.ndarray, S: np.ndarray, *, step: float = 0.0005,
+                           gradient_tol: float = 0.25, max_iter: int = 50,
+                           safeguard: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's M-step for orientation: steepest ascent on L_s for every component at once (eq. 4).
+
+    Each component stops on its own when its gradient norm falls below ``gradient_tol`` or after ``max_iter``
+    steps. Eq. 4 prints ``theta - 0.0005 grad``, descent on a likelihood; we ascend, which is what maximises it.
+    The step (radians per unit of the dimensionless summed gradient) and the tolerance are meaningful at the
+    paper's voxel counts (6 mm voxels, tens to hundreds per segment). The fixed step is stable only while
+    ``step * N_s * lambda_max / lambda_min < 2``; our palm at 6 mm (about 540 voxels, lambda ratio about 22)
+    breaks that and would oscillate away. With ``safeguard`` (default) a step that lowers L_s is refused and that
+    component's step halved, the textbook safeguard of steepest ascent; ``safeguard=False`` is eq. 4 verbatim.
+
+    Returns
+    -------
+    theta : (K, 3) radians
+    iterations : (K,) int, steps taken per component
+    """
+    theta = np.array(theta, dtype=float)
+    steps = np.full(len(theta), float(step))
+    active = np.ones(len(theta), bool)
+    iterations = np.zeros(len(theta), int)
+    value = _orientation_objective(theta, inv_lambda, S) if safeguard else None
+    for _ in range(max_iter):
+        idx = np.flatnonzero(active)
+        g = orientation_gradient(theta[idx], inv_lambda[idx], S[idx])
+        small = np.linalg.norm(g, axis=1) < gradient_tol
+        active[idx[small]] = False
+        idx, g = idx[~small], g[~small]
+        if len(idx) == 0:
+            break
+        candidate = theta[idx] + steps[idx, None] * g
+        iterations[idx] += 1
+        if safeguard:
+            new_value = _orientation_objective(candidate, inv_lambda[idx], S[idx])
+            better = new_value >= value[idx]
+            theta[idx[better]] = candidate[better]
+            value[idx[better]] = new_value[better]
+            steps[idx[~better]] *= 0.5
+        else:
+            theta[idx] = candidate
+    return theta, iterations

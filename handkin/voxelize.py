@@ -1,0 +1,102 @@
+"""Synthetic voxel hands: the URDF's collision cylinders placed by a pose and filled with voxels (paper, sec. 5).
+
+Voxel centres lie on a fixed world lattice, ``centre = voxel_size * k`` for integer ``k`` (the grid does not move
+with the hand), and a voxel is filled when its centre is inside (or on) a solid. Our hand has 20 cylinders as in
+the paper: 15 finger segments, 4 palm rays and, as the 20th, a transverse carpal cylinder across the heel of the
+palm (see :mod:`handkin.urdf`). Written by hand because it is a few lines of NumPy: per cylinder, the lattice
+points of its bounding box are tested at once (vectorised), and the union is taken on integer lattice keys.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .io import VoxelImage
+from .model import HandModel
+
+__all__ = ["cylinder_voxels", "voxelize", "voxelize_solids"]
+
+
+def _check_voxel_size(voxel_size: float) -> float:
+    voxel_size = float(voxel_size)
+    if not np.isfinite(voxel_size) or voxel_size <= 0:
+        raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+    return voxel_size
+
+
+def cylinder_voxels(centre: np.ndarray, axis: np.ndarray, radius: float, length: float,
+                    voxel_size: float) -> np.ndarray:
+    """Integer lattice indices (M, 3) of the voxel centres inside one solid cylinder.
+
+    Parameters
+    ----------
+    centre : (3,) float, metres
+    axis : (3,) float, unit
+    radius, length : float, metres
+    voxel_size : float, metres
+    """
+    voxel_size = _check_voxel_size(voxel_size)
+    centre = np.asarray(centre, float)
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    half = np.abs(axis) * length / 2 + radius * np.sqrt(np.clip(1.0 - axis**2, 0.0, 1.0))
+    lo = np.ceil((centre - half) / voxel_size - 1e-9).astype(np.int64)
+    hi = np.floor((centre + half) / voxel_size + 1e-9).astype(np.int64)
+    if np.any(hi < lo):
+        return np.empty((0, 3), np.int64)
+    axes = [np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)]
+    k = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = k * voxel_size - centre
+    t = d @ axis
+    radial2 = np.einsum("ij,ij->i", d, d) - t * t
+    tol = 1e-12 * max(1.0, radius * radius)
+    inside = (np.abs(t) <= length / 2 + 1e-12) & (radial2 <= radius * radius + tol)
+    return k[inside]
+
+
+def voxelize_solids(solids, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxelize world-placed cylinders given as (centre (3,), axis (3,), radius, length, label).
+
+    Returns
+    -------
+    keys : (N, 3) int64 lattice indices (sorted, unique)
+    labels : (N,) int, the label of the first solid containing each voxel
+    """
+    voxel_size = _check_voxel_size(voxel_size)
+    keys, labels = [], []
+    for centre, axis, radius, length, label in solids:
+        k = cylinder_voxels(centre, axis, radius, length, voxel_size)
+        keys.append(k)
+        labels.append(np.full(len(k), label, dtype=np.int64))
+    if not keys:
+        return np.empty((0, 3), np.int64), np.empty(0, np.int64)
+    keys = np.concatenate(keys)
+    labels = np.concatenate(labels)
+    unique, first = np.unique(keys, axis=0, return_index=True)
+    return unique, labels[first]
+
+
+def voxelize(hand: HandModel, q, voxel_size: float = 0.006, *, return_labels: bool = False):
+    """The voxel image of the hand's 20 solid cylinders at pose q.
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    voxel_size : float, metres (the paper: 6 mm)
+    return_labels : bool
+        Also return the segment index (0-15) of each voxel.
+
+    Returns
+    -------
+    VoxelImage, and (N,) int labels when ``return_labels``.
+    """
+    mu, R = hand.segment_frames(q)
+    solids = [
+        (mu[s.segment] + R[s.segment] @ s.centre, R[s.segment] @ s.axis, s.radius, s.length, s.segment)
+        for s in hand.solids
+    ]
+    keys, labels = voxelize_solids(solids, voxel_size)
+    if len(keys) == 0:
+        raise ValueError(f"no voxel centre falls inside the hand at voxel size {voxel_size} m")
+    image = VoxelImage(points=keys * float(voxel_size), voxel_size=float(voxel_size))
+    return (image, labels) if return_labels else image
