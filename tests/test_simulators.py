@@ -3,7 +3,7 @@
 Each simulator loads the checked-in ``urdf/hand.urdf`` through :mod:`handkin.loaders`; joint angles are set by
 URDF name (the four libraries order joints differently) and every link frame, virtual links included, is compared
 with Pinocchio's on 100 seeded random configurations within limits. PyBullet computes its kinematics in single
-precision, so it gets 1e-6 where the others get 1e-9.
+precision, so it gets 1e-6 m (and 5e-6 on rotation matrix entries) where the others get 1e-9.
 """
 
 from __future__ import annotations
@@ -28,7 +28,10 @@ from handkin.loaders import (
 
 N_CONFIGURATIONS = 100
 TOL_DOUBLE = 1e-9  # metres, and for rotation matrix entries
-TOL_PYBULLET = 1e-6  # PyBullet works in single precision
+TOL_PYBULLET = 1e-6  # metres: PyBullet works in single precision
+# Rotation matrix entries through PyBullet: float32 quaternions composed along chains of up to 6 joints reach
+# about 6e-7 on these configurations; 5e-6 is about 40 float32 epsilons.
+TOL_PYBULLET_ROTATION = 5e-6
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +138,7 @@ def test_pybullet_forward_kinematics(hand, configurations, pinocchio_placements,
         assert set(computed) == set(expected)
         worst = np.maximum(worst, _max_errors(expected, computed))
     assert worst[0] < TOL_PYBULLET, f"PyBullet position differs by {worst[0]:.3g} m"
-    assert worst[1] < TOL_PYBULLET, f"PyBullet rotation differs by {worst[1]:.3g}"
+    assert worst[1] < TOL_PYBULLET_ROTATION, f"PyBullet rotation differs by {worst[1]:.3g}"
 
 
 def test_pybullet_uses_the_file_inertials(hand, bullet):
