@@ -6,9 +6,9 @@ Two projections of maximal coordinates ``x`` (16 x (mu, theta), see :meth:`HandM
 * :class:`NewtonProjection`, the paper's (section 4.1): Newton's method on ``C(x) = 0`` from the M-step
   estimate, each step the minimum-norm solution ``dx = -J^+ C(x)``, the pseudo-inverse dropping singular values
   below 1e-3 of the largest: the Euler chart of eq. 1 is singular at theta_y = +-90 degrees, which the bent
-  fingers of the paper's sequences pass through, and a plain inverse there sends Newton far away. Units: positions in millimetres and angles in
-  radians, so the paper's stopping rule "step norm < 1" means a step below about a millimetre; at most 10
-  iterations. The joint limits are not enforced (the paper does not).
+  fingers of the paper's sequences pass through, and a plain inverse there sends Newton far away. Units:
+  positions in millimetres and angles in radians, so the paper's stopping rule "step norm < 1" means a step
+  below about a millimetre; at most 10 iterations. The joint limits are not enforced (the paper does not).
 * :class:`IpoptProjection`: the feasible pose closest to the M-step estimate, each segment weighted by its
   voxel count, subject to ``C(x) = 0`` and the URDF joint limits on the relative joint angles, solved by IPOPT
   (CasADi ``nlpsol``, built once, estimate and weights as parameters).
