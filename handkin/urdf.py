@@ -408,7 +408,7 @@ def urdf_string(d: HandDescription) -> str:
                       iyy=_fmt(I[1, 1]), iyz=_fmt(I[1, 2]), izz=_fmt(I[2, 2]))
         for k, solid in enumerate(link.collisions):
             for tag in ("visual", "collision"):
-                g = ET.SubElement(el, tag, name=f"{link.name}_{k}")
+                g = ET.SubElement(el, tag, name=f"{link.name}_{k}" if tag == "collision" else f"{link.name}_{k}_visual")
                 _origin_xml(g, solid.origin)
                 geometry = ET.SubElement(g, "geometry")
                 ET.SubElement(geometry, "cylinder", radius=_fmt(solid.radius), length=_fmt(solid.length))

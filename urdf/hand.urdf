@@ -10,7 +10,7 @@
       <mass value="0.12851051287395365" />
       <inertia ixx="8.701150926458055e-05" ixy="-3.1518670299955351e-21" ixz="2.085234988336087e-36" iyy="6.708967897614028e-05" iyz="-3.9147508363595238e-21" izz="0.0001465124782030146" />
     </inertial>
-    <visual name="palm_0">
+    <visual name="palm_0_visual">
       <origin xyz="0.0108675 0 0" rpy="1.5707963267948966 0 0" />
       <geometry>
         <cylinder radius="0.0108675" length="0.086940000000000003" />
@@ -25,7 +25,7 @@
         <cylinder radius="0.0108675" length="0.086940000000000003" />
       </geometry>
     </collision>
-    <visual name="palm_1">
+    <visual name="palm_1_visual">
       <origin xyz="0.053014499999999992 0.0326025 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0108675" length="0.06255899999999999" />
@@ -40,7 +40,7 @@
         <cylinder radius="0.0108675" length="0.06255899999999999" />
       </geometry>
     </collision>
-    <visual name="palm_2">
+    <visual name="palm_2_visual">
       <origin xyz="0.052919999999999995 0.0108675 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0108675" length="0.062369999999999995" />
@@ -55,7 +55,7 @@
         <cylinder radius="0.0108675" length="0.062369999999999995" />
       </geometry>
     </collision>
-    <visual name="palm_3">
+    <visual name="palm_3_visual">
       <origin xyz="0.049423499999999995 -0.0108675 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0108675" length="0.055376999999999996" />
@@ -70,7 +70,7 @@
         <cylinder radius="0.0108675" length="0.055376999999999996" />
       </geometry>
     </collision>
-    <visual name="palm_4">
+    <visual name="palm_4_visual">
       <origin xyz="0.045548999999999992 -0.0326025 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0108675" length="0.04762799999999999" />
@@ -106,7 +106,7 @@
       <mass value="0.019836427249244309" />
       <inertia ixx="1.2001038485792805e-06" ixy="0" ixz="0" iyy="4.3201403156682982e-06" iyz="0" izz="4.3201403156682982e-06" />
     </inertial>
-    <visual name="thumb_metacarpal_0">
+    <visual name="thumb_metacarpal_0_visual">
       <origin xyz="0.023719500000000001 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.010999999999999999" length="0.047439000000000002" />
@@ -128,7 +128,7 @@
       <mass value="0.012801487408553833" />
       <inertia ixx="6.4007437042769172e-07" ixy="0" ixz="0" iyy="1.7839490759631851e-06" iyz="0" izz="1.7839490759631851e-06" />
     </inertial>
-    <visual name="thumb_proximal_0">
+    <visual name="thumb_proximal_0_visual">
       <origin xyz="0.018522 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.01" length="0.037044000000000001" />
@@ -150,7 +150,7 @@
       <mass value="0.0083588487680955059" />
       <inertia ixx="3.3853337510786791e-07" ixy="0" ixz="0" iyy="7.9042600500410586e-07" iyz="0" izz="7.9042600500410586e-07" />
     </inertial>
-    <visual name="thumb_distal_0">
+    <visual name="thumb_distal_0_visual">
       <origin xyz="0.014931 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0089999999999999993" length="0.029862" />
@@ -179,7 +179,7 @@
       <mass value="0.015620590471164571" />
       <inertia ixx="7.0487914501130129e-07" ixy="0" ixz="0" iyy="3.6178032438125247e-06" iyz="0" izz="3.6178032438125247e-06" />
     </inertial>
-    <visual name="index_proximal_0">
+    <visual name="index_proximal_0_visual">
       <origin xyz="0.025042500000000002 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0094999999999999998" length="0.050085000000000005" />
@@ -201,7 +201,7 @@
       <mass value="0.0067480493639452081" />
       <inertia ixx="2.4377328327252069e-07" ixy="0" ixz="0" iyy="5.3265093843764986e-07" iyz="0" izz="5.3265093843764986e-07" />
     </inertial>
-    <visual name="index_middle_0">
+    <visual name="index_middle_0_visual">
       <origin xyz="0.013513499999999999 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0085000000000000006" length="0.027026999999999999" />
@@ -223,7 +223,7 @@
       <mass value="0.0035636793710674417" />
       <inertia ixx="1.0022848231127179e-07" ixy="0" ixz="0" iyy="1.499266309363014e-07" iyz="0" izz="1.499266309363014e-07" />
     </inertial>
-    <visual name="index_distal_0">
+    <visual name="index_distal_0_visual">
       <origin xyz="0.009166500000000001 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0074999999999999997" length="0.018333000000000002" />
@@ -252,7 +252,7 @@
       <mass value="0.017022666848215302" />
       <inertia ixx="8.0083136187428895e-07" ixy="0" ixz="0" iyy="4.2884447209704074e-06" iyz="0" izz="4.2884447209704074e-06" />
     </inertial>
-    <visual name="middle_proximal_0">
+    <visual name="middle_proximal_0_visual">
       <origin xyz="0.026176500000000002 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0097000000000000003" length="0.052353000000000004" />
@@ -274,7 +274,7 @@
       <mass value="0.008404111170004322" />
       <inertia ixx="3.1805358722881352e-07" ixy="0" ixz="0" iyy="8.8201629965587648e-07" iyz="0" izz="8.8201629965587648e-07" />
     </inertial>
-    <visual name="middle_middle_0">
+    <visual name="middle_middle_0_visual">
       <origin xyz="0.016065000000000003 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0086999999999999994" length="0.032130000000000006" />
@@ -296,7 +296,7 @@
       <mass value="0.0041822459363745372" />
       <inertia ixx="1.2398268078382318e-07" ixy="0" ixz="0" iyy="2.0720231528653585e-07" iyz="0" izz="2.0720231528653585e-07" />
     </inertial>
-    <visual name="middle_distal_0">
+    <visual name="middle_distal_0_visual">
       <origin xyz="0.010206 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0077000000000000002" length="0.020412" />
@@ -325,7 +325,7 @@
       <mass value="0.014317915031292809" />
       <inertia ixx="6.0593416412431176e-07" ixy="0" ixz="0" iyy="3.1620165603511357e-06" iyz="0" izz="3.1620165603511357e-06" />
     </inertial>
-    <visual name="ring_proximal_0">
+    <visual name="ring_proximal_0_visual">
       <origin xyz="0.024475500000000001 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0091999999999999998" length="0.048951000000000001" />
@@ -347,7 +347,7 @@
       <mass value="0.0072462950103541523" />
       <inertia ixx="2.4362043824810665e-07" ixy="0" ixz="0" iyy="7.0906459522120606e-07" iyz="0" izz="7.0906459522120606e-07" />
     </inertial>
-    <visual name="ring_middle_0">
+    <visual name="ring_middle_0_visual">
       <origin xyz="0.0155925 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0082000000000000007" length="0.031185000000000001" />
@@ -369,7 +369,7 @@
       <mass value="0.0036228731875897493" />
       <inertia ixx="9.3904873022326302e-08" ixy="0" ixz="0" iyy="1.7042289198865867e-07" iyz="0" izz="1.7042289198865867e-07" />
     </inertial>
-    <visual name="ring_distal_0">
+    <visual name="ring_distal_0_visual">
       <origin xyz="0.010111500000000001 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0071999999999999998" length="0.020223000000000001" />
@@ -398,7 +398,7 @@
       <mass value="0.0090468895280785173" />
       <inertia ixx="3.0415642593399983e-07" ixy="0" ixz="0" iyy="1.2948936290643048e-06" iyz="0" izz="1.2948936290643048e-06" />
     </inertial>
-    <visual name="little_proximal_0">
+    <visual name="little_proximal_0_visual">
       <origin xyz="0.019466999999999998 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0082000000000000007" length="0.038933999999999996" />
@@ -420,7 +420,7 @@
       <mass value="0.0041845972299801902" />
       <inertia ixx="1.1457427215685761e-07" ixy="0" ixz="0" iyy="2.2780416190008741e-07" iyz="0" izz="2.2780416190008741e-07" />
     </inertial>
-    <visual name="little_middle_0">
+    <visual name="little_middle_0_visual">
       <origin xyz="0.0110565 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0074000000000000003" length="0.022113000000000001" />
@@ -442,7 +442,7 @@
       <mass value="0.0026459106944410333" />
       <inertia ixx="5.762793492492571e-08" ixy="0" ixz="0" iyy="9.6935348054012213e-08" iyz="0" izz="9.6935348054012213e-08" />
     </inertial>
-    <visual name="little_distal_0">
+    <visual name="little_distal_0_visual">
       <origin xyz="0.0087884999999999994 0 0" rpy="0 1.5707963267948966 0" />
       <geometry>
         <cylinder radius="0.0066" length="0.017576999999999999" />
