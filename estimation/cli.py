@@ -1,0 +1,327 @@
+"""The ``handpose`` command line.
+
+Exit codes: 0 success; 1 the job ran but failed (e.g. a tracking run whose frames all failed); 2 bad usage or bad
+input (a missing folder, a malformed file); 130 interrupted. Errors are printed in one line; ``-v`` adds the
+traceback and info logging, ``-vv`` debug logging; ``--quiet`` hides progress bars and summaries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+log = logging.getLogger("handpose")
+
+METHODS = ("joint", "paper")
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported in one line with exit code 2."""
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+
+
+def _progress(total: int, desc: str, quiet: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=quiet, leave=False, file=sys.stderr)
+
+
+def _ecm(hand, method: str, projection: str = "newton"):
+    from .ecm import ECM
+
+    if method == "paper":
+        return ECM(hand, method="paper", projection=projection)
+    return ECM(hand)  # the default: joint-space ECM
+
+
+def _initial_pose(hand, init: str, sequence=None):
+    from handkin.io import load_poses
+
+    if init == "auto":
+        return "auto"
+    if init == "first-truth":
+        truth = sequence.truth if sequence is not None else None
+        if truth is None:
+            raise UsageError("--init first-truth needs a truth.npz in the sequence folder; use --init auto or FILE")
+        return truth.q[0]
+    path = Path(init)
+    if not path.is_file():
+        raise UsageError(f"--init must be first-truth, auto or a pose file; {init!r} is none of these")
+    return load_poses(path).q[0]
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=2)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------- commands
+
+
+def cmd_urdf(args) -> int:
+    from handkin import HandDimensions, build_description, write_urdf
+    from handkin.urdf import urdf_string
+
+    dims = HandDimensions.adult(side=args.side, scale=args.scale)
+    description = build_description(dims)
+    if args.out is None:
+        sys.stdout.write(urdf_string(description))
+    else:
+        write_urdf(description, args.out)
+        if not args.quiet:
+            print(f"wrote {args.out} ({args.side} hand, scale {args.scale})")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from handkin.synth import make_synthetic_sequence
+
+    if args.voxel_size <= 0:
+        raise UsageError(f"--voxel-size must be a positive number of metres, got {args.voxel_size}")
+    out = make_synthetic_sequence(args.sequence, args.out, frames=args.frames, voxel_size=args.voxel_size)
+    if not args.quiet:
+        print(f"wrote {args.frames} frames of {args.sequence} at {args.voxel_size * 1000:g} mm to {out}")
+    return 0
+
+
+def _track_frames(hand, frames, q0, method: str, *, projection="newton", quiet=True, desc="tracking"):
+    from .tracker import Tracker
+
+    tracker = Tracker(hand, _ecm(hand, method, projection))
+    with _progress(len(frames), desc, quiet) as bar:
+        track = tracker.track(frames, q0, progress=lambda k: bar.update(1))
+    return track
+
+
+def cmd_track(args) -> int:
+    from handkin import HandModel
+    from handkin.io import open_sequence, save_poses
+
+    from .metrics import evaluate_tracks, format_table1
+
+    hand = HandModel()
+    try:
+        sequence = open_sequence(args.dir)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
+    q0 = _initial_pose(hand, args.init, sequence)
+    frames = list(sequence)
+    track = _track_frames(hand, frames, q0, args.method, projection=args.projection, quiet=args.quiet)
+    save_poses(args.out, track)
+    if args.csv:
+        from .export import write_csv
+
+        write_csv(args.csv, hand, track)
+    failed = int(np.count_nonzero(track.flags & 16))
+    if not args.quiet:
+        print(f"tracked {len(frames)} frames at {len(frames) / track.seconds.sum():.0f} frames/s; poses in {args.out}"
+              + (f"; {failed} frames kept the previous pose" if failed else ""))
+        if sequence.truth is not None:
+            acc = evaluate_tracks(track, sequence.truth)
+            print(format_table1({sequence.name: acc}, title=f"accuracy against {Path(args.dir) / 'truth.npz'}"))
+    return 1 if failed == len(frames) else 0
+
+
+def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: str = "first-truth",
+                  quiet: bool = True, stress: bool = False, projection: str = "newton") -> dict:
+    """Track the paper's sequences (and optionally the stress variants) in memory; returns the JSON dict."""
+    from handkin import HandModel
+    from handkin.sequences import make_sequence
+    from handkin.voxelize import voxelize
+
+    from .metrics import evaluate
+
+    hand = HandModel()
+    out: dict = {"sequences": {}, "paper": {}, "stress": {}, "accuracy": {}}
+    for name in sequences:
+        qs = make_sequence(name, hand, frames)
+        images = [voxelize(hand, q, voxel_size) for q in qs]
+        truth = [hand.segment_frames(q) for q in qs]
+        tp, tr = np.array([t[0] for t in truth]), np.array([t[1] for t in truth])
+        for method in methods:
+            q0 = qs[0] if init == "first-truth" else "auto"
+            track = _track_frames(hand, images, q0, method, projection=projection, quiet=quiet,
+                                  desc=f"{name} ({method})")
+            acc = evaluate(track.positions, track.rotations, tp, tr,
+                           frames_per_second=len(images) / track.seconds.sum())
+            key = "sequences" if method == "joint" else "paper"
+            out[key][name] = acc.as_dict()
+            out["accuracy"][(method, name)] = acc
+    if stress:
+        from handkin.stress import STRESS_VARIANTS, make_stress_sequence
+
+        for variant in STRESS_VARIANTS:
+            qs, images, info = make_stress_sequence(variant, hand, frames=frames, voxel_size=voxel_size)
+            tp, tr = info["positions"], info["rotations"]
+            q0 = "auto" if info.get("init") == "auto" else qs[0]
+            track = _track_frames(hand, images, q0, "joint", quiet=quiet, desc=f"stress {variant}")
+            acc = evaluate(track.positions, track.rotations, tp, tr,
+                           frames_per_second=len(images) / track.seconds.sum())
+            out["stress"][variant] = acc.as_dict()
+            out["accuracy"][("stress", variant)] = acc
+    out["settings"] = {"frames": frames, "voxel_size": voxel_size, "init": init, "methods": list(methods),
+                       "default_method": "joint", "paper_projection": projection}
+    return out
+
+
+def cmd_bench(args) -> int:
+    from .metrics import format_comparison, format_table1
+
+    if args.voxel_size <= 0:
+        raise UsageError(f"--voxel-size must be a positive number of metres, got {args.voxel_size}")
+    methods = ("joint", "paper") if args.method == "both" else (args.method,)
+    t0 = time.perf_counter()
+    result = run_benchmark(args.sequences, frames=args.frames, voxel_size=args.voxel_size, methods=methods,
+                           init=args.init, quiet=args.quiet, stress=args.stress, projection=args.projection)
+    acc = result.pop("accuracy")
+    result["settings"]["seconds"] = time.perf_counter() - t0
+    if not args.quiet:
+        for method in methods:
+            label = "joint-space ECM (default)" if method == "joint" else f"paper ECM ({args.projection})"
+            rows = {name: acc[(method, name)] for name in args.sequences}
+            print(format_table1(rows, title=f"Table 1, {label}, {args.frames} frames, "
+                                            f"{args.voxel_size * 1000:g} mm voxels"))
+            print()
+        comparison = {m: {n: acc[(m, n)] for n in args.sequences} for m in methods}
+        if args.stress:
+            comparison["stress"] = {k[1]: v for k, v in acc.items() if k[0] == "stress"}
+        print(format_comparison(comparison))
+    if args.json:
+        _write_json(Path(args.json), result)
+        if not args.quiet:
+            print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from handkin import HandModel
+    from handkin.io import load_poses, open_sequence
+
+    from .figures import make_report_figures
+
+    hand = HandModel()
+    track = load_poses(args.poses)
+    truth = load_poses(args.truth) if args.truth else None
+    if truth is not None and truth.frames != track.frames:
+        raise UsageError(f"{args.truth} has {truth.frames} frames but {args.poses} has {track.frames}")
+    sequence = open_sequence(args.voxels) if args.voxels else None
+    paths = make_report_figures(hand, track, args.out, truth=truth, sequence=sequence)
+    if not args.quiet:
+        for name, path in paths.items():
+            print(f"{name}: {path}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    report = run_demo(args.out, frames=args.frames, quiet=args.quiet)
+    print(f"report written to {report}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    common.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summaries")
+
+    p = argparse.ArgumentParser(prog="handpose", description="Hand pose estimation from volume data (handkin).",
+                                parents=[common])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("urdf", parents=[common], help="write the hand URDF")
+    s.add_argument("--side", choices=("right", "left"), default="right")
+    s.add_argument("--scale", type=float, default=1.0, help="multiplies every length (default 1)")
+    s.add_argument("--out", type=Path, help="output file (default: standard output)")
+    s.set_defaults(func=cmd_urdf)
+
+    s = sub.add_parser("synth", parents=[common], help="make one of the paper's synthetic sequences")
+    s.add_argument("sequence", choices=("fold", "fold-turn", "wave"))
+    s.add_argument("--frames", type=int, default=200)
+    s.add_argument("--voxel-size", type=float, default=0.006, help="metres (default 0.006)")
+    s.add_argument("--out", type=Path, required=True)
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("track", parents=[common], help="track a voxel sequence folder")
+    s.add_argument("dir", type=Path)
+    s.add_argument("--out", type=Path, required=True, help="pose file to write (.npz)")
+    s.add_argument("--init", default="first-truth", help="first-truth (default), auto, or a pose file")
+    s.add_argument("--csv", type=Path, help="also write the joint trajectory as CSV")
+    s.add_argument("--method", choices=METHODS, default="joint",
+                   help="joint: joint-space ECM (default); paper: the paper's ECM")
+    s.add_argument("--projection", choices=("newton", "ipopt"), default="newton",
+                   help="projection step of --method paper")
+    s.set_defaults(func=cmd_track)
+
+    s = sub.add_parser("bench", parents=[common], help="the paper's Table 1 on fold, fold-turn and wave")
+    s.add_argument("--sequences", nargs="+", default=["fold", "fold-turn", "wave"],
+                   choices=("fold", "fold-turn", "wave"))
+    s.add_argument("--frames", type=int, default=200)
+    s.add_argument("--voxel-size", type=float, default=0.006)
+    s.add_argument("--init", choices=("first-truth", "auto"), default="first-truth")
+    s.add_argument("--method", choices=("joint", "paper", "both"), default="both")
+    s.add_argument("--projection", choices=("newton", "ipopt"), default="newton")
+    s.add_argument("--stress", action="store_true", help="also run the stress variants")
+    s.add_argument("--json", type=Path, help="write the figures as JSON")
+    s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("plot", parents=[common], help="figures of a pose file")
+    s.add_argument("poses", type=Path)
+    s.add_argument("--truth", type=Path)
+    s.add_argument("--voxels", type=Path, help="sequence folder of the voxels")
+    s.add_argument("--out", type=Path, required=True)
+    s.set_defaults(func=cmd_plot)
+
+    s = sub.add_parser("demo", parents=[common], help="the whole system on its embedded default")
+    s.add_argument("--out", type=Path, default=Path("results/demo"))
+    s.add_argument("--frames", type=int, default=40)
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
+    if args.quiet and args.verbose == 0:
+        level = logging.ERROR
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from handkin.exceptions import HandkinError
+
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("handpose: interrupted", file=sys.stderr)
+        return 130
+    except (UsageError, HandkinError, ValueError, FileNotFoundError) as exc:
+        if args.verbose:
+            raise
+        print(f"handpose {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # the command failed for another reason: one line, traceback with -v
+        if args.verbose:
+            raise
+        print(f"handpose {args.command}: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
