@@ -30,7 +30,13 @@ __all__ = ["FLAG_BITS", "Tracker", "auto_initial_pose"]
 log = logging.getLogger(__name__)
 
 #: Bits of the per-frame ``flags`` array of a tracking result.
-FLAG_BITS = {"not-converged": 1, "projection-failed": 2, "nan-likelihood": 4, "far-from-initial": 8, "kept-previous": 16}
+FLAG_BITS = {
+    "not-converged": 1,
+    "projection-failed": 2,
+    "nan-likelihood": 4,
+    "far-from-initial": 8,
+    "kept-previous": 16,
+}
 
 
 def _flag_value(flags: set) -> int:
