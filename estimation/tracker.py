@@ -130,9 +130,11 @@ class Tracker:
                 fit: FitResult = self.ecm.fit(image, start, q_prior=q_prev if q_prev is not None else start)
             f = set(fit.flags)
             q = fit.q
+            residual = fit.constraint_residual
             if fit.failed:
                 f.add("kept-previous")
                 q = q_prev if q_prev is not None else start
+                residual = float(np.abs(self.ecm.constraints(hand.to_maximal(q))).max())
                 log.warning("frame %d: fit failed (%s); keeping the previous pose", k, ", ".join(sorted(fit.flags)))
             secs.append(time.perf_counter() - t0)
             mu, R = hand.segment_frames(q)
@@ -141,7 +143,7 @@ class Tracker:
             rot.append(R)
             ll.append(fit.log_likelihood[-1] if len(fit.log_likelihood) else np.nan)
             iters.append(fit.n_iter)
-            resid.append(fit.constraint_residual)
+            resid.append(residual)
             flags.append(_flag_value(f))
             conv.append(fit.converged)
             q_prevprev, q_prev = q_prev, q

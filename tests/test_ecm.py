@@ -1,0 +1,172 @@
+"""ECM: projection, joint-space M-step, the loop, and bad input."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from estimation.ecm import ECM, ConvergenceWarning, VoxelInputError
+from estimation.gmm import e_step
+from estimation.projection import IpoptProjection, NewtonProjection
+from handkin import HandModel
+from handkin.constraints import Constraints
+from handkin.io import VoxelImage
+from handkin.rotations import euler_to_matrix, geodesic_angle
+from handkin.sequences import make_sequence
+from handkin.voxelize import voxelize
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel()
+
+
+@pytest.fixture(scope="module")
+def constraints(hand):
+    return Constraints(hand)
+
+
+def _valid_pose(hand, rng):
+    return hand.random_configuration(rng, margin=np.radians(12), position_range=0.05)
+
+
+def _displace(x, rng, mm=3.0, deg=3.0):
+    x = np.array(x)
+    x[:, :3] += rng.normal(scale=mm / 1000, size=(16, 3))
+    x[:, 3:] += rng.normal(scale=np.radians(deg), size=(16, 3))
+    return x
+
+
+def _segment_errors(hand, q, q_true):
+    mu, R = hand.segment_frames(q)
+    mt, Rt = hand.segment_frames(q_true)
+    return np.linalg.norm(mu - mt, axis=1), np.degrees(geodesic_angle(R, Rt))
+
+
+@pytest.mark.parametrize("kind", ["newton", "ipopt"])
+def test_projection_returns_a_valid_pose_near_the_truth(hand, constraints, kind):
+    rng = np.random.default_rng(10)
+    proj = NewtonProjection(hand, constraints=constraints) if kind == "newton" else IpoptProjection(
+        hand, constraints=constraints)
+    for _ in range(3):
+        q_true = _valid_pose(hand, rng)
+        x_hat = _displace(hand.to_maximal(q_true), rng)
+        assert np.abs(constraints(x_hat)).max() > 1e-3  # the displaced pose is off the manifold
+        res = proj(x_hat, np.ones(16))
+        assert res.success
+        assert np.abs(constraints(hand.to_maximal(res.q))).max() < 1e-8
+        if kind == "ipopt":
+            assert res.residual < 1e-8
+            hand.check_limits(res.q, tol=1e-7)
+        dist, ang = _segment_errors(hand, res.q, q_true)
+        # Newton's minimum-norm steps in (mm, rad) count a radian like a millimetre, so they fix positions by
+        # turning short segments: its orientations come back looser than IPOPT's weighted closest point.
+        assert dist.max() < 0.015 and ang.max() < (35.0 if kind == "newton" else 10.0)
+
+
+def test_ipopt_projection_holds_the_limits(hand, constraints):
+    rng = np.random.default_rng(11)
+    q = hand.neutral()
+    q[hand.joint_index("index_pip_flexion")] = hand.joint_upper[hand.joint_names.index("index_pip_flexion")]
+    x = hand.to_maximal(q)
+    # Push the index middle phalanx further round than its PIP limit allows.
+    s = hand.segment_index("index_middle")
+    R = euler_to_matrix(x[s, 3:]) @ euler_to_matrix(np.array([0.0, np.radians(25), 0.0]))
+    from handkin.rotations import matrix_to_euler
+
+    x[s, 3:] = matrix_to_euler(R)
+    res = IpoptProjection(hand, constraints=constraints)(x, np.ones(16))
+    assert res.success
+    hand.check_limits(res.q, tol=1e-7)
+    del rng
+
+
+def test_joint_m_step_residuals_and_jacobian(hand):
+    """1/2 |r|^2 is -Q up to a constant, and the Jacobian matches finite differences on the manifold."""
+    rng = np.random.default_rng(12)
+    ecm = ECM(hand, prior_sigma=0.3)
+    q_true = _valid_pose(hand, rng)
+    image = voxelize(hand, q_true, 0.004)
+    q = hand.integrate(q_true, rng.normal(scale=0.03, size=hand.nv))
+    mu, R = hand.segment_frames(q)
+    cov = np.einsum("sij,sj,skj->sik", R, ecm.lam, R)
+    E = e_step(image.points, mu, cov, np.log(ecm.volume_weights))
+    vals, vecs = np.linalg.eigh(E.scatter)
+    C_half = (vecs * np.sqrt(np.clip(vals, 0, None))[:, None, :]) @ np.swapaxes(vecs, 1, 2)
+    r, J = ecm._residuals(q, E, C_half, True, None)
+    S = E.scatter_about(mu)
+    expected = 0.5 * sum(np.trace(np.diag(1 / ecm.lam[s]) @ R[s].T @ S[s] @ R[s]) for s in range(16))
+    assert 0.5 * r @ r == pytest.approx(expected, rel=1e-10)
+    eps = 1e-7
+    fd = np.column_stack([
+        (ecm._residuals(hand.integrate(q, eps * e), E, C_half, False, None)
+         - ecm._residuals(hand.integrate(q, -eps * e), E, C_half, False, None)) / (2 * eps)
+        for e in np.eye(hand.nv)
+    ])
+    np.testing.assert_allclose(J, fd, atol=1e-5 * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("method", ["joint", "paper"])
+def test_fit_from_a_perturbed_pose_comes_back(hand, method):
+    rng = np.random.default_rng(13)
+    q_true = make_sequence("wave", hand, 200)[70]
+    image = voxelize(hand, q_true, 0.006)
+    q0 = q_true.copy()
+    for name in hand.joint_names:  # 10 degrees on every joint, within the limits
+        q0[hand.joint_index(name)] += np.radians(10) * rng.choice([-1, 1])
+    q0 = hand.clip_to_limits(q0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = ECM(hand, method=method, max_iter=40).fit(image, q0)
+    dist, ang = _segment_errors(hand, fit.q, q_true)
+    dist0, ang0 = _segment_errors(hand, q0, q_true)
+    assert np.sqrt(np.mean(ang**2)) < 0.5 * np.sqrt(np.mean(ang0**2))
+    limit_mm, limit_deg = (3.0, 8.0) if method == "joint" else (8.0, 25.0)
+    assert np.sqrt(np.mean(dist**2)) * 1000 < limit_mm
+    assert np.sqrt(np.mean(ang**2)) < limit_deg
+    assert fit.constraint_residual < 1e-8
+    if method == "joint":
+        hand.check_limits(fit.q)
+        assert np.all(np.diff(fit.log_likelihood) > -1e-6 * np.abs(fit.log_likelihood).max())
+
+
+def test_result_object_and_non_convergence_warning(hand):
+    q = make_sequence("fold", hand, 20)[5]
+    image = voxelize(hand, q, 0.006)
+    with pytest.warns(ConvergenceWarning):
+        fit = ECM(hand, max_iter=1, tol=1e-12).fit(image, hand.integrate(q, np.full(hand.nv, 0.02)))
+    assert "not-converged" in fit.flags and not fit.converged
+    assert fit.means.shape == (16, 3) and fit.covariances.shape == (16, 3, 3) and fit.weights.shape == (16,)
+    assert len(fit.log_likelihood) == fit.n_iter + 1
+    assert set(fit.timings) == {"e_step", "m_step", "projection"}
+
+
+@pytest.mark.parametrize(
+    "points, match",
+    [
+        (np.empty((0, 3)), "empty"),
+        (np.zeros((100, 3)), "degenerate"),
+        (np.full((100, 3), np.nan), "finite"),
+        (np.zeros((100, 2)), r"\(N, 3\)"),
+    ],
+)
+def test_bad_voxel_input(hand, points, match):
+    with pytest.raises(VoxelInputError, match=match):
+        ECM(hand).fit(points, hand.neutral())
+
+
+def test_far_voxels_are_flagged(hand, caplog):
+    q = hand.neutral()
+    image = voxelize(hand, hand.configuration(position=(0.5, 0.0, 0.0)), 0.006)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = ECM(hand, max_iter=2).fit(image, q)
+    assert "far-from-initial" in fit.flags
+    assert "mm from the initial pose" in caplog.text
+
+
+def test_voxel_image_input_accepted(hand):
+    q = make_sequence("fold", hand, 10)[3]
+    image = voxelize(hand, q, 0.006)
+    fit = ECM(hand).fit(VoxelImage(image.points, 0.006), q)
+    assert fit.converged

@@ -1,0 +1,91 @@
+"""Tracking: the CI-sized wave run, initialisation, failed frames."""
+
+import numpy as np
+import pytest
+
+from estimation.ecm import ECM, FitResult
+from estimation.metrics import evaluate
+from estimation.tracker import FLAG_BITS, Tracker, auto_initial_pose
+from handkin import HandModel
+from handkin.rotations import geodesic_angle
+from handkin.sequences import make_sequence
+from handkin.voxelize import voxelize
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel()
+
+
+@pytest.fixture(scope="module")
+def wave(hand):
+    qs = make_sequence("wave", hand, 200)[:20]
+    return qs, [voxelize(hand, q, 0.006) for q in qs]
+
+
+def _accuracy(hand, track, qs):
+    truth = [hand.segment_frames(q) for q in qs]
+    return evaluate(track.positions, track.rotations, np.array([t[0] for t in truth]),
+                    np.array([t[1] for t in truth]))
+
+
+def test_default_tracker_beats_the_paper_widely_on_a_short_wave(hand, wave):
+    """Fails if the default tracker falls back toward the paper's level (16-21 deg, 4.3-4.8 mm RMS)."""
+    qs, images = wave
+    track = Tracker(hand).track(images, qs[0])
+    acc = _accuracy(hand, track, qs)
+    assert acc.rms_deg < 4.0 and acc.rms_geodesic_deg < 5.0
+    assert acc.rms_distance_mm < 1.2
+    assert acc.lost_frames == 0
+    for q in track.q:
+        hand.check_limits(q)
+    assert track.q.shape == (20, hand.nq) and track.seconds.shape == (20,)
+    assert np.all(track.constraint_residual < 1e-8)
+
+
+def test_paper_tracker_matches_table_1_on_a_short_wave(hand, wave):
+    qs, images = wave
+    track = Tracker(hand, ECM(hand, method="paper")).track(images, qs[0])
+    acc = _accuracy(hand, track, qs)
+    assert acc.rms_deg < 21.3 and acc.rms_cm < 0.48  # the paper's Table 1, worst column
+    assert np.all(track.constraint_residual < 1e-8)
+
+
+def test_auto_initialisation_finds_the_hand(hand):
+    q_true = make_sequence("fold", hand, 200)[0]
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # palm turned 90 degrees
+    q_true = hand.configuration(position=(0.1, -0.05, 0.2), rotation=R,
+                                joints={n: q_true[hand.joint_index(n)] for n in hand.joint_names})
+    image = voxelize(hand, q_true, 0.006)
+    q = auto_initial_pose(hand, image.points)
+    mu, Rs = hand.segment_frames(q)
+    mt, Rt = hand.segment_frames(q_true)
+    assert np.degrees(geodesic_angle(Rs[0], Rt[0])) < 10
+    assert np.linalg.norm(mu[0] - mt[0]) < 0.01
+
+
+def test_failed_frame_keeps_the_previous_pose(hand, wave, monkeypatch):
+    qs, images = wave
+    tracker = Tracker(hand)
+    real_fit = tracker.ecm.fit
+    calls = {"n": 0}
+
+    def flaky(image, q0, **kw):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            res = real_fit(image, q0, **kw)
+            return FitResult(res.q * np.nan, res.means, res.covariances, res.weights, np.array([np.nan]), 0, False,
+                             np.nan, {"nan-likelihood"}, res.timings)
+        return real_fit(image, q0, **kw)
+
+    monkeypatch.setattr(tracker.ecm, "fit", flaky)
+    track = tracker.track(images[:5], qs[0])
+    assert track.flags[2] & FLAG_BITS["kept-previous"]
+    np.testing.assert_array_equal(track.q[2], track.q[1])
+    assert np.all(np.isfinite(track.q))
+
+
+def test_constant_velocity_prediction_tracks(hand, wave):
+    qs, images = wave
+    track = Tracker(hand, predict="constant-velocity").track(images, qs[0])
+    assert _accuracy(hand, track, qs).rms_distance_mm < 1.5
