@@ -1,0 +1,62 @@
+"""The handpose command line: commands, JSON schema, one-line errors and exit codes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from estimation.cli import main
+from handkin import HandModel
+from handkin.io import load_poses, open_sequence
+from handkin.urdf import read_urdf
+
+
+def test_urdf_command_writes_a_loadable_left_hand(tmp_path):
+    out = tmp_path / "left.urdf"
+    assert main(["urdf", "--side", "left", "--scale", "1.1", "--out", str(out), "--quiet"]) == 0
+    hand = HandModel(out)
+    assert hand.nv == 27 and read_urdf(out).name == "handkin_left_hand"
+
+
+def test_urdf_bad_scale_is_one_line_exit_2(tmp_path, capsys):
+    assert main(["urdf", "--scale", "-1", "--out", str(tmp_path / "x.urdf")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scale" in err[0] and "Traceback" not in err[0]
+
+
+def test_synth_then_track_then_csv(tmp_path, capsys):
+    seq = tmp_path / "wave"
+    assert main(["synth", "wave", "--frames", "20", "--out", str(seq), "--quiet"]) == 0
+    s = open_sequence(seq)
+    assert len(s) == 20 and s.truth is not None
+    poses, csv = tmp_path / "poses.npz", tmp_path / "poses.csv"
+    assert main(["track", str(seq), "--out", str(poses), "--csv", str(csv)]) == 0
+    track = load_poses(poses)
+    assert track.q.shape == (20, 28)
+    assert np.abs(track.positions - s.truth.positions).max() < 0.01
+    assert csv.read_text().splitlines()[0].startswith("frame,x,y,z,qx,qy,qz,qw,")
+    assert "rms error [deg]" in capsys.readouterr().out
+
+
+def test_track_missing_folder_and_bad_init(tmp_path, capsys):
+    assert main(["track", str(tmp_path / "nope"), "--out", str(tmp_path / "p.npz")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    seq = tmp_path / "fold"
+    main(["synth", "fold", "--frames", "3", "--out", str(seq), "--quiet"])
+    assert main(["track", str(seq), "--out", str(tmp_path / "p.npz"), "--init", "bogus"]) == 2
+    assert "--init" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["joint", "both"])
+def test_bench_json_schema(tmp_path, method):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--sequences", "wave", "--frames", "8", "--method", method, "--json", str(out),
+                 "--quiet"]) == 0
+    data = json.loads(out.read_text())
+    keys = {"rms_deg", "rms_cm", "mean_deg", "std_deg", "max_deg", "mean_cm", "std_cm", "max_cm",
+            "rms_geodesic_deg", "rms_distance_mm", "frames", "frames_per_second"}
+    assert keys <= set(data["sequences"]["wave"])
+    assert data["sequences"]["wave"]["frames"] == 8
+    if method == "both":
+        assert keys <= set(data["paper"]["wave"])
+    assert data["settings"]["voxel_size"] == 0.006
