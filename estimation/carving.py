@@ -28,6 +28,7 @@ from handkin.io import VoxelImage
 
 __all__ = [
     "CarvingError",
+    "EmptyHullError",
     "VoxelCarver",
     "component_sizes",
     "largest_component",
@@ -43,6 +44,16 @@ _MAX_LUT_VOXELS = 200_000_000  # 4 bytes x cameras each: refuse grids that canno
 
 class CarvingError(ValueError):
     """Bad carving input: a workspace, voxel size or rule that makes no sense, or masks of the wrong shape."""
+
+
+class EmptyHullError(CarvingError):
+    """No voxel survived carving (a voxel image holds at least one voxel). Carries ``empty_masks``, the
+    indices of the cameras whose silhouettes were empty; :meth:`VoxelCarver.carve_grid` returns the empty
+    grid instead of raising."""
+
+    def __init__(self, message: str, empty_masks: tuple[int, ...] = ()):
+        super().__init__(message)
+        self.empty_masks = tuple(empty_masks)
 
 
 def _structure(connectivity: int) -> np.ndarray:
@@ -275,6 +286,11 @@ class VoxelCarver:
         VoxelImage
             ``points`` (N, 3) float64 voxel centres in metres (C order of the grid), ``voxel_size``,
             ``grid`` (X, Y, Z) bool and ``origin`` (3,) the centre of voxel ``(0, 0, 0)``.
+
+        Raises
+        ------
+        EmptyHullError
+            When no voxel survives (a voxel image cannot be empty); see :meth:`carve_grid`.
         """
         keep = self._keep(masks)
         if self.opening == 0 and self.cleanup is None:
@@ -291,6 +307,13 @@ class VoxelCarver:
             if self.cleanup == "largest":
                 grid = largest_component(grid)
             points = self.voxel_centres(np.flatnonzero(grid))
+        if points.shape[0] == 0:
+            empty = tuple(i for i, m in enumerate(masks) if not np.any(m))
+            raise EmptyHullError(
+                f"no voxel of the {self.shape} grid is inside the silhouettes"
+                + (f"; the masks of cameras {list(empty)} are empty" if empty else ""),
+                empty,
+            )
         return VoxelImage(points=points, voxel_size=self.voxel_size, grid=grid, origin=self.origin.copy())
 
 
@@ -420,4 +443,4 @@ def mask_iou(a, b) -> float:
     union = np.count_nonzero(a | b)
     if union == 0:
         return 1.0
-    return np.count_nonzero(a & b) / union
+    return float(np.count_nonzero(a & b) / union)
