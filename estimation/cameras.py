@@ -183,12 +183,11 @@ class Camera:
 
     def to_camera(self, points) -> np.ndarray:
         """World points (N, 3) metres -> camera-frame points (N, 3) metres."""
-        pts = _as_points(points)
-        return pts @ self.R.T + self.t
+        return self._to_camera_planar(points).T
 
     def in_front(self, points) -> np.ndarray:
         """Whether each world point (N, 3) metres is in front of the camera (camera ``z > 0``), (N,) bool."""
-        return self.to_camera(points)[:, 2] > 0.0
+        return self._to_camera_planar(points)[2] > 0.0
 
     def project(self, points) -> np.ndarray:
         """Project world points to pixels with :func:`cv2.projectPoints` semantics.
@@ -202,7 +201,7 @@ class Camera:
         (N, 2) float64, pixels ``(u, v)``. Points behind the camera are projected as OpenCV does (through
         the centre); use :meth:`in_front` or :meth:`in_view` to tell which projections mean something.
         """
-        uv, _, _ = self._project(self.to_camera(points))
+        uv, _, _ = self._project(self._to_camera_planar(points))
         return uv
 
     def in_view(self, points, *, margin: float = 0.0) -> np.ndarray:
@@ -219,12 +218,12 @@ class Camera:
         -------
         (N,) bool
         """
-        uv, r2, z = self._project(self.to_camera(points))
+        uv, r2, z = self._project(self._to_camera_planar(points))
         return self._seen(uv, r2, z, margin)
 
     def project_visible(self, points, *, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`project` and :meth:`in_view` in one pass: ``(pixels (N, 2) float, seen (N,) bool)``."""
-        uv, r2, z = self._project(self.to_camera(points))
+        uv, r2, z = self._project(self._to_camera_planar(points))
         return uv, self._seen(uv, r2, z, margin)
 
     def undistort_points(self, pixels) -> np.ndarray:
@@ -314,15 +313,35 @@ class Camera:
         return float(r[dec[0]])
 
     # ------------------------------------------------------------------ kernels
-    def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """OpenCV's distortion on ideal normalised coordinates -> distorted normalised coordinates."""
+    @cached_property
+    def _k(self) -> np.ndarray:
         k = np.zeros(14)
         k[: self.dist.size] = self.dist
+        return k
+
+    def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """OpenCV's distortion on ideal normalised coordinates -> distorted normalised coordinates."""
+        k, n = self._k, self.dist.size
+        if n == 0 or not np.any(k):
+            return x, y
         r2 = x * x + y * y
-        radial = (1.0 + r2 * (k[0] + r2 * (k[1] + r2 * k[4]))) / (1.0 + r2 * (k[5] + r2 * (k[6] + r2 * k[7])))
-        xy2 = 2.0 * x * y
-        xd = x * radial + k[2] * xy2 + k[3] * (r2 + 2.0 * x * x) + r2 * (k[8] + r2 * k[9])
-        yd = y * radial + k[2] * (r2 + 2.0 * y * y) + k[3] * xy2 + r2 * (k[10] + r2 * k[11])
+        radial = k[4] * r2
+        radial += k[1]
+        radial *= r2
+        radial += k[0]
+        radial *= r2
+        radial += 1.0
+        if n >= 8 and np.any(k[5:8]):
+            radial /= 1.0 + r2 * (k[5] + r2 * (k[6] + r2 * k[7]))
+        xd = x * radial
+        yd = y * radial
+        if k[2] != 0.0 or k[3] != 0.0:
+            xy2 = 2.0 * x * y
+            xd += k[2] * xy2 + k[3] * (r2 + 2.0 * x * x)
+            yd += k[2] * (r2 + 2.0 * y * y) + k[3] * xy2
+        if n >= 12 and np.any(k[8:12]):
+            xd += r2 * (k[8] + r2 * k[9])
+            yd += r2 * (k[10] + r2 * k[11])
         if k[12] != 0.0 or k[13] != 0.0:
             tilt = _tilt_matrix(k[12], k[13])
             v = tilt @ np.stack([xd, yd, np.ones_like(xd)])
@@ -331,16 +350,25 @@ class Camera:
         return xd, yd
 
     def _project(self, pc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Camera-frame points (N, 3) -> (pixels (N, 2), ideal radius^2 (N,), depth (N,))."""
-        z = pc[:, 2]
-        inv_z = np.where(z != 0.0, 1.0 / np.where(z != 0.0, z, 1.0), 1.0)  # OpenCV: z == 0 -> 1
-        x = pc[:, 0] * inv_z
-        y = pc[:, 1] * inv_z
+        """Camera-frame points (3, N), planar -> (pixels (N, 2), ideal radius^2 (N,), depth (N,))."""
+        z = pc[2]
+        nonzero = z != 0.0
+        inv_z = np.divide(1.0, z, out=np.ones_like(z), where=nonzero)  # OpenCV: z == 0 -> 1
+        x = pc[0] * inv_z
+        y = pc[1] * inv_z
         xd, yd = self._distort(x, y)
-        uv = np.empty((pc.shape[0], 2))
-        uv[:, 0] = self.K[0, 0] * xd + self.K[0, 2]
-        uv[:, 1] = self.K[1, 1] * yd + self.K[1, 2]
+        uv = np.empty((z.shape[0], 2))
+        np.multiply(xd, self.K[0, 0], out=uv[:, 0])
+        uv[:, 0] += self.K[0, 2]
+        np.multiply(yd, self.K[1, 1], out=uv[:, 1])
+        uv[:, 1] += self.K[1, 2]
         return uv, x * x + y * y, z
+
+    def _to_camera_planar(self, points) -> np.ndarray:
+        pts = _as_points(points)
+        pc = self.R @ pts.T
+        pc += self.t[:, None]
+        return pc
 
     def _seen(self, uv: np.ndarray, r2: np.ndarray, z: np.ndarray, margin: float) -> np.ndarray:
         lo = -0.5 - margin
