@@ -1,0 +1,11 @@
+"""Run every benchmark in this folder (``make bench``); each prints its own figures."""
+
+import runpy
+import sys
+from pathlib import Path
+
+if __name__ == "__main__":
+    for script in sorted(Path(__file__).parent.glob("bench_*.py")):
+        print(f"== {script.name}", flush=True)
+        sys.argv = [str(script)]
+        runpy.run_path(str(script), run_name="__main__")
