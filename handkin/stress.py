@@ -24,7 +24,6 @@ import math
 
 import numpy as np
 import pinocchio as pin
-from scipy.optimize import least_squares
 
 from .dimensions import FINGERS, HandDimensions
 from .io import VoxelImage
@@ -96,6 +95,8 @@ def _penetration(hand: HandModel, solids: dict[str, Solid], mu: np.ndarray, R: n
 def _solve_joints(hand: HandModel, q0: np.ndarray, names: tuple[str, ...], goal, apart) -> np.ndarray:
     """q0 with the joints ``names`` moved (within their limits) to reach ``goal(q, mu, R) -> residuals (metres)``
     while the segment pairs ``apart`` do not overlap; a small pull toward q0 makes the answer unique."""
+    from scipy.optimize import least_squares  # imported here: scipy.optimize takes a second to import
+
     idx = np.array([hand.joint_index(n) for n in names])
     lo, hi = hand.lower[idx] + _MARGIN, hand.upper[idx] - _MARGIN
     x0 = np.clip(q0[idx], lo, hi)
