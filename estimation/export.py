@@ -103,7 +103,7 @@ def _configurations(hand: HandModel, track_or_qs) -> np.ndarray:
                 extra = sorted(set(names) - set(hand.joint_names))
                 raise ValueError(f"the track's joints differ from the hand's: missing {missing}, unexpected {extra}")
             # q columns 7: are in the track's joint order; put them in the hand's (Pinocchio) order by name
-            angles = {n: qs[:, 7 + k] for k, n in enumerate(names)}
+            angles = {n: qs[:, 7 + k].copy() for k, n in enumerate(names)}
             for n in hand.joint_names:
                 qs[:, hand.joint_index(n)] = angles[n]
     else:
