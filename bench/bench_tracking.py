@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 
 from estimation.ecm import ECM, ConvergenceWarning
-from estimation.gmm import e_step, quadratic_features
+from estimation.gmm import box_log_densities, e_step, quadratic_features
 from handkin import HandModel
 from handkin.sequences import make_sequence
 from handkin.voxelize import voxelize
@@ -49,7 +49,8 @@ def one_iteration_vs_sklearn(hand, image, q, repeats=50):
     cov = np.einsum("sij,sj,skj->sik", R, ecm.lam, R)
     t0 = time.perf_counter()
     for _ in range(repeats):
-        E = e_step(points, mu, cov, np.log(ecm.volume_weights), features=features, reference=ref)
+        log_dens = box_log_densities(points, mu, R, ecm.lam, ecm.box_beta)  # the default's membership densities
+        E = e_step(points, mu, cov, np.log(ecm.volume_weights), features=features, reference=ref, log_dens=log_dens)
         ecm._joint_m_step(q, E, q)
     ours = (time.perf_counter() - t0) / repeats
     gm = GaussianMixture(16, covariance_type="full", max_iter=1, weights_init=ecm.volume_weights, means_init=mu,

@@ -34,7 +34,7 @@ from handkin.io import VoxelImage
 from handkin.model import HandModel
 from handkin.rotations import euler_to_matrix, hat
 
-from .gmm import e_step, paper_orientation_step, quadratic_features
+from .gmm import box_log_densities, e_step, paper_orientation_step, quadratic_features
 from .projection import IpoptProjection, NewtonProjection
 
 __all__ = ["ECM", "ConvergenceWarning", "FitResult", "VoxelInputError"]
@@ -124,22 +124,41 @@ class ECM:
         The paper's Newton projection: step norm (mm, rad) below 1 or 10 iterations.
     lm_iter : int
         Levenberg-Marquardt iterations per M-step of the joint method.
-    prior_sigma : float or None, radians
+    prior_sigma : float, None or "auto", radians
         Joint method: a Gaussian prior of this spread on each joint angle around the prior pose handed to
-        :meth:`fit` (the tracker's prediction); None for no prior.
+        :meth:`fit` (the tracker passes the previous frame's pose); None for no prior. "auto": 0.2 rad for the
+        joint method (it holds the twist of the thumb, which the round cylinders cannot show, and barely biases
+        what the voxels do show), none for the paper's.
+    membership : {"auto", "gaussian", "box"}
+        The densities of the E-step's membership weights: the Gaussians themselves, or soft boxes of the same
+        second moments (:func:`estimation.gmm.box_log_densities`), which hand the voxels near a joint to the
+        segment whose solid holds them. "auto": box for the joint method, Gaussian (the paper's) for the paper's.
+    box_beta : float
+        Edge sharpness of the soft boxes (2 is Gaussian-like; 4 measured best on the paper's sequences).
     """
 
     def __init__(self, hand: HandModel, *, method: str = "joint", projection: str = "newton", max_iter: int = 20,
                  tol: float = 1.0, update_weights: bool | None = None, outlier_weight: float = 0.0,
                  paper_step: float = 0.0005, paper_gradient_tol: float = 0.25, paper_gradient_iter: int = 50,
                  newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
-                 prior_sigma: float | None = None, far_threshold: float = 0.05):
+                 prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
+                 box_beta: float = 4.0):
         if method not in ("joint", "paper"):
             raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
         if projection not in ("newton", "ipopt"):
             raise ValueError(f"projection must be 'newton' or 'ipopt', got {projection!r}")
         if not 0.0 <= outlier_weight < 1.0:
             raise ValueError(f"outlier_weight must be in [0, 1), got {outlier_weight!r}")
+        if membership == "auto":
+            membership = "box" if method == "joint" else "gaussian"
+        if isinstance(prior_sigma, str):
+            if prior_sigma != "auto":
+                raise ValueError(f"prior_sigma must be a number of radians, None or 'auto', got {prior_sigma!r}")
+            prior_sigma = 0.2 if method == "joint" else None
+        if membership not in ("gaussian", "box"):
+            raise ValueError(f"membership must be 'gaussian' or 'box', got {membership!r}")
+        self.membership = membership
+        self.box_beta = float(box_beta)
         self.hand = hand
         self.method = method
         self.projection_name = projection
@@ -210,8 +229,12 @@ class ECM:
                 means, R = self.hand.segment_frames(q)
             cov = np.einsum("sij,sj,skj->sik", R, self.lam, R)
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
+            log_dens = None
+            if self.membership == "box":
+                log_dens = box_log_densities(points, means, R, self.lam, self.box_beta)
             E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
-                       outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref)
+                       outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref,
+                       log_dens=log_dens)
             timings["e_step"] += time.perf_counter() - t0
             if not np.isfinite(E.log_likelihood):
                 flags.add("nan-likelihood")

@@ -21,6 +21,7 @@ from handkin.rotations import euler_to_matrix, hat
 
 __all__ = [
     "EStep",
+    "box_log_densities",
     "e_step",
     "log_densities",
     "orientation_gradient",
@@ -62,6 +63,35 @@ def log_densities(points: np.ndarray, means: np.ndarray, covariances: np.ndarray
     return quadratic_features(points - ref) @ W
 
 
+def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarray, variances: np.ndarray,
+                      beta: float = 6.0) -> np.ndarray:
+    """Log-densities (N, K) of "soft boxes": generalised normals of shape ``beta`` along each component axis.
+
+    ``p(x) = prod_k exp(-|t_k / h_k|^beta) / (2 h_k Gamma(1 + 1/beta))`` with ``t = R^T (x - mu)`` and half-widths
+    ``h_k = sqrt(3 lambda_k)`` (a uniform density on ``[-h, h]`` has variance ``h^2 / 3``), so each component has
+    the second moments' extent of its solid but nearly flat inside and a sharp edge: beta = 2 is a Gaussian of
+    1.5 times the variance, beta -> infinity the uniform box. Used for the membership weights only: near a joint
+    the voxels then go to the segment whose solid holds them, not half to each as with two Gaussian tails.
+
+    Parameters
+    ----------
+    points : (N, 3), means : (K, 3), rotations : (K, 3, 3), variances : (K, 3) the Lambda diagonals
+    beta : float > 0
+    """
+    from scipy.special import gammaln
+
+    h = np.sqrt(3.0 * variances)  # (K, 3)
+    t = (points @ rotations.reshape(-1, 3, 3).transpose(1, 0, 2).reshape(3, -1)).reshape(len(points), -1, 3)
+    t = (t - np.einsum("kj,kjl->kl", means, rotations)[None]) / h[None]
+    a = np.abs(t)
+    if float(beta).is_integer() and beta <= 16:
+        powered = a ** int(beta)
+    else:
+        powered = a**beta
+    log_norm = -np.sum(np.log(2.0 * h) + gammaln(1.0 + 1.0 / beta), axis=1)  # (K,)
+    return log_norm[None, :] - powered.sum(axis=2)
+
+
 @dataclass
 class EStep:
     """Result of an E-step.
@@ -97,7 +127,8 @@ class EStep:
 
 def e_step(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, log_weights: np.ndarray, *,
            outlier_log_weight: float | None = None, outlier_log_density: float | None = None,
-           features: np.ndarray | None = None, reference: np.ndarray | None = None) -> EStep:
+           features: np.ndarray | None = None, reference: np.ndarray | None = None,
+           log_dens: np.ndarray | None = None) -> EStep:
     """E-step in log space (stable for voxels far from every component).
 
     Parameters
@@ -110,15 +141,20 @@ def e_step(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, log_w
     features, reference : optional
         ``quadratic_features(points - reference)`` and ``reference``, when the caller caches them across
         iterations (the voxels do not change within a frame).
+    log_dens : (N, K), optional
+        Component log-densities to use for the membership weights instead of the Gaussians' (e.g.
+        :func:`box_log_densities`); the sufficient statistics are the same either way.
     """
     if reference is None:
         reference = points.mean(axis=0)
     if features is None:
         features = quadratic_features(points - reference)
-    precisions = np.linalg.inv(covariances)
-    _, logdet = np.linalg.slogdet(covariances)
-    W = _coefficients(means - reference, precisions, -0.5 * (3 * _LOG_2PI + logdet))
-    log_p = features @ W + log_weights
+    if log_dens is None:
+        precisions = np.linalg.inv(covariances)
+        _, logdet = np.linalg.slogdet(covariances)
+        W = _coefficients(means - reference, precisions, -0.5 * (3 * _LOG_2PI + logdet))
+        log_dens = features @ W
+    log_p = log_dens + log_weights
     top = log_p.max(axis=1, keepdims=True)
     if outlier_log_weight is not None:
         lo = outlier_log_weight + outlier_log_density
