@@ -278,13 +278,18 @@ def _bvh_layout(hand: HandModel) -> list[_BvhJoint]:
     segments = set(hand.segment_names)
     joints = hand.description.joints
     by_child = {j.child: j for j in joints}
+
+    def chain_to(segment: str) -> list:
+        """The URDF joints from the parent segment to ``segment``, through virtual links, proximal first."""
+        chain = [by_child[segment]]
+        while chain[0].parent not in segments:
+            chain.insert(0, by_child[chain[0].parent])
+        return chain
+
     children: dict[str, list[str]] = {}
-    for j in joints:
+    for j in joints:  # file order
         if j.child in segments:
-            chain = [j]
-            while chain[0].parent not in segments:
-                chain.insert(0, by_child[chain[0].parent])
-            children.setdefault(chain[0].parent, []).append(j.child)
+            children.setdefault(chain_to(j.child)[0].parent, []).append(j.child)
     root = hand.description.links[0].name
     tips = {}
     for link in hand.description.links:
@@ -298,9 +303,7 @@ def _bvh_layout(hand: HandModel) -> list[_BvhJoint]:
         if name == root:
             out.append(_BvhJoint(name, depth, np.zeros(3), _ROOT_CHANNELS, (), np.eye(3), (), None, 0.0, None))
         else:
-            chain = [by_child[name]]
-            while chain[0].parent not in segments:
-                chain.insert(0, by_child[chain[0].parent])
+            chain = chain_to(name)
             for inner in chain[1:]:
                 if not (np.allclose(inner.origin.xyz, 0.0, atol=1e-12)
                         and np.allclose(inner.origin.rotation, np.eye(3), atol=1e-12)):
