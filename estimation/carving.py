@@ -206,6 +206,13 @@ class VoxelCarver:
         self._centres = centres[candidates]
         self._n_seen = n_seen.reshape(self.shape)
         self.n_candidates = int(candidates.size)
+        # the inverse lookup, pixel -> voxels, as compressed rows: the candidates that camera c sees through
+        # pixel p are _by_pixel[c][_row[c][p] : _row[c][p + 1]] (the last row holds those c does not see)
+        self._by_pixel, self._row = [], []
+        for c, cam in enumerate(self.rig):
+            self._by_pixel.append(np.argsort(self._lut[c], kind="stable").astype(np.int32))
+            counts = np.bincount(self._lut[c], minlength=cam.width * cam.height + 1)
+            self._row.append(np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
         logger.debug(
             "carver %s voxels of %.4g m, %d of %d seen by >= %d cameras",
             self.shape,
@@ -259,10 +266,28 @@ class VoxelCarver:
         """Positions (into the candidate list) of the voxels the rule keeps, ascending."""
         bufs = self._buffers(masks)
         if self.rule == "all":
-            # gather camera 0 over every candidate, then each further camera only over the survivors
-            keep = np.flatnonzero(np.take(bufs[0], self._lut[0]).view(np.bool_))
-            for buf, lut in zip(bufs[1:], self._lut[1:], strict=True):
-                keep = keep[np.take(buf, np.take(lut, keep)).view(np.bool_)]
+            # start from the camera with the smallest silhouette: the voxels behind its inside pixels (and
+            # those it does not see) are read from the pixel -> voxel rows; the other cameras then test only
+            # those. When that is a large part of the grid, one dense gather over all candidates is cheaper.
+            inside = [np.count_nonzero(b[:-1]) for b in bufs]
+            first = int(np.argmin(inside))
+            row, by_pixel = self._row[first], self._by_pixel[first]
+            pixels = np.append(np.flatnonzero(bufs[first][:-1]), bufs[first].size - 1)
+            starts = row[pixels]
+            lengths = row[pixels + 1] - starts
+            total = int(lengths.sum())
+            if total < by_pixel.size // 4:
+                offsets = np.repeat(starts - (np.cumsum(lengths) - lengths), lengths) + np.arange(total)
+                keep = by_pixel[offsets]
+                sparse = True
+            else:
+                keep = np.flatnonzero(np.take(bufs[first], self._lut[first]).view(np.bool_))
+                sparse = False
+            for c, (buf, lut) in enumerate(zip(bufs, self._lut, strict=True)):
+                if c != first and keep.size:
+                    keep = keep[np.take(buf, np.take(lut, keep)).view(np.bool_)]
+            if sparse:
+                keep.sort()
             return keep
         m = self._lut.shape[1]
         acc = np.empty(m, dtype=np.uint8)
