@@ -132,7 +132,7 @@ def _fist_and_pinch(hand: HandModel) -> tuple[np.ndarray, np.ndarray, np.ndarray
     middle_middle, thumb_distal = hand.segment_index("middle_middle"), hand.segment_index("thumb_distal")
 
     def thumb_on_fingers(q, mu, R):  # thumb's last segment across the back of the middle finger's middle one
-        ventral = -R[0][:, 2]
+        ventral = -pin.XYZQUATToSE3(q[:7]).rotation[:, 2]  # out of the palm side of the palm link frame
         target = mu[middle_middle] + ventral * (solids["middle_middle"].radius + solids["thumb_distal"].radius)
         return mu[thumb_distal] - target
 

@@ -220,8 +220,9 @@ def test_fist_pinch_closes_then_thumb_meets_index(hand, fist_pinch):
     for f in ("index", "middle", "ring", "little"):
         assert math.degrees(fist[hand.joint_index(f"{f}_pip_flexion")]) == pytest.approx(100.0)
     tips = hand.fingertips(fist)
-    mu, R = hand.segment_frames(fist)
-    palm_z = (tips[1:] - mu[0]) @ R[0][:, 2]
+    M = pin.XYZQUATToSE3(fist[:7])  # the palm link frame: z out of the back of the hand
+    mu, _ = hand.segment_frames(fist)
+    palm_z = (tips[1:] - mu[0]) @ M.rotation[:, 2]
     assert np.all(palm_z < -0.015)  # fingertips curled under the palm
 
     last = qs[-1]
@@ -243,12 +244,13 @@ def test_fist_pinch_closes_then_thumb_meets_index(hand, fist_pinch):
     assert thumb & index or any(tuple(np.add(k, f)) in index for k in thumb for f in FACES)
 
 
-def test_fist_pinch_scaled_hand_and_frames(hand):
-    small = handkin.HandModel.from_dimensions(handkin.HandDimensions.adult(scale=0.9))
-    qs = fist_pinch_sequence(small, 2)
-    assert qs.shape == (2, small.nq)
-    tips = small.fingertips(qs[-1])
-    assert np.linalg.norm(tips[0] - tips[1]) < H
+def test_fist_pinch_other_hands_and_frames(hand):
+    for dims in (handkin.HandDimensions.adult(scale=0.9), handkin.HandDimensions.adult(side="left", scale=1.2)):
+        other = handkin.HandModel.from_dimensions(dims)
+        qs = fist_pinch_sequence(other, 2)
+        assert qs.shape == (2, other.nq) and all(other.within_limits(q) for q in qs)
+        tips = other.fingertips(qs[-1])
+        assert np.linalg.norm(tips[0] - tips[1]) < H
     with pytest.raises(SyntheticDataError, match="frames"):
         fist_pinch_sequence(hand, 1)
 
