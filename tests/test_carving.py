@@ -82,6 +82,38 @@ def test_many_views_carve_close_to_the_analytic_sphere_volume():
     assert 0.98 < ratio < 1.06
 
 
+def _reference_carve(carver, masks, rule="all", k=None):
+    """Brute force: every lattice centre projected into every camera, the rule applied voxel by voxel."""
+    centres = carver.voxel_centres(np.arange(int(np.prod(carver.shape))))
+    votes, seen_by = np.zeros(len(centres), int), np.zeros(len(centres), int)
+    outside = np.zeros(len(centres), bool)
+    for cam, mask in zip(carver.rig, masks, strict=True):
+        uv, seen = cam.project_visible(centres)
+        u = np.floor(uv[seen, 0] + 0.5).astype(int)
+        v = np.floor(uv[seen, 1] + 0.5).astype(int)
+        inside = np.zeros(len(centres), bool)
+        inside[seen] = mask[v, u]
+        votes += inside
+        seen_by += seen
+        outside |= seen & ~inside
+    keep = ~outside if rule == "all" else votes >= k
+    return (keep & (seen_by >= carver.min_views)).reshape(carver.shape)
+
+
+@pytest.mark.parametrize("radius", [0.04, 0.1])  # small silhouettes take the sparse path, large the dense one
+@pytest.mark.parametrize("rule, k", [("all", None), ("k-of-n", 3)])
+def test_carving_matches_a_brute_force_reference(rig4, radius, rule, k):
+    rng = np.random.default_rng(21)
+    masks = []
+    for cam in rig4:  # a sphere's silhouette with blocky holes and specks
+        noise = np.kron(rng.random((cam.height // 8, cam.width // 8)), np.ones((8, 8))) < 0.03
+        masks.append(sphere_silhouette(cam, radius=radius) ^ noise)
+    carver = VoxelCarver(rig4, BOUNDS, 0.008, rule=rule, k=k, min_views=3)
+    got = carver.carve_grid(masks)
+    assert got.sum() > 100
+    np.testing.assert_array_equal(got, _reference_carve(carver, masks, rule, k))
+
+
 def test_lattice_and_voxel_image_format(rig4, masks4):
     vs = 0.006
     carver = VoxelCarver(rig4, BOUNDS, vs)
