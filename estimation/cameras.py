@@ -251,7 +251,7 @@ class Camera:
         for _ in range(30):
             ux, uy = self._distort(x, y)
             rx, ry = ux - xd, uy - yd
-            if np.nanmax(np.abs(rx) * fx + np.abs(ry) * fy) < 1e-9:
+            if not np.any(np.abs(rx) * fx + np.abs(ry) * fy >= 1e-9):  # NaN rows count as done
                 break
             ax, ay = self._distort(x + h, y)
             bx, by = self._distort(x, y + h)

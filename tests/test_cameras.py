@@ -129,6 +129,9 @@ def test_real_utrecht_configs_round_trip_and_agree(tmp_path):
         assert 480 < cam.K[0, 0] < 495
         ref, _ = cv2.projectPoints(np.array([[0.0, 0, 0], [0.5, 0.3, -0.8]]), cam.rvec, cam.t, cam.K, cam.dist)
         np.testing.assert_allclose(cam.project([[0.0, 0, 0], [0.5, 0.3, -0.8]]), ref.reshape(-1, 2), atol=1e-9)
+    # cam1's calibration does not reach its image corners (k1 = -0.37 folds over before them): no ray there
+    xy = rig[0].undistort_points([[322.0, 243.0], [0.0, 485.0]])
+    assert np.isfinite(xy[0]).all() and np.isnan(xy[1]).all()
     rig.save_folder(tmp_path, scale=1e-3)
     back = CameraRig.load_folder(tmp_path, scale=1e-3)
     assert all(a.isclose(b, rtol=1e-12, atol=1e-12) for a, b in zip(rig, back, strict=True))
