@@ -2,10 +2,11 @@
 
 :class:`VoxelCarver` fixes a voxel lattice over a workspace and, once per rig, the pixel that every voxel
 centre falls on in every camera (a flat index ``v * width + u``; voxels a camera does not see point at a
-sentinel entry past the end of the image). Carving a set of silhouettes is then gathers over unsigned bytes:
-for ``rule="all"`` the first camera's silhouette is read at every candidate voxel and each further camera only
-at the voxels still standing; for ``rule="k-of-n"`` every camera is read everywhere and the votes are counted.
-No Python loop over voxels.
+sentinel entry past the end of the image), and the inverse, pixel -> voxels, as compressed rows. Carving a
+set of silhouettes is then gathers over unsigned bytes: for ``rule="all"`` the voxels behind the inside pixels
+of the smallest silhouette are read from its rows (or, when that is a large part of the grid, that silhouette
+is read at every voxel) and each further camera is read only at the voxels still standing; for
+``rule="k-of-n"`` every camera is read everywhere and the votes are counted. No Python loop over voxels.
 
 The lattice: voxel ``(i, j, k)`` has its centre at ``origin + voxel_size * (i, j, k)``; the grid holds
 ``ceil(extent / voxel_size)`` voxels per axis and is centred on the workspace box, so it covers the box.
