@@ -42,6 +42,19 @@ __all__ = ["ECM", "ConvergenceWarning", "FitResult", "VoxelInputError"]
 log = logging.getLogger(__name__)
 
 
+def single_thread_blas():
+    """A context in which BLAS runs on one thread.
+
+    Every product here is tall and thin ((N, 3) @ (3, 48), (N, 48) @ (48, 16), (16, N) @ (N, 10)): on the
+    2-core machines this project runs on, OpenBLAS's threads cost more to wake than they save, and with another
+    process on the other core they make such products ten times slower (measured: 0.7 ms on one thread against
+    8 ms on two for 15,000 voxels).
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 class ConvergenceWarning(UserWarning):
     """ECM stopped at its iteration limit before the log-likelihood settled."""
 
@@ -200,6 +213,10 @@ class ECM:
         q_prior : (nq,), optional
             Centre of the joint-angle prior (``prior_sigma``); default q0.
         """
+        with single_thread_blas():
+            return self._fit(image, q0, q_prior)
+
+    def _fit(self, image, q0, q_prior) -> FitResult:
         points = _points_of(image)
         q = self.hand.validate(q0).copy()
         q_prior = q if q_prior is None else self.hand.validate(q_prior)

@@ -80,16 +80,24 @@ def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarr
     """
     from scipy.special import gammaln
 
+    K = len(means)
     h = np.sqrt(3.0 * variances)  # (K, 3)
-    t = (points @ rotations.reshape(-1, 3, 3).transpose(1, 0, 2).reshape(3, -1)).reshape(len(points), -1, 3)
-    t = (t - np.einsum("kj,kjl->kl", means, rotations)[None]) / h[None]
-    a = np.abs(t)
-    if float(beta).is_integer() and beta <= 16:
-        powered = a ** int(beta)
+    # t_k / h_k for every voxel and component axis in one product: columns (s, k) of R_s e_k / h_sk.
+    A = (rotations / h[:, None, :]).transpose(1, 0, 2).reshape(3, 3 * K)
+    T = points @ A
+    T -= np.einsum("sj,sjk->sk", means, rotations / h[:, None, :]).reshape(-1)
+    if float(beta) == 4.0:  # the default: two in-place squarings beat a general power several times over
+        np.multiply(T, T, out=T)
+        np.multiply(T, T, out=T)
     else:
-        powered = a**beta
+        np.abs(T, out=T)
+        np.power(T, beta, out=T)
     log_norm = -np.sum(np.log(2.0 * h) + gammaln(1.0 + 1.0 / beta), axis=1)  # (K,)
-    return log_norm[None, :] - powered.sum(axis=2)
+    # Sum over each component's three axes as a matrix product (much faster than a reduction over a short axis).
+    out = T @ np.kron(np.eye(K), np.ones((3, 1)))
+    out *= -1.0
+    out += log_norm
+    return out
 
 
 @dataclass
@@ -156,18 +164,23 @@ def e_step(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, log_w
         log_dens = features @ W
     log_p = log_dens + log_weights
     top = log_p.max(axis=1, keepdims=True)
+    log_p -= top
+    np.maximum(log_p, -700.0, out=log_p)  # exp below about -708 is subnormal and many times slower; 1e-304 is 0 here
+    ones = np.ones(log_p.shape[1])
     if outlier_log_weight is not None:
         lo = outlier_log_weight + outlier_log_density
-        top = np.maximum(top, lo)
-        e = np.exp(log_p - top)
-        eo = np.exp(lo - top[:, 0])
-        total = e.sum(axis=1) + eo
-        resp = e / total[:, None]
+        shift = np.maximum(0.0, lo - top)  # so that neither the components nor the outlier overflow
+        log_p -= shift
+        top = top + shift
+        resp = np.exp(log_p)
+        eo = np.exp(np.maximum(lo - top[:, 0], -700.0))
+        total = resp @ ones + eo
+        resp *= (1.0 / total)[:, None]
         outlier = eo / total
     else:
-        e = np.exp(log_p - top)
-        total = e.sum(axis=1)
-        resp = e / total[:, None]
+        resp = np.exp(log_p)
+        total = resp @ ones
+        resp *= (1.0 / total)[:, None]
         outlier = None
     log_likelihood = float(np.sum(np.log(total) + top[:, 0]))
     stats = resp.T @ features  # (K, 10): counts, first and second moments, all from one product

@@ -23,7 +23,7 @@ import numpy as np
 from handkin.io import PoseTrack, VoxelImage
 from handkin.model import HandModel
 
-from .ecm import ECM, ConvergenceWarning, FitResult
+from .ecm import ECM, ConvergenceWarning, FitResult, single_thread_blas
 
 __all__ = ["FLAG_BITS", "Tracker", "auto_initial_pose"]
 
@@ -113,6 +113,10 @@ class Tracker:
         PoseTrack with q, positions, rotations and per frame log_likelihood, iterations,
         constraint_residual, seconds, flags (bits of :data:`FLAG_BITS`) and converged.
         """
+        with single_thread_blas():
+            return self._track(frames, q0, progress)
+
+    def _track(self, frames, q0, progress) -> PoseTrack:
         hand = self.hand
         qs, pos, rot, ll, iters, resid, secs, flags, conv = [], [], [], [], [], [], [], [], []
         q_prev = q_prevprev = None
