@@ -34,7 +34,7 @@ from handkin.io import VoxelImage
 from handkin.model import HandModel
 from handkin.rotations import euler_to_matrix, hat
 
-from .gmm import box_log_densities, e_step, paper_orientation_step, quadratic_features
+from .gmm import EStep, box_log_densities, e_step, paper_orientation_step, quadratic_features
 from .projection import IpoptProjection, NewtonProjection
 
 __all__ = ["ECM", "ConvergenceWarning", "FitResult", "VoxelInputError"]
@@ -148,6 +148,10 @@ class ECM:
         segment whose solid holds them. "auto": box for the joint method, Gaussian (the paper's) for the paper's.
     box_beta : float
         Edge sharpness of the soft boxes (2 is Gaussian-like; 4 measured best on the paper's sequences).
+    wrist_weight : float or "auto"
+        Prior of a wrist component (a soft box behind the palm that takes the forearm's voxels and is not fitted);
+        "auto": 0.2 with box membership (measured best of 0.02-0.3 on the wrist stress row and the paper's
+        sequences), else 0 (none).
     """
 
     def __init__(self, hand: HandModel, *, method: str = "joint", projection: str = "newton", max_iter: int = 20,
@@ -155,7 +159,7 @@ class ECM:
                  paper_step: float = 0.0005, paper_gradient_tol: float = 0.25, paper_gradient_iter: int = 50,
                  newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
                  prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
-                 box_beta: float = 4.0):
+                 box_beta: float = 4.0, wrist_weight: float | str = "auto"):
         if method not in ("joint", "paper"):
             raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
         if projection not in ("newton", "ipopt"):
@@ -189,6 +193,20 @@ class ECM:
         for s in hand.solids:
             volumes[s.segment] += np.pi * s.radius**2 * s.length
         self.volume_weights = volumes / volumes.sum()
+        # The wrist component: what the paper calls "wrist mass", voxels of the forearm joined to the palm. It takes
+        # part in the membership weights only (no M-step), as a soft box from the wrist centre back along the
+        # forearm: length 6 palm-cylinder radii (about 65 mm), 0.7 hand breadths wide, 3 radii thick.
+        carpal = hand.description.link("palm").collisions[0]
+        rp, breadth = carpal.radius, carpal.length
+        self._wrist_centre = np.array([-3.0 * rp, 0.0, 0.0])
+        self._wrist_var = np.array([3.0 * rp, 0.35 * breadth, 1.5 * rp]) ** 2 / 3.0
+        if wrist_weight == "auto":
+            wrist_weight = 0.2 if (method == "joint" and membership == "box") else 0.0
+        if not 0.0 <= float(wrist_weight) < 1.0:
+            raise ValueError(f"wrist_weight must be in [0, 1), got {wrist_weight!r}")
+        if wrist_weight and membership != "box":
+            raise ValueError("the wrist component needs membership='box'")
+        self.wrist_weight = float(wrist_weight)
         self._projection = None
         if method == "paper":
             if projection == "newton":
@@ -248,10 +266,17 @@ class ECM:
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
             log_dens = None
             if self.membership == "box":
-                log_dens = box_log_densities(points, means, R, self.lam, self.box_beta)
+                if self.wrist_weight > 0:  # a 17th, membership-only component for the wrist and forearm
+                    means, R, cov, log_w = self._with_wrist(means, R, cov, log_w)
+                    log_dens = box_log_densities(points, means, R, np.vstack([self.lam, self._wrist_var]),
+                                                 self.box_beta)
+                else:
+                    log_dens = box_log_densities(points, means, R, self.lam, self.box_beta)
             E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
                        outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref,
                        log_dens=log_dens)
+            if len(E.counts) > 16:
+                E = EStep(E.resp[:, :16], E.log_likelihood, E.counts[:16], E.means[:16], E.scatter[:16], E.outlier)
             timings["e_step"] += time.perf_counter() - t0
             if not np.isfinite(E.log_likelihood):
                 flags.add("nan-likelihood")
@@ -288,6 +313,17 @@ class ECM:
         means, R = self.hand.segment_frames(q)
         cov = np.einsum("sij,sj,skj->sik", R, self.lam, R)
         return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings)
+
+    def _with_wrist(self, means, R, cov, log_w):
+        """Append the wrist component: a soft box proximal to the palm link frame (the wrist centre)."""
+        p0, C0 = self.hand.component_offsets[0]
+        R_link = R[0] @ C0.T
+        origin = means[0] - R_link @ p0
+        centre = origin + R_link @ self._wrist_centre
+        cov_w = R_link @ np.diag(self._wrist_var) @ R_link.T
+        log_w = np.concatenate([log_w + np.log1p(-self.wrist_weight), [np.log(self.wrist_weight)]])
+        return (np.vstack([means, centre]), np.concatenate([R, R_link[None]]), np.concatenate([cov, cov_w[None]]),
+                log_w)
 
     # ------------------------------------------------------------------ the paper's M-step and projection
 
