@@ -80,6 +80,9 @@ class FitResult:
     flags : set of str
         "not-converged", "projection-failed", "nan-likelihood", "far-from-initial".
     timings : dict of seconds spent in "e_step", "m_step", "projection"
+    scale : float
+        The hand's estimated size relative to the model (1 unless ``estimate_scale``); ``means`` and
+        ``covariances`` include it, q does not (joint angles and the wrist's pose are size-free).
     """
 
     q: np.ndarray
@@ -92,6 +95,7 @@ class FitResult:
     constraint_residual: float
     flags: set = field(default_factory=set)
     timings: dict = field(default_factory=dict)
+    scale: float = 1.0
 
     @property
     def failed(self) -> bool:
@@ -152,6 +156,11 @@ class ECM:
         Prior of a wrist component (a soft box behind the palm that takes the forearm's voxels and is not fitted);
         "auto": 0.2 with box membership (measured best of 0.02-0.3 on the wrist stress row and the paper's
         sequences), else 0 (none).
+    estimate_scale : bool, optional
+        Joint method: also estimate the hand's overall size (uniform scale about the wrist) in closed form after
+        each M-step (:meth:`_update_scale`), for hands larger or smaller than the model. Default: on for the joint
+        method (measured: the 10% larger and smaller hands go from 12-16 deg and 6 mm RMS to 2-3 deg and 0.7 mm,
+        the paper's sequences unchanged).
     """
 
     def __init__(self, hand: HandModel, *, method: str = "joint", projection: str = "newton", max_iter: int = 20,
@@ -159,7 +168,7 @@ class ECM:
                  paper_step: float = 0.0005, paper_gradient_tol: float = 0.25, paper_gradient_iter: int = 50,
                  newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
                  prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
-                 box_beta: float = 4.0, wrist_weight: float | str = "auto"):
+                 box_beta: float = 4.0, wrist_weight: float | str = "auto", estimate_scale: bool | None = None):
         if method not in ("joint", "paper"):
             raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
         if projection not in ("newton", "ipopt"):
@@ -207,6 +216,11 @@ class ECM:
         if wrist_weight and membership != "box":
             raise ValueError("the wrist component needs membership='box'")
         self.wrist_weight = float(wrist_weight)
+        if estimate_scale is None:
+            estimate_scale = method == "joint"
+        if estimate_scale and method != "joint":
+            raise ValueError("estimate_scale needs method='joint'")
+        self.estimate_scale = bool(estimate_scale)
         self._projection = None
         if method == "paper":
             if projection == "newton":
@@ -221,7 +235,7 @@ class ECM:
 
     # ------------------------------------------------------------------ the loop
 
-    def fit(self, image, q0, *, q_prior=None) -> FitResult:
+    def fit(self, image, q0, *, q_prior=None, scale: float = 1.0) -> FitResult:
         """Fit the model to one voxel image, starting from pose ``q0``.
 
         Parameters
@@ -230,11 +244,14 @@ class ECM:
         q0 : (nq,) initial pose (the previous frame's estimate when tracking)
         q_prior : (nq,), optional
             Centre of the joint-angle prior (``prior_sigma``); default q0.
+        scale : float
+            The hand's size relative to the model (the previous frame's estimate when tracking); re-estimated
+            when ``estimate_scale``.
         """
         with single_thread_blas():
-            return self._fit(image, q0, q_prior)
+            return self._fit(image, q0, q_prior, float(scale))
 
-    def _fit(self, image, q0, q_prior) -> FitResult:
+    def _fit(self, image, q0, q_prior, scale: float) -> FitResult:
         points = _points_of(image)
         q = self.hand.validate(q0).copy()
         q_prior = q if q_prior is None else self.hand.validate(q_prior)
@@ -262,16 +279,19 @@ class ECM:
                 means, R = x[:, :3], euler_to_matrix(x[:, 3:])
             else:
                 means, R = self.hand.segment_frames(q)
-            cov = np.einsum("sij,sj,skj->sik", R, self.lam, R)
+                if scale != 1.0:
+                    means = q[:3] + scale * (means - q[:3])
+            lam = self.lam * scale**2
+            cov = np.einsum("sij,sj,skj->sik", R, lam, R)
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
             log_dens = None
             if self.membership == "box":
                 if self.wrist_weight > 0:  # a 17th, membership-only component for the wrist and forearm
-                    means, R, cov, log_w = self._with_wrist(means, R, cov, log_w)
-                    log_dens = box_log_densities(points, means, R, np.vstack([self.lam, self._wrist_var]),
+                    means, R, cov, log_w = self._with_wrist(means, R, cov, log_w, scale)
+                    log_dens = box_log_densities(points, means, R, np.vstack([lam, self._wrist_var * scale**2]),
                                                  self.box_beta)
                 else:
-                    log_dens = box_log_densities(points, means, R, self.lam, self.box_beta)
+                    log_dens = box_log_densities(points, means, R, lam, self.box_beta)
             E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
                        outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref,
                        log_dens=log_dens)
@@ -296,7 +316,9 @@ class ECM:
                     break
             else:
                 t1 = time.perf_counter()
-                q = self._joint_m_step(q, E, q_prior)
+                q = self._joint_m_step(q, E, q_prior, scale)
+                if self.estimate_scale:
+                    scale = self._update_scale(q, E)
                 timings["m_step"] += time.perf_counter() - t1
         n_iter = len(trace) - 1 if trace else 0
         if self.method == "paper" and "projection-failed" not in flags and "nan-likelihood" not in flags:
@@ -311,16 +333,19 @@ class ECM:
             q = self.hand.validate(q0).copy()
         residual = float(np.abs(self.constraints(self.hand.to_maximal(q))).max())
         means, R = self.hand.segment_frames(q)
-        cov = np.einsum("sij,sj,skj->sik", R, self.lam, R)
-        return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings)
+        if scale != 1.0:
+            means = q[:3] + scale * (means - q[:3])
+        cov = np.einsum("sij,sj,skj->sik", R, self.lam * scale**2, R)
+        return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings,
+                         scale)
 
-    def _with_wrist(self, means, R, cov, log_w):
+    def _with_wrist(self, means, R, cov, log_w, scale: float = 1.0):
         """Append the wrist component: a soft box proximal to the palm link frame (the wrist centre)."""
         p0, C0 = self.hand.component_offsets[0]
         R_link = R[0] @ C0.T
-        origin = means[0] - R_link @ p0
-        centre = origin + R_link @ self._wrist_centre
-        cov_w = R_link @ np.diag(self._wrist_var) @ R_link.T
+        origin = means[0] - scale * (R_link @ p0)
+        centre = origin + scale * (R_link @ self._wrist_centre)
+        cov_w = scale**2 * (R_link @ np.diag(self._wrist_var) @ R_link.T)
         log_w = np.concatenate([log_w + np.log1p(-self.wrist_weight), [np.log(self.wrist_weight)]])
         return (np.vstack([means, centre]), np.concatenate([R, R_link[None]]), np.concatenate([cov, cov_w[None]]),
                 log_w)
@@ -347,14 +372,19 @@ class ECM:
 
     # ------------------------------------------------------------------ the joint-space M-step
 
-    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None):
-        """Residuals r (and Jacobian J, (n, 27)) with 1/2 |r|^2 = -(expected log-likelihood) + const."""
+    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None, scale: float = 1.0):
+        """Residuals r (and Jacobian J, (n, 27)) with 1/2 |r|^2 = -(expected log-likelihood) + const.
+
+        ``scale`` sizes the hand about its wrist: centroids ``p0 + scale (mu - p0)``, variances ``scale^2 Lambda``.
+        """
         if with_jacobian:
             mu, R, Jf = self.hand.frames_and_jacobians(q)
         else:
             mu, R = self.hand.segment_frames(q)
+        if scale != 1.0:
+            mu = q[:3] + scale * (mu - q[:3])
         n = np.sqrt(np.maximum(E.counts, 0.0))  # (16,)
-        inv_sqrt_lam = 1.0 / np.sqrt(self.lam)  # (16, 3)
+        inv_sqrt_lam = 1.0 / (scale * np.sqrt(self.lam))  # (16, 3)
         d = E.means - mu  # (16, 3)
         Rt_d = np.einsum("sji,sj->si", R, d)
         r_pos = (n[:, None] * inv_sqrt_lam) * Rt_d  # (16, 3)
@@ -367,6 +397,10 @@ class ECM:
         if not with_jacobian:
             return r
         Jv, Jw = Jf[:, :3, :], Jf[:, 3:, :]
+        if scale != 1.0:  # d(p0 + s (mu - p0)) = s dmu + (1 - s) dp0, dp0 = R_palm dv[0:3] (local linear velocity)
+            R_link = R[0] @ self.hand.component_offsets[0][1].T
+            Jv = scale * Jv
+            Jv[:, :, :3] += (1.0 - scale) * R_link
         # d(R^T d) = R^T (-Jv + [d]x Jw) dv
         J_pos = (n[:, None, None] * inv_sqrt_lam[:, :, None]) * np.einsum(
             "sji,sjv->siv", R, -Jv + hat(d) @ Jw)
@@ -380,12 +414,33 @@ class ECM:
             blocks.append(Jp)
         return r, np.vstack(blocks)
 
-    def _joint_m_step(self, q, E, q_prior):
+    def _update_scale(self, q, E) -> float:
+        """The hand's scale maximising the expected log-likelihood at pose q, in closed form.
+
+        With ``mu_i(s) = p0 + s l_i`` and ``Sigma_i(s) = s^2 R_i Lambda_i R_i^T``, the negative expected
+        log-likelihood is ``A / (2 s^2) - B / s + const + 3 N log s`` with ``A = sum N_i (tr(P_i C_i) + a_i^T P_i
+        a_i)``, ``B = sum N_i l_i^T P_i a_i``, ``a_i = m_i - p0``, ``P_i = R_i Lambda_i^-1 R_i^T``; its minimum is
+        the positive root of ``3 N s^2 + B s - A = 0``. Clipped to [0.7, 1.4].
+        """
+        mu, R = self.hand.segment_frames(q)
+        p0 = q[:3]
+        P = np.einsum("sij,sj,skj->sik", R, 1.0 / self.lam, R)
+        a, l = E.means - p0, mu - p0
+        N_i = E.counts
+        A = np.sum(N_i * (np.einsum("sij,sji->s", P, E.scatter) + np.einsum("si,sij,sj->s", a, P, a)))
+        B = np.sum(N_i * np.einsum("si,sij,sj->s", l, P, a))
+        N = N_i.sum()
+        if N <= 0 or A <= 0:
+            return 1.0
+        s = (-B + np.sqrt(B * B + 12.0 * N * A)) / (6.0 * N)
+        return float(np.clip(s, 0.7, 1.4))
+
+    def _joint_m_step(self, q, E, q_prior, scale: float = 1.0):
         vals, vecs = np.linalg.eigh(E.scatter)
         C_half = (vecs * np.sqrt(np.clip(vals, 0.0, None))[:, None, :]) @ np.swapaxes(vecs, 1, 2)
         prior = q_prior if self.prior_sigma else None
         lam = 1e-3
-        r, J = self._residuals(q, E, C_half, True, prior)
+        r, J = self._residuals(q, E, C_half, True, prior, scale)
         f = 0.5 * r @ r
         lower, upper = self.hand.joint_lower, self.hand.joint_upper
         for _ in range(self.lm_iter):
@@ -404,7 +459,7 @@ class ECM:
                 step = np.zeros(self.hand.nv)
                 step[free] = -np.linalg.solve(A, g[free])
                 q_new = self.hand.clip_to_limits(self.hand.integrate(q, step))
-                r_new = self._residuals(q_new, E, C_half, False, prior)
+                r_new = self._residuals(q_new, E, C_half, False, prior, scale)
                 f_new = 0.5 * r_new @ r_new
                 if f_new < f:
                     q, f = q_new, f_new
@@ -414,5 +469,5 @@ class ECM:
                 lam *= 4.0
             if not accepted:
                 break
-            r, J = self._residuals(q, E, C_half, True, prior)
+            r, J = self._residuals(q, E, C_half, True, prior, scale)
         return q

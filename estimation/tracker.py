@@ -118,7 +118,8 @@ class Tracker:
 
     def _track(self, frames, q0, progress) -> PoseTrack:
         hand = self.hand
-        qs, pos, rot, ll, iters, resid, secs, flags, conv = [], [], [], [], [], [], [], [], []
+        qs, pos, rot, ll, iters, resid, secs, flags, conv, scales = [], [], [], [], [], [], [], [], [], []
+        scale = 1.0
         q_prev = q_prevprev = None
         for k, image in enumerate(frames):
             t0 = time.perf_counter()
@@ -131,7 +132,8 @@ class Tracker:
                 start = q_prev
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
-                fit: FitResult = self.ecm.fit(image, start, q_prior=q_prev if q_prev is not None else start)
+                fit: FitResult = self.ecm.fit(image, start, q_prior=q_prev if q_prev is not None else start,
+                                              scale=scale)
             f = set(fit.flags)
             q = fit.q
             residual = fit.constraint_residual
@@ -141,7 +143,12 @@ class Tracker:
                 residual = float(np.abs(self.ecm.constraints(hand.to_maximal(q))).max())
                 log.warning("frame %d: fit failed (%s); keeping the previous pose", k, ", ".join(sorted(fit.flags)))
             secs.append(time.perf_counter() - t0)
+            if not fit.failed:
+                scale = fit.scale
             mu, R = hand.segment_frames(q)
+            if scale != 1.0:
+                mu = q[:3] + scale * (mu - q[:3])
+            scales.append(scale)
             qs.append(q)
             pos.append(mu)
             rot.append(R)
@@ -162,4 +169,5 @@ class Tracker:
             positions=np.array(pos), rotations=np.array(rot), log_likelihood=ll_arr,
             iterations=np.array(iters, int), constraint_residual=np.array(resid), seconds=np.array(secs),
             flags=np.array(flags, int), converged=np.array(conv, bool),
+            extras={"scale": np.array(scales)} if any(s != 1.0 for s in scales) else {},
         )

@@ -170,3 +170,32 @@ def test_voxel_image_input_accepted(hand):
     image = voxelize(hand, q, 0.006)
     fit = ECM(hand).fit(VoxelImage(image.points, 0.006), q)
     assert fit.converged
+
+
+@pytest.mark.parametrize("factor", [0.9, 1.1])
+def test_scale_is_estimated_for_a_hand_of_another_size(hand, factor):
+    from handkin import HandDimensions
+
+    other = HandModel.from_dimensions(HandDimensions.adult(scale=factor))
+    q = make_sequence("fold", other, 200)[40]
+    image = voxelize(other, q, 0.004)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = ECM(hand, max_iter=40).fit(image, q)
+    assert fit.scale == pytest.approx(factor, abs=0.02)
+    mt, _ = other.segment_frames(q)
+    assert np.sqrt(np.mean(np.sum((fit.means - mt) ** 2, axis=1))) < 0.0015
+
+
+def test_wrist_component_keeps_the_palm_off_the_forearm(hand):
+    from handkin.stress import add_wrist_stub
+
+    q = make_sequence("wave", hand, 200)[30]
+    image = add_wrist_stub(voxelize(hand, q, 0.006), hand, q)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        with_wrist = ECM(hand).fit(image, q)
+        without = ECM(hand, wrist_weight=0.0).fit(image, q)
+    mt, _ = hand.segment_frames(q)
+    err = [np.linalg.norm(f.means[0] - mt[0]) for f in (with_wrist, without)]
+    assert err[0] < 0.003 and err[0] < 0.5 * err[1]
