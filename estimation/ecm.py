@@ -156,6 +156,12 @@ class ECM:
         Prior of a wrist component (a soft box behind the palm that takes the forearm's voxels and is not fitted);
         "auto": 0.2 with box membership (measured best of 0.02-0.3 on the wrist stress row and the paper's
         sequences), else 0 (none).
+    locked_joints : tuple of str or "auto"
+        Joint method: URDF joints held at their initial value (the previous frame's when tracking). "auto" holds
+        ``thumb_cmc_rotation``: the thumb's twist about its own axis, which round cylinders show only through the
+        bending plane of the thumb's MCP and IP, so that it drifts while the thumb is straight. The paper itself
+        (section 5) names the 3-DOF thumb CMC as a source of error: anatomically it is a saddle with 2 DOF whose
+        twist follows the other two. ``()`` fits the full 3-DOF ball.
     estimate_scale : bool, optional
         Joint method: also estimate the hand's overall size (uniform scale about the wrist) in closed form after
         each M-step (:meth:`_update_scale`), for hands larger or smaller than the model. Default: on for the joint
@@ -168,7 +174,8 @@ class ECM:
                  paper_step: float = 0.0005, paper_gradient_tol: float = 0.25, paper_gradient_iter: int = 50,
                  newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
                  prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
-                 box_beta: float = 4.0, wrist_weight: float | str = "auto", estimate_scale: bool | None = None):
+                 box_beta: float = 4.0, wrist_weight: float | str = "auto", estimate_scale: bool | None = None,
+                 locked_joints: tuple[str, ...] | str = "auto"):
         if method not in ("joint", "paper"):
             raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
         if projection not in ("newton", "ipopt"):
@@ -221,6 +228,14 @@ class ECM:
         if estimate_scale and method != "joint":
             raise ValueError("estimate_scale needs method='joint'")
         self.estimate_scale = bool(estimate_scale)
+        if isinstance(locked_joints, str):
+            if locked_joints != "auto":
+                raise ValueError(f"locked_joints must be a tuple of joint names or 'auto', got {locked_joints!r}")
+            locked_joints = ("thumb_cmc_rotation",) if method == "joint" else ()
+        self.locked_joints = tuple(locked_joints)
+        self._free = np.ones(hand.nv, bool)
+        for name in self.locked_joints:
+            self._free[hand.velocity_index(name)] = False
         self._projection = None
         if method == "paper":
             if projection == "newton":
@@ -447,7 +462,7 @@ class ECM:
             g = J.T @ r
             H = J.T @ J
             # Joints at a limit whose descent direction points outward are held (bounded LM, active set).
-            free = np.ones(self.hand.nv, bool)
+            free = self._free.copy()
             qj = q[self._joint_q]
             at_lo = (qj <= lower + 1e-10) & (g[self._joint_v] > 0)
             at_hi = (qj >= upper - 1e-10) & (g[self._joint_v] < 0)
