@@ -60,3 +60,49 @@ def test_bench_json_schema(tmp_path, method):
     if method == "both":
         assert keys <= set(data["paper"]["wave"])
     assert data["settings"]["voxel_size"] == 0.006
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tracked")
+    seq = root / "fold"
+    assert main(["synth", "fold", "--frames", "8", "--out", str(seq), "--quiet"]) == 0
+    poses = root / "poses.npz"
+    assert main(["track", str(seq), "--out", str(poses), "--quiet"]) == 0
+    return seq, poses
+
+
+def test_plot_writes_the_figures(tracked, tmp_path):
+    seq, poses = tracked
+    out = tmp_path / "figs"
+    assert main(["plot", str(poses), "--truth", str(seq / "truth.npz"), "--voxels", str(seq), "--out", str(out),
+                 "--quiet"]) == 0
+    assert {p.name for p in out.glob("*.png")} >= {"fig3.png", "fig6_progression.png", "fig7_errors.png"}
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    return err[0]
+
+
+def test_plot_bad_inputs_are_one_line_and_non_zero(tracked, tmp_path, capsys):
+    seq, poses = tracked
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a pose file")
+    assert main(["plot", str(bad), "--out", str(tmp_path / "o")]) != 0
+    assert "bad.npz" in _one_line_error(capsys)
+    other = tmp_path / "other"
+    main(["synth", "fold", "--frames", "5", "--out", str(other), "--quiet"])
+    assert main(["plot", str(poses), "--truth", str(other / "truth.npz"), "--out", str(tmp_path / "o")]) != 0
+    assert "frames" in _one_line_error(capsys)
+    assert main(["plot", str(poses), "--voxels", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) != 0
+    assert "missing" in _one_line_error(capsys)
+
+
+def test_track_with_automatic_initialisation(tracked, tmp_path):
+    seq, _ = tracked
+    out = tmp_path / "auto.npz"
+    assert main(["track", str(seq), "--out", str(out), "--init", "auto", "--quiet"]) == 0
+    track, truth = load_poses(out), open_sequence(seq).truth
+    assert np.linalg.norm(track.positions[-1] - truth.positions[-1], axis=1).max() < 0.01
