@@ -1,0 +1,964 @@
+"""Depth images as input: back-projection, hand segmentation, voxels, initialisation and tracking on real data.
+
+A single depth camera (RealSense, Kinect, ...) gives the visible surface of the hand, not its volume. This module
+turns such frames into the project's voxel images so the estimator of the paper runs on them unchanged:
+
+1. :func:`read_depth_image` reads a 16-bit depth PNG; :class:`Intrinsics` (:func:`load_intrinsics`) holds the
+   pinhole model, the depth unit and optional OpenCV distortion.
+2. :func:`backproject` lifts pixels to 3D points. **World frame = the camera frame**: metres, x right, y down,
+   z forward along the optical axis (OpenCV's convention); every pose estimated here is in that frame.
+3. :func:`segment_hand` keeps the hand: the nearest blob (connected components of the depth image, split at
+   depth discontinuities), or a box in metres the user gives; then the palm is found as the widest part of the
+   blob (maximum of the distance transform) and the forearm, when visible, is cut off at the wrist.
+4. :func:`depth_to_voxels` puts the hand's points on a voxel lattice (:class:`handkin.io.VoxelImage`).
+
+**The missing back side.** The estimator models each segment as a *solid* (a Gaussian with the second moments
+of a filled cylinder, fitted to voxels that fill the volume, as shape-from-silhouette gives). A single view sees
+only the front half of each finger and the front face of the palm; fitted to that shell, every component is
+pulled toward the camera by about a radius and the palm flattens onto the surface. ``depth_to_voxels`` therefore
+extrudes every surface point away from the camera along its viewing ray by ``fill_back`` metres (default
+:data:`DEFAULT_FILL_BACK`, about one finger diameter), so the voxel set approximates the solid. The figures
+that chose the default are in ``tests/test_depth.py`` and the module's report (``fill_back=0`` keeps the bare
+surface).
+
+5. :func:`initial_pose_from_depth` starts a sequence without any ground truth (``--init auto``), and
+   :func:`track_depth_sequence` tracks a folder of depth images.
+6. :func:`surface_distance` measures how well a pose explains the real points: the distance of each point to
+   the model's solids (cylinders), metres.
+
+Frames that cannot be used (no valid pixel, no hand, hand outside the user's box) raise
+:class:`DepthFrameError`; :func:`load_depth_sequence` and :func:`track_depth_sequence` catch it per frame,
+log a warning and flag the frame (``None`` image, the previous pose kept) instead of stopping the sequence. A
+bad intrinsics file or a folder without depth images raises :class:`DepthError` (a ``ValueError``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import re
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from handkin.io import PoseTrack, VoxelImage
+from handkin.model import HandModel
+
+__all__ = [
+    "DEFAULT_FILL_BACK",
+    "DEFAULT_VOXEL_SIZE",
+    "DEPTH_FLAG_BITS",
+    "DepthError",
+    "DepthFrameError",
+    "HandSegmentation",
+    "Intrinsics",
+    "IntrinsicsError",
+    "backproject",
+    "depth_to_voxels",
+    "initial_pose_from_depth",
+    "list_depth_images",
+    "load_depth_sequence",
+    "load_intrinsics",
+    "palm_roll",
+    "read_depth_image",
+    "save_intrinsics",
+    "segment_hand",
+    "surface_distance",
+    "track_depth_sequence",
+]
+
+log = logging.getLogger(__name__)
+
+#: Voxel edge used for depth input, metres.
+DEFAULT_VOXEL_SIZE = 0.004
+#: Thickness by which each visible surface point is extruded away from the camera, metres (see module docstring).
+DEFAULT_FILL_BACK = 0.016
+#: Flag bits this module adds to a tracking result's ``flags`` (beside :data:`estimation.tracker.FLAG_BITS`).
+DEPTH_FLAG_BITS = {"no-hand": 32}
+#: Prior of the estimator's uniform outlier component on depth data (wrist left by the cut, flying pixels).
+OUTLIER_WEIGHT = 0.05
+
+_DEPTH_SUFFIXES = (".png",)
+
+
+class DepthError(ValueError):
+    """Depth input that cannot be used: a bad intrinsics file, an unreadable image, an empty folder."""
+
+
+class IntrinsicsError(DepthError):
+    """An intrinsics file that is missing, malformed or holds impossible values."""
+
+
+class DepthFrameError(DepthError):
+    """One frame without a usable hand: no valid depth pixel, no blob large enough, or the hand outside the box.
+
+    Sequence functions catch it per frame and flag the frame instead of stopping.
+
+    Attributes
+    ----------
+    reason : str
+        "no-valid-pixels", "no-hand" or "outside-box".
+    path : str or None
+        The frame's file, when known.
+    """
+
+    def __init__(self, message: str, *, reason: str, path: str | os.PathLike | None = None):
+        self.reason = reason
+        self.path = None if path is None else str(path)
+        super().__init__(f"{path}: {message}" if path is not None else message)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# intrinsics
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of a depth camera and its depth unit.
+
+    Parameters
+    ----------
+    fx, fy : float, pixels
+        Focal lengths.
+    cx, cy : float, pixels
+        Principal point (OpenCV convention: the centre of the top-left pixel is (0, 0)).
+    width, height : int, pixels
+        Image size; depth images of another size are refused.
+    depth_scale : float, metres per depth unit
+        E.g. 0.001 for millimetre PNGs, 0.000125 for the SR305's 1/8 mm.
+    distortion : tuple of float, optional
+        OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]); None or all zero for none.
+
+    Raises
+    ------
+    IntrinsicsError
+        A value that is not a positive finite number (focal lengths, size, depth scale) or a distortion vector
+        of a length OpenCV does not take.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    depth_scale: float
+    distortion: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for name in ("fx", "fy", "depth_scale"):
+            value = _number(getattr(self, name), name)
+            if value <= 0:
+                raise IntrinsicsError(f"{name} must be a positive finite number, got {value!r}")
+            set_(self, name, value)
+        for name in ("cx", "cy"):
+            set_(self, name, _number(getattr(self, name), name))
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise IntrinsicsError(f"{name} must be a positive int (pixels), got {value!r}")
+            set_(self, name, int(value))
+        if self.distortion is not None:
+            try:
+                dist = tuple(float(v) for v in self.distortion)
+            except (TypeError, ValueError) as exc:
+                raise IntrinsicsError(f"distortion must be a list of numbers, got {self.distortion!r}") from exc
+            if len(dist) not in (4, 5, 8, 12, 14) or not all(math.isfinite(v) for v in dist):
+                raise IntrinsicsError(
+                    f"distortion must be 4, 5, 8, 12 or 14 finite OpenCV coefficients, got {len(dist)}: {dist}")
+            set_(self, "distortion", dist if any(dist) else None)
+
+    @property
+    def camera_matrix(self) -> np.ndarray:
+        """(3, 3) float, the OpenCV camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def to_dict(self) -> dict:
+        """The JSON form read by :func:`load_intrinsics`."""
+        out = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width,
+               "height": self.height, "depth_scale": self.depth_scale}
+        if self.distortion is not None:
+            out["distortion"] = list(self.distortion)
+        return out
+
+
+def _number(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise IntrinsicsError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise IntrinsicsError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+_JSON_KEYS = ("fx", "fy", "cx", "cy", "width", "height", "depth_scale")
+_JSON_ALIASES = {"ppx": "cx", "ppy": "cy", "coeffs": "distortion"}  # librealsense's rs2_intrinsics names
+
+
+def save_intrinsics(path: str | os.PathLike, intrinsics: Intrinsics) -> None:
+    """Write intrinsics as the JSON file :func:`load_intrinsics` reads."""
+    Path(path).write_text(json.dumps(intrinsics.to_dict(), indent=2) + "\n", encoding="utf-8")
+
+
+def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
+    """Read camera intrinsics from a JSON file or from the SR305 dataset's ``readme.txt``.
+
+    The JSON format is one object::
+
+        {"fx": 476.007, "fy": 476.007, "cx": 313.683, "cy": 242.755,
+         "width": 640, "height": 480, "depth_scale": 0.000125,
+         "distortion": [k1, k2, p1, p2, k3]}
+
+    focal lengths and principal point in pixels, ``depth_scale`` in metres per depth unit, ``distortion``
+    optional (OpenCV order). librealsense's names ``ppx``, ``ppy`` and ``coeffs`` are accepted for ``cx``,
+    ``cy`` and ``distortion``.
+
+    Any other file is read as the text format of the SR305 hand dataset's ``readme.txt``: lines
+    ``principal point = (313.683, 242.755)``, ``focal length = 476.007`` (fx = fy), ``depth unit = 0.125 mm``
+    (``mm``, ``m`` or ``um``) and the resolution written ``640x480`` (or with a multiplication sign).
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    Intrinsics
+
+    Raises
+    ------
+    IntrinsicsError
+        The file is missing or unreadable, not valid JSON (for ``.json``), lacks a key, or holds a value that
+        is not a positive finite number; the message names the file and the key.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise IntrinsicsError(f"{path}: intrinsics file not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise IntrinsicsError(f"{path}: cannot read the intrinsics file ({exc})") from exc
+    if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise IntrinsicsError(f"{path}: not valid JSON ({exc})") from exc
+        if not isinstance(data, dict):
+            raise IntrinsicsError(f"{path}: must hold a JSON object with keys {', '.join(_JSON_KEYS)}")
+        data = {_JSON_ALIASES.get(k, k): v for k, v in data.items()}
+        missing = [k for k in _JSON_KEYS if k not in data]
+        if missing:
+            raise IntrinsicsError(f"{path}: missing key(s) {', '.join(missing)} (required: {', '.join(_JSON_KEYS)}"
+                                  "; optional: distortion)")
+        fields = {k: data[k] for k in _JSON_KEYS}
+        fields["distortion"] = data.get("distortion")
+    else:
+        fields = _parse_readme(text, path)
+    try:
+        return Intrinsics(**fields)
+    except IntrinsicsError as exc:
+        raise IntrinsicsError(f"{path}: {exc}") from None
+
+
+_NUM = r"[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?"
+_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6, "µm": 1e-6}
+
+
+def _parse_readme(text: str, path: Path) -> dict:
+    pp = re.search(rf"principal\s+point\s*[=:]\s*\(?\s*({_NUM})\s*,\s*({_NUM})", text, re.I)
+    fl = re.search(rf"focal\s+length\s*[=:]\s*\(?\s*({_NUM})(?:\s*,\s*({_NUM}))?", text, re.I)
+    du = re.search(rf"depth\s+unit\s*[=:]\s*({_NUM})\s*(mm|um|µm|m)\b", text, re.I)
+    res = re.search(r"(\d{2,5})\s*[x×X*]\s*(\d{2,5})", text)
+    missing = [name for name, m in (("principal point", pp), ("focal length", fl), ("depth unit", du),
+                                    ("resolution (e.g. 640x480)", res)) if m is None]
+    if missing:
+        raise IntrinsicsError(f"{path}: not a JSON intrinsics file, and as a text file it lacks "
+                              f"{', '.join(missing)} (see load_intrinsics for the formats)")
+    fx = float(fl.group(1))
+    fy = float(fl.group(2)) if fl.group(2) else fx
+    return {"fx": fx, "fy": fy, "cx": float(pp.group(1)), "cy": float(pp.group(2)), "width": int(res.group(1)),
+            "height": int(res.group(2)), "depth_scale": float(du.group(1)) * _UNITS[du.group(2).lower()],
+            "distortion": None}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# depth images and back-projection
+# ----------------------------------------------------------------------------------------------------------
+
+
+def read_depth_image(path: str | os.PathLike) -> np.ndarray:
+    """Read a single-channel 16-bit depth PNG (``cv2.IMREAD_UNCHANGED``), raw units (0 = no data).
+
+    Returns
+    -------
+    (H, W) uint16
+
+    Raises
+    ------
+    DepthError
+        The file is missing or not a readable single-channel 16-bit image.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise DepthError(f"{path}: depth image not found")
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if depth is None:
+        raise DepthError(f"{path}: not a readable image")
+    if depth.ndim != 2 or depth.dtype != np.uint16:
+        raise DepthError(f"{path}: a depth image must be single-channel 16-bit, got shape {depth.shape} "
+                         f"dtype {depth.dtype}")
+    return depth
+
+
+def _depth_metres(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """(H, W) float depth in metres, 0 where there is no data; checked against the intrinsics."""
+    if not isinstance(intrinsics, Intrinsics):
+        raise TypeError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+    depth = np.asarray(depth)
+    if depth.ndim != 2 or depth.dtype.kind not in "uif":
+        raise DepthError(f"depth must be an (H, W) image of numbers, got shape {depth.shape} dtype {depth.dtype}")
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise DepthError(f"depth image is {depth.shape[1]}x{depth.shape[0]} but the intrinsics are for "
+                         f"{intrinsics.width}x{intrinsics.height} (wrong intrinsics file?)")
+    z = depth.astype(np.float64) * intrinsics.depth_scale
+    z[~np.isfinite(z) | (z <= 0)] = 0.0
+    return z
+
+
+def _rays(u: np.ndarray, v: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates (x/z, y/z) of pixels (u, v), undistorted with OpenCV when needed."""
+    if intrinsics.distortion is None:
+        return (u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy
+    import cv2
+
+    pixels = np.stack([u, v], axis=-1).astype(np.float64).reshape(-1, 1, 2)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)  # the default 5 iterations are coarse
+    norm = cv2.undistortPoints(pixels, intrinsics.camera_matrix, np.array(intrinsics.distortion),
+                               criteria=criteria).reshape(-1, 2)
+    return norm[:, 0], norm[:, 1]
+
+
+def backproject(depth: np.ndarray, intrinsics: Intrinsics, *, mask: np.ndarray | None = None) -> np.ndarray:
+    """3D points of the valid pixels of a depth image, in the camera frame.
+
+    Parameters
+    ----------
+    depth : (H, W) uint16 or float
+        Raw depth units (``intrinsics.depth_scale`` metres each); 0 = no data.
+    intrinsics : Intrinsics
+    mask : (H, W) bool, optional
+        Only these pixels (and only where the depth is valid).
+
+    Returns
+    -------
+    (N, 3) float, metres
+        Camera frame: x right, y down, z forward; rows in row-major pixel order. N may be 0.
+
+    Raises
+    ------
+    DepthError
+        The image size differs from the intrinsics'.
+    """
+    z = _depth_metres(depth, intrinsics)
+    valid = z > 0
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != z.shape:
+            raise DepthError(f"mask must be {z.shape} bool like the depth image, got {mask.shape}")
+        valid &= mask
+    v, u = np.nonzero(valid)
+    return _lift(u, v, z[v, u], intrinsics)
+
+
+def _lift(u: np.ndarray, v: np.ndarray, z: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    x, y = _rays(u.astype(np.float64), v.astype(np.float64), intrinsics)
+    return np.column_stack([x * z, y * z, z])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# segmentation
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HandSegmentation:
+    """The hand's pixels in a depth image.
+
+    Attributes
+    ----------
+    mask : (H, W) bool
+        The hand (forearm cut off).
+    blob : (H, W) bool
+        The blob the hand was taken from (with the forearm, before the wrist cut).
+    palm_centre : (3,) float, metres
+        Camera-frame point at the centre of the palm (the widest part of the blob).
+    palm_radius : float, metres
+        Radius of the largest disc inside the blob around ``palm_centre`` (about half the palm's width).
+    forearm_direction : (3,) float or None
+        Unit vector from the palm centre toward the forearm, when the forearm is visible.
+    """
+
+    mask: np.ndarray
+    blob: np.ndarray
+    palm_centre: np.ndarray
+    palm_radius: float
+    forearm_direction: np.ndarray | None
+
+
+def _far_side_of_jumps(z: np.ndarray, jump: float) -> np.ndarray:
+    """Pixels more than ``jump`` metres behind a valid 4-neighbour (the far side of a depth edge)."""
+    valid = z > 0
+    far = np.zeros_like(valid)
+    h, w = z.shape
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        src = (slice(max(dy, 0), h + min(dy, 0)), slice(max(dx, 0), w + min(dx, 0)))
+        dst = (slice(max(-dy, 0), h + min(-dy, 0)), slice(max(-dx, 0), w + min(-dx, 0)))
+        nb = np.zeros_like(z)
+        nb[dst] = z[src]
+        far |= valid & (nb > 0) & (z - nb > jump)
+    return far
+
+
+def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: float = 0.03,
+                 min_area: float = 0.004, palm_band: tuple[float, float] = (0.12, 0.09), reach: float = 0.17,
+                 palm_radius_range: tuple[float, float] = (0.025, 0.06), min_finger_area: float = 0.001,
+                 cut_forearm: bool = True) -> HandSegmentation:
+    """Find the hand in a depth image: the nearest blob (or what lies in a box), the forearm cut at the wrist.
+
+    1. Candidate pixels: the valid ones, or with ``box`` those whose 3D point lies in the box.
+    2. Blobs: 4-connected components of the candidates after removing the far side of every depth jump
+       larger than ``jump`` (so a hand in front of the body is its own blob); blobs whose metric area (the sum
+       of the pixels' footprints, (z/f)^2 each) is below ``min_area`` are noise. The blob whose nearest
+       percentile is closest to the camera is the hand (without a box).
+    3. Palm: the maximum of the distance transform of the blob's pixels not far behind its nearest part
+       (the palm is the widest part of hand and forearm); the hand is then the blob's pixels within
+       ``palm_band`` = (in front, behind) metres of the palm's depth and within ``reach`` metres of its centre,
+       connected to it.
+    4. Wrist cut (``cut_forearm``): parts wider than a finger outside 1.4 palm radii from the palm centre are
+       the forearm; everything beyond one palm radius from the centre in the forearm's direction is removed.
+
+    Parameters
+    ----------
+    depth : (H, W) uint16 or float
+        Raw depth units.
+    intrinsics : Intrinsics
+    box : (2, 3) float, metres, optional
+        Camera-frame corners (min, max) of a box that holds the hand.
+    jump : float, metres
+    min_area : float, m^2
+    palm_band : (float, float), metres
+    reach : float, metres
+    cut_forearm : bool
+
+    Returns
+    -------
+    HandSegmentation
+
+    Raises
+    ------
+    DepthFrameError
+        ``reason`` "no-valid-pixels" (an empty depth image), "outside-box" (no valid point in ``box``) or
+        "no-hand" (no blob of a hand's size).
+    DepthError
+        The image does not match the intrinsics, or ``box`` is malformed.
+    """
+    import cv2
+
+    z = _depth_metres(depth, intrinsics)
+    valid = z > 0
+    if not valid.any():
+        raise DepthFrameError("the depth image has no valid pixels (all zero)", reason="no-valid-pixels")
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    vv, uu = np.nonzero(valid)
+    points = _lift(uu, vv, z[vv, uu], intrinsics)
+    xyz = np.zeros(z.shape + (3,))
+    xyz[vv, uu] = points
+    candidates = valid.copy()
+    if box is not None:
+        box = np.asarray(box, dtype=float)
+        if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
+            raise DepthError(f"box must be (2, 3) float metres, rows (min, max) with min < max, got {box.tolist()}")
+        inside = np.all((points >= box[0]) & (points <= box[1]), axis=1)
+        candidates[vv[~inside], uu[~inside]] = False
+        if not candidates.any():
+            lo, hi = points.min(axis=0), points.max(axis=0)
+            raise DepthFrameError(
+                f"no valid point lies in the box {np.round(box, 3).tolist()} m (the depth data spans "
+                f"{np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()} m): the hand is outside the box",
+                reason="outside-box")
+    grid = (candidates & ~_far_side_of_jumps(z, jump)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=4)
+    footprint = (z / f) ** 2
+    areas = np.bincount(labels.ravel(), weights=footprint.ravel(), minlength=n)
+    blobs = []  # (has fingers, nearest depth, label, palm)
+    for i in range(1, n):
+        if areas[i] < min_area:
+            continue
+        zs = np.sort(z[labels == i])
+        palm = _find_palm(labels == i, z, f, footprint, palm_radius_range)
+        blobs.append((palm[3] < min_finger_area, float(zs[min(len(zs) - 1, 100)]), i, palm))
+    if not blobs:
+        raise DepthFrameError(
+            f"no blob of a hand's size (>= {min_area * 1e4:.0f} cm^2; the largest is "
+            f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + (" in the box" if box is not None else ""),
+            reason="no-hand")
+    # The nearest blob with fingers (thin parts around a palm-sized place); the nearest one if none has.
+    _, _, best, (pv, pu, palm_radius, _) = min(blobs)
+    blob = labels == best
+    window = (slice(max(pv - 4, 0), pv + 5), slice(max(pu - 4, 0), pu + 5))
+    palm_z = float(np.median(z[window][blob[window]]))
+    centre = xyz[pv, pu] * (palm_z / z[pv, pu])
+    hand = blob & (z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1])
+    hand &= np.linalg.norm(xyz - centre, axis=-1) < reach
+    n, labels = cv2.connectedComponents(hand.astype(np.uint8), connectivity=4)
+    if labels[pv, pu] > 0:
+        hand = labels == labels[pv, pu]
+
+    forearm = None
+    if cut_forearm:
+        hand, forearm = _cut_forearm(hand, xyz, z, f, centre, palm_radius)
+    if np.sum(footprint[hand]) < 0.5 * min_area:
+        raise DepthFrameError(f"the hand blob is too small after the wrist cut ({np.sum(footprint[hand]) * 1e4:.1f}"
+                              " cm^2)", reason="no-hand")
+    return HandSegmentation(hand, blob, centre, palm_radius, forearm)
+
+
+def _find_palm(blob, z, f, footprint, palm_radius_range):
+    """(row, col, radius m, finger area m^2) of the palm-like place of a blob: a place as wide as a palm with the
+    most thin (finger-like) area within 12 cm; the nearest or widest place alone fails when an arm joins the hand
+    to the body."""
+    import cv2
+
+    px = f / float(np.median(z[blob]))  # pixels per metre at the blob's depth
+    dist = cv2.distanceTransform(_closed(blob), cv2.DIST_L2, 5) * (z / f)
+    dist[~blob] = 0.0
+    r_open = max(1, int(round(0.015 * px)))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_open + 1, 2 * r_open + 1))
+    thin = blob & ~cv2.morphologyEx(_closed(blob), cv2.MORPH_OPEN, disc).astype(bool)
+    n_thin, thin_labels = cv2.connectedComponents(thin.astype(np.uint8), connectivity=8)
+    thin_area = np.bincount(thin_labels.ravel(), weights=footprint.ravel(), minlength=n_thin)
+    thin_area[0] = 0.0
+    thin = (thin_area >= 3e-4)[thin_labels]  # fingers are >= 3 cm^2; ragged edges of the body are smaller
+    r_ring = max(2, int(round(0.12 * px)))
+    ring = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_ring + 1, 2 * r_ring + 1)).astype(np.float32)
+    score = cv2.filter2D(np.where(thin, footprint, 0.0).astype(np.float32), -1, ring,
+                         borderType=cv2.BORDER_CONSTANT)
+    lo_r, hi_r = palm_radius_range
+    palm_like = (dist >= lo_r) & (dist <= hi_r)
+    if not palm_like.any():
+        palm_like = dist >= min(lo_r, float(dist.max()))
+    score = np.where(palm_like, score + 1e-6 * dist, -1.0)  # dist breaks ties toward the centre
+    pv, pu = np.unravel_index(int(np.argmax(score)), score.shape)
+    fingers = float(score[pv, pu])
+    rows, cols = np.ogrid[:z.shape[0], :z.shape[1]]
+    local = np.where(palm_like & ((rows - pv) ** 2 + (cols - pu) ** 2 < (0.03 * px) ** 2), dist, 0.0)
+    pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
+    return int(pv), int(pu), float(dist[pv, pu]), fingers
+
+
+def _closed(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+
+
+def _cut_forearm(hand, xyz, z, f, centre, palm_radius, finger_halfwidth: float = 0.014):
+    """Remove the forearm: the part wider than a finger beyond 1.4 palm radii, cut one radius from the centre."""
+    import cv2
+
+    dist = cv2.distanceTransform(_closed(hand), cv2.DIST_L2, 5) * (z / f)
+    offset = xyz - centre
+    r = np.linalg.norm(offset, axis=-1)
+    thick = hand & (dist > finger_halfwidth) & (r > 1.4 * palm_radius)
+    if not thick.any():
+        return hand, None
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(thick.astype(np.uint8), connectivity=8)
+    i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    arm = labels == i
+    if np.sum((z[arm] / f) ** 2) < 5e-4:  # under 5 cm^2: a thick thumb or noise, not a forearm
+        return hand, None
+    direction = offset[arm].mean(axis=0)
+    direction /= np.linalg.norm(direction)
+    return hand & (offset @ direction < palm_radius), direction
+
+
+# ----------------------------------------------------------------------------------------------------------
+# voxels
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _voxelise(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Centres of the lattice voxels (edge ``voxel_size``, a voxel centred on the origin) the points fall in."""
+    keys = np.unique(np.floor(points / voxel_size + 0.5).astype(np.int64), axis=0)
+    return keys * voxel_size
+
+
+def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float = DEFAULT_VOXEL_SIZE, *,
+                    box=None, fill_back: float = DEFAULT_FILL_BACK, segmentation: HandSegmentation | None = None
+                    ) -> VoxelImage:
+    """The hand of a depth image as a voxel image: its visible surface, extruded by ``fill_back`` behind.
+
+    Parameters
+    ----------
+    depth : (H, W) uint16 or float
+        Raw depth units.
+    intrinsics : Intrinsics
+    voxel_size : float, metres
+        Edge of the lattice's cubes; the lattice has a voxel centred on the camera centre.
+    box : (2, 3) float, metres, optional
+        Camera-frame box that holds the hand (see :func:`segment_hand`); default the nearest blob.
+    fill_back : float, metres
+        Each hand pixel's point is extruded away from the camera along its ray from its depth z to
+        z + ``fill_back`` (sampled at half a voxel), approximating the unseen back half of fingers and palm
+        (see the module docstring). 0 keeps the visible surface only.
+    segmentation : HandSegmentation, optional
+        Use this instead of calling :func:`segment_hand`.
+
+    Returns
+    -------
+    VoxelImage
+        Voxel centres in the camera frame (metres), ``voxel_size``.
+
+    Raises
+    ------
+    DepthFrameError
+        No valid pixel, no hand, or the hand outside the box.
+    DepthError
+        The image does not match the intrinsics, or a parameter is out of range.
+    """
+    if not (math.isfinite(voxel_size) and voxel_size > 0):
+        raise DepthError(f"voxel_size must be positive finite metres, got {voxel_size!r}")
+    if not (math.isfinite(fill_back) and fill_back >= 0):
+        raise DepthError(f"fill_back must be >= 0 metres, got {fill_back!r}")
+    seg = segmentation if segmentation is not None else segment_hand(depth, intrinsics, box=box)
+    surface = backproject(depth, intrinsics, mask=seg.mask)
+    if len(surface) == 0:
+        raise DepthFrameError("no hand pixel", reason="no-hand")
+    if fill_back > 0:
+        steps = np.arange(0.0, fill_back + 1e-12, 0.5 * voxel_size)
+        scale = 1.0 + steps[:, None, None] / surface[None, :, 2:3]  # along the ray: p * (z + s) / z
+        surface = (surface[None] * scale).reshape(-1, 3)
+    return VoxelImage(_voxelise(surface, voxel_size), voxel_size)
+
+
+def list_depth_images(folder: str | os.PathLike) -> list[Path]:
+    """The depth PNGs of a folder, sorted by the number in their names (``30.png`` before ``110.png``).
+
+    Raises
+    ------
+    DepthError
+        The folder is missing or holds no ``.png``.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DepthError(f"{folder}: depth image folder not found")
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _DEPTH_SUFFIXES]
+    if not files:
+        raise DepthError(f"{folder}: no depth images (*.png) in the folder")
+
+    def key(p: Path):
+        numbers = re.findall(r"\d+", p.stem)
+        return (0, int(numbers[-1]), p.name) if numbers else (1, 0, p.name)
+
+    return sorted(files, key=key)
+
+
+def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,
+                        voxel_size: float = DEFAULT_VOXEL_SIZE, *, box=None, fill_back: float = DEFAULT_FILL_BACK,
+                        with_segmentation: bool = False) -> list:
+    """Voxel images of a folder of depth images, one per file in numeric order; ``None`` for unusable frames.
+
+    A frame that raises :class:`DepthFrameError` (no valid pixel, no hand, hand outside the box) is logged as a
+    warning and returned as ``None`` (the tracker keeps the previous pose there and flags it).
+
+    Parameters
+    ----------
+    folder : path-like
+    intrinsics : Intrinsics or path-like
+        Or a file for :func:`load_intrinsics`.
+    voxel_size, box, fill_back :
+        As for :func:`depth_to_voxels`.
+    with_segmentation : bool
+        Return ``(image, segmentation)`` pairs (``(None, None)`` for unusable frames).
+
+    Returns
+    -------
+    list of VoxelImage or None
+
+    Raises
+    ------
+    DepthError
+        Folder missing or without depth images, an unreadable image, or intrinsics that do not match.
+    IntrinsicsError
+        A bad intrinsics file.
+    """
+    if not isinstance(intrinsics, Intrinsics):
+        intrinsics = load_intrinsics(intrinsics)
+    out = []
+    for path in list_depth_images(folder):
+        depth = read_depth_image(path)
+        try:
+            seg = segment_hand(depth, intrinsics, box=box)
+            image = depth_to_voxels(depth, intrinsics, voxel_size, fill_back=fill_back, segmentation=seg)
+        except DepthFrameError as exc:
+            log.warning("%s: frame skipped (%s): %s", path, exc.reason, exc)
+            image = seg = None
+        else:
+            log.debug("%s: %d voxels", path, image.n_points)
+        out.append((image, seg) if with_segmentation else image)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# model-to-data distance, roll
+# ----------------------------------------------------------------------------------------------------------
+
+
+def surface_distance(hand: HandModel, q, points) -> np.ndarray:
+    """Distance from each point to the surface of the hand model's solids at pose q.
+
+    The solids are the model's 20 cylinders (:attr:`HandModel.solids`, flat caps) placed by
+    :meth:`HandModel.segment_frames`. A point outside every cylinder gets its distance to the nearest one (the
+    exact distance to their union); a point inside gets its depth below the surface of the cylinder it is
+    deepest in (exact when a single cylinder holds it).
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    points : (N, 3) float, metres
+
+    Returns
+    -------
+    (N,) float, metres
+    """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
+    mu, R = hand.segment_frames(q)
+    outside = np.full(len(points), np.inf)
+    inside = np.zeros(len(points))
+    for s in hand.solids:
+        c = mu[s.segment] + R[s.segment] @ s.centre
+        a = R[s.segment] @ s.axis
+        d = points - c
+        t = d @ a
+        rho = np.linalg.norm(d - t[:, None] * a, axis=1)
+        dr, dt = rho - s.radius, np.abs(t) - 0.5 * s.length
+        out = np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0))
+        outside = np.minimum(outside, np.where((dr <= 0) & (dt <= 0), 0.0, out))
+        inside = np.maximum(inside, np.where((dr <= 0) & (dt <= 0), np.minimum(-dr, -dt), 0.0))
+    return np.where(outside > 0, outside, inside)
+
+
+def palm_roll(hand: HandModel, q) -> float:
+    """In-image-plane angle of the palm's finger direction, degrees in (-180, 180]: the palm link's x axis
+    projected on the camera's x-y plane, measured from +x (image right) toward +y (image down)."""
+    _, R = hand.segment_frames(q)
+    palm_link = R[0] @ hand.component_offsets[0][1].T
+    x = palm_link[:, 0]
+    return float(np.degrees(np.arctan2(x[1], x[0])))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# initialisation and tracking
+# ----------------------------------------------------------------------------------------------------------
+
+
+def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: HandSegmentation | None = None, *,
+                            ecm=None, rolls: int = 12, starts=()) -> np.ndarray:
+    """A start pose for the first frame of a depth sequence, without ground truth (``--init auto``).
+
+    The candidates are the reference pose (fingers straight and spread) with its palm normal along the viewing
+    ray, both ways (the camera sees the palm or the back of the hand), turned about the ray in ``rolls`` steps,
+    placed on the voxels' centroid; plus the candidates of :func:`estimation.tracker.auto_initial_pose`'s
+    principal axes when no forearm is seen. When the segmentation found the forearm, the rolls are centred on
+    the direction away from it (the fingers point away from the wrist). Each is fitted by a short ECM; the one
+    of highest log-likelihood is returned.
+
+    Parameters
+    ----------
+    hand : HandModel
+    image : VoxelImage
+        The first frame (camera frame).
+    segmentation : HandSegmentation, optional
+        Its segmentation (palm centre, forearm direction).
+    ecm : ECM, optional
+        The estimator for the candidates (default ``ECM(hand, max_iter=25)``).
+    rolls : int
+        Number of in-plane turns tried per facing.
+    starts : sequence of (nq,) float
+        Further candidates (the tracker passes the previous frame's pose moved onto these voxels).
+
+    Returns
+    -------
+    (nq,) float
+    """
+    from .ecm import ECM, ConvergenceWarning
+
+    points = image.points
+    ecm = ecm or ECM(hand, max_iter=25, outlier_weight=OUTLIER_WEIGHT)
+    centroid = points.mean(axis=0)
+    view = centroid / np.linalg.norm(centroid)  # from the camera to the hand
+    mu0, _ = hand.segment_frames(hand.neutral())
+    w = np.zeros(16)
+    for s in hand.solids:
+        w[s.segment] += np.pi * s.radius**2 * s.length
+    model_centroid = (w / w.sum()) @ mu0  # the neutral hand's centroid in the palm frame
+    e1 = np.cross(view, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(view, e1)
+    if segmentation is not None and segmentation.forearm_direction is not None:
+        away = -segmentation.forearm_direction
+        base = math.atan2(away @ e2, away @ e1)
+        angles = base + np.radians([-40.0, -20.0, 0.0, 20.0, 40.0])
+    else:
+        angles = np.arange(rolls) * 2 * np.pi / rolls
+    candidates = [hand.validate(q) for q in starts]
+    for facing in (1.0, -1.0):  # palm normal (+z of the palm, the back of the hand) away from / toward the camera
+        for angle in angles:
+            x = math.cos(angle) * e1 + math.sin(angle) * e2
+            z = facing * (view - (view @ x) * x)
+            z /= np.linalg.norm(z)
+            R = np.column_stack([x, np.cross(z, x), z])
+            candidates.append(hand.configuration(position=centroid - R @ model_centroid, rotation=R))
+    best = None
+    for q in candidates:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            fit = ecm.fit(points, q)
+        log.debug("init candidate roll %.0f deg: log-likelihood %.1f", palm_roll(hand, q), fit.log_likelihood[-1])
+        if not fit.failed and (best is None or fit.log_likelihood[-1] > best.log_likelihood[-1]):
+            best = fit
+    if best is None:
+        raise RuntimeError("automatic initialisation failed for every orientation candidate")
+    return best.q
+
+
+def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
+                         voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
+                         fill_back: float = DEFAULT_FILL_BACK, q0="auto", ecm=None, progress=None
+                         ) -> tuple[PoseTrack, list, list[set[str]]]:
+    """Track the hand over a folder of depth images (files in numeric order).
+
+    Parameters
+    ----------
+    folder : path-like
+        Depth PNGs (see :func:`list_depth_images`).
+    intrinsics : Intrinsics or path-like
+        Or a file for :func:`load_intrinsics`.
+    voxel_size : float, metres
+    box : (2, 3) float, metres, optional
+        Camera-frame box holding the hand; default the nearest blob.
+    hand : HandModel, optional
+        Default the default right hand.
+    fill_back : float, metres
+        Back-side extrusion, see :func:`depth_to_voxels`.
+    q0 : "auto" or (nq,) float
+        First frame's start: "auto" = :func:`initial_pose_from_depth`.
+    ecm : ECM, optional
+        Per-frame estimator of the :class:`~estimation.tracker.Tracker` (default ``ECM(hand)``).
+    progress : callable, optional
+        Called with the index of each tracked (usable) frame.
+
+    Returns
+    -------
+    track : PoseTrack
+        One pose per depth image, camera frame. A frame without a usable hand keeps the previous pose (the
+        next one at the start) and has ``flags`` bits ``kept-previous`` (16) and ``no-hand`` (32,
+        :data:`DEPTH_FLAG_BITS`).
+    images : list of VoxelImage or None
+        The voxel images (None for unusable frames).
+    flags : list of set of str
+        Per frame, the names of its flag bits (empty when all went well).
+
+    Raises
+    ------
+    DepthError
+        No usable frame at all, a missing folder, a bad image; IntrinsicsError for a bad intrinsics file.
+    """
+    from .tracker import FLAG_BITS
+
+    hand = hand or HandModel()
+    if not isinstance(intrinsics, Intrinsics):
+        intrinsics = load_intrinsics(intrinsics)
+    pairs = load_depth_sequence(folder, intrinsics, voxel_size, box=box, fill_back=fill_back,
+                                with_segmentation=True)
+    images = [image for image, _ in pairs]
+    good = [k for k, image in enumerate(images) if image is not None]
+    if not good:
+        raise DepthError(f"{folder}: no frame holds a usable hand ({len(images)} depth images)")
+    if isinstance(q0, str) and q0 != "auto":
+        raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
+    from .ecm import ECM, ConvergenceWarning
+
+    ecm = ecm or ECM(hand, outlier_weight=OUTLIER_WEIGHT)
+    qs, ll, iters, resid, secs, bits, conv = [], [], [], [], [], [], []
+    for n, k in enumerate(good):
+        t0 = time.perf_counter()
+        image, seg = pairs[k]
+        if n == 0 and not isinstance(q0, str):
+            start = hand.validate(q0)
+        else:
+            # Re-detection: the previous pose, and moved onto these voxels, compete with fresh candidates; the
+            # frames of a real capture can be far apart (the SR305 set moves the hand up to 9 cm a frame).
+            starts = []
+            if qs:
+                moved = qs[-1].copy()
+                mu, _ = hand.segment_frames(moved)
+                moved[:3] += image.points.mean(axis=0) - mu.mean(axis=0)
+                starts = [qs[-1], moved]
+            start = initial_pose_from_depth(hand, image, seg, starts=starts)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            fit = ecm.fit(image, start, q_prior=start)
+        f = set(fit.flags) - {"far-from-initial"}
+        q = fit.q
+        if fit.failed:
+            f.add("kept-previous")
+            q = qs[-1] if qs else start
+            log.warning("frame %d: fit failed (%s); keeping the previous pose", k, ", ".join(sorted(fit.flags)))
+        qs.append(q)
+        ll.append(fit.log_likelihood[-1] if len(fit.log_likelihood) else 0.0)
+        iters.append(fit.n_iter)
+        resid.append(fit.constraint_residual)
+        bits.append(sum(FLAG_BITS[name] for name in f if name in FLAG_BITS))
+        conv.append(fit.converged)
+        secs.append(time.perf_counter() - t0)
+        if progress is not None:
+            progress(n)
+    frames = [hand.segment_frames(q) for q in qs]
+    track = PoseTrack(
+        q=np.array(qs), joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
+        positions=np.array([p for p, _ in frames]), rotations=np.array([r for _, r in frames]),
+        log_likelihood=np.nan_to_num(np.array(ll, float)), iterations=np.array(iters, int),
+        constraint_residual=np.array(resid, float), seconds=np.array(secs), flags=np.array(bits, int),
+        converged=np.array(conv, bool))
+    index = np.searchsorted(good, np.arange(len(images)), side="right") - 1  # the previous usable frame
+    index = np.maximum(index, 0)
+    missing = np.array([image is None for image in images])
+    bits = track.flags[index] if track.flags is not None else np.zeros(len(images), int)
+    bits = np.where(missing, FLAG_BITS["kept-previous"] | DEPTH_FLAG_BITS["no-hand"], bits)
+    names = {**FLAG_BITS, **DEPTH_FLAG_BITS}
+    flags = [{name for name, bit in names.items() if b & bit} for b in bits]
+
+    def per_frame(values):
+        return None if values is None else np.asarray(values)[index]
+
+    full = PoseTrack(
+        q=track.q[index], joint_names=track.joint_names, segment_names=track.segment_names,
+        positions=track.positions[index], rotations=track.rotations[index],
+        log_likelihood=per_frame(track.log_likelihood), iterations=per_frame(track.iterations),
+        constraint_residual=per_frame(track.constraint_residual), seconds=per_frame(track.seconds),
+        flags=bits.astype(int), converged=np.where(missing, False, per_frame(track.converged)),
+    )
+    return full, images, flags

@@ -1,0 +1,248 @@
+"""Depth input: back-projection, segmentation, voxels, surface distance; real SR305 frames when present.
+
+The real frames live beside the repository in ``../shared/data/sr305_hand_depth`` and are never copied into
+it; those tests skip when the folder is absent. Run with ``pytest -s`` to see the measured figures."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from estimation.depth import (
+    DepthError,
+    DepthFrameError,
+    Intrinsics,
+    IntrinsicsError,
+    backproject,
+    depth_to_voxels,
+    list_depth_images,
+    load_depth_sequence,
+    load_intrinsics,
+    palm_roll,
+    save_intrinsics,
+    segment_hand,
+    surface_distance,
+    track_depth_sequence,
+)
+from handkin import HandModel
+
+SR305 = Path(__file__).parents[1].parent / "shared" / "data" / "sr305_hand_depth"
+OPEN = SR305 / "20210326-230536"
+BENT = SR305 / "20210326-231615"
+needs_sr305 = pytest.mark.skipif(not SR305.is_dir(), reason=f"SR305 depth frames not found at {SR305}")
+
+INTR = Intrinsics(fx=476.007, fy=476.007, cx=313.683, cy=242.755, width=640, height=480, depth_scale=0.000125)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel()
+
+
+@pytest.fixture
+def intrinsics_file(tmp_path):
+    path = tmp_path / "sr305.json"
+    save_intrinsics(path, INTR)
+    return path
+
+
+def _plane_depth(intr: Intrinsics, z: float, mask=None) -> np.ndarray:
+    depth = np.full((intr.height, intr.width), round(z / intr.depth_scale), np.uint16)
+    if mask is not None:
+        depth[~mask] = 0
+    return depth
+
+
+# ------------------------------------------------------------------ intrinsics
+
+
+def test_intrinsics_json_round_trip(intrinsics_file):
+    assert load_intrinsics(intrinsics_file) == INTR
+
+
+def test_intrinsics_from_dataset_readme_text(tmp_path):
+    path = tmp_path / "readme.txt"
+    path.write_text("resolution of images is\n640×480 pixels\nprincipal point = (313.683, 242.755)\n"
+                    "focal length = 476.007\ndepth unit = 0.125 mm\n", encoding="utf-8")
+    assert load_intrinsics(path) == INTR
+
+
+@needs_sr305
+def test_intrinsics_from_shared_readme():
+    assert load_intrinsics(SR305 / "readme.txt") == INTR
+
+
+@pytest.mark.parametrize("content, match", [
+    ('{"fx": 1}', "missing key"),
+    ('{"fx": -1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 4, "depth_scale": 0.001}', "fx must be a positive"),
+    ('{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4.5, "height": 4, "depth_scale": 0.001}', "width"),
+    ("{not json", "not valid JSON"),
+    ("hello", "lacks principal point"),
+])
+def test_bad_intrinsics_file(tmp_path, content, match):
+    path = tmp_path / ("bad.json" if content.startswith("{") else "bad.txt")
+    path.write_text(content, encoding="utf-8")
+    with pytest.raises(IntrinsicsError, match=match):
+        load_intrinsics(path)
+    with pytest.raises(IntrinsicsError, match="not found"):
+        load_intrinsics(tmp_path / "missing.json")
+
+
+# ------------------------------------------------------------------ back-projection
+
+
+def test_backproject_matches_pinhole_and_projects_back():
+    rng = np.random.default_rng(0)
+    depth = rng.integers(2000, 8000, size=(INTR.height, INTR.width)).astype(np.uint16)
+    depth[rng.random(depth.shape) < 0.3] = 0
+    points = backproject(depth, INTR)
+    assert points.shape == (np.count_nonzero(depth), 3)
+    v, u = np.nonzero(depth)
+    z = depth[v, u] * INTR.depth_scale
+    np.testing.assert_allclose(points[:, 2], z, rtol=0, atol=1e-12)
+    pixels, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), INTR.camera_matrix, None)
+    np.testing.assert_allclose(pixels.reshape(-1, 2), np.column_stack([u, v]), atol=1e-9)
+
+
+def test_backproject_undistorts_with_opencv():
+    intr = Intrinsics(fx=500.0, fy=510.0, cx=320.0, cy=240.0, width=640, height=480, depth_scale=0.001,
+                      distortion=(-0.2, 0.05, 0.001, -0.001, 0.0))
+    depth = np.zeros((480, 640), np.uint16)
+    depth[::37, ::41] = 600
+    points = backproject(depth, intr)
+    pixels, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), intr.camera_matrix, np.array(intr.distortion))
+    v, u = np.nonzero(depth)
+    np.testing.assert_allclose(pixels.reshape(-1, 2), np.column_stack([u, v]), atol=1e-3)
+
+
+def test_image_size_must_match_intrinsics():
+    with pytest.raises(DepthError, match="wrong intrinsics"):
+        backproject(np.ones((10, 10), np.uint16), INTR)
+
+
+# ------------------------------------------------------------------ segmentation and voxels
+
+
+def _sphere_depth(intr: Intrinsics, centre, radius: float) -> np.ndarray:
+    """Depth image of the front surface of a sphere (camera frame), metres -> raw units."""
+    v, u = np.mgrid[:intr.height, :intr.width]
+    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    c = np.asarray(centre)
+    b = d @ c
+    disc = b**2 - (c @ c - radius**2)
+    t = b - np.sqrt(np.where(disc > 0, disc, 0))
+    z = np.where(disc > 0, t * d[..., 2], 0.0)
+    return np.round(z / intr.depth_scale).astype(np.uint16)
+
+
+def test_sphere_surface_and_back_fill():
+    centre, radius = np.array([0.02, -0.01, 0.5]), 0.05
+    depth = _sphere_depth(INTR, centre, radius)
+    points = backproject(depth, INTR)
+    np.testing.assert_allclose(np.linalg.norm(points - centre, axis=1), radius, atol=2e-4)
+    seg = segment_hand(depth, INTR, cut_forearm=False)
+    assert seg.mask.sum() == np.count_nonzero(depth)
+    surface = depth_to_voxels(depth, INTR, 0.004, segmentation=seg, fill_back=0.0)
+    filled = depth_to_voxels(depth, INTR, 0.004, segmentation=seg, fill_back=0.016)
+    assert filled.n_points > 2 * surface.n_points
+    r = np.linalg.norm(surface.points - centre, axis=1)
+    assert abs(np.median(r) - radius) < 0.004
+    # the fill lies behind the surface, along the rays: nothing in front of the sphere
+    assert filled.points[:, 2].min() >= surface.points[:, 2].min() - 1e-9
+    assert np.median(np.linalg.norm(filled.points - centre, axis=1)) < radius - 0.002
+
+
+def test_nearest_blob_and_box():
+    v, u = np.mgrid[:INTR.height, :INTR.width]
+    near = (u - 200) ** 2 + (v - 240) ** 2 < 60**2
+    far = (u - 480) ** 2 + (v - 240) ** 2 < 60**2
+    depth = np.zeros((INTR.height, INTR.width), np.uint16)
+    depth[far] = round(0.8 / INTR.depth_scale)
+    depth[near] = round(0.5 / INTR.depth_scale)
+    seg = segment_hand(depth, INTR, cut_forearm=False)
+    assert (seg.mask == near).all()
+    pts = backproject(depth, INTR, mask=far)
+    box = np.array([pts.min(axis=0) - 0.01, pts.max(axis=0) + 0.01])
+    seg = segment_hand(depth, INTR, box=box, cut_forearm=False)
+    assert (seg.mask == far).all()
+    with pytest.raises(DepthFrameError, match="outside the box") as info:
+        segment_hand(depth, INTR, box=[[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
+    assert info.value.reason == "outside-box"
+
+
+def test_empty_depth_image_and_noise_are_flagged(tmp_path, intrinsics_file):
+    empty = np.zeros((INTR.height, INTR.width), np.uint16)
+    with pytest.raises(DepthFrameError, match="no valid pixels") as info:
+        depth_to_voxels(empty, INTR)
+    assert info.value.reason == "no-valid-pixels"
+    speck = empty.copy()
+    speck[100:103, 100:103] = 4000
+    with pytest.raises(DepthFrameError, match="no blob"):
+        segment_hand(speck, INTR)
+    good = _sphere_depth(INTR, [0.0, 0.0, 0.5], 0.06)
+    for name, image in (("2.png", good), ("10.png", empty), ("1.png", good)):
+        cv2.imwrite(str(tmp_path / name), image)
+    assert [p.name for p in list_depth_images(tmp_path)] == ["1.png", "2.png", "10.png"]
+    images = load_depth_sequence(tmp_path, intrinsics_file)
+    assert images[0] is not None and images[1] is not None and images[2] is None
+    with pytest.raises(DepthError, match="no depth images"):
+        list_depth_images(tmp_path / "sub" if (tmp_path / "sub").mkdir() is None else tmp_path)
+
+
+# ------------------------------------------------------------------ surface distance
+
+
+def test_surface_distance_of_known_points(hand):
+    q = hand.neutral()
+    mu, R = hand.segment_frames(q)
+    solid = next(s for s in hand.solids if hand.segment_names[s.segment] == "middle_middle")
+    c = mu[solid.segment] + R[solid.segment] @ solid.centre
+    a = R[solid.segment] @ solid.axis
+    side = np.cross(a, R[0][:, 2])
+    side /= np.linalg.norm(side)
+    normal = np.cross(a, side)  # across the finger, out of the palm plane: no other solid there
+    points = np.array([c + (solid.radius + 0.01) * normal, c + 0.5 * solid.radius * normal, c])
+    d = surface_distance(hand, q, points)
+    np.testing.assert_allclose(d, [0.01, 0.5 * solid.radius, solid.radius], atol=1e-9)
+
+
+# ------------------------------------------------------------------ real SR305 frames
+
+
+def _subset(folder: Path, names, tmp_path: Path) -> Path:
+    out = tmp_path / folder.name
+    out.mkdir()
+    for name in names:
+        shutil.copy(folder / name, out / name)
+    return out
+
+
+@needs_sr305
+def test_real_segmentation_finds_a_hand_in_every_frame():
+    intr = load_intrinsics(SR305 / "readme.txt")
+    for folder in (OPEN, BENT):
+        for image, seg in load_depth_sequence(folder, intr, with_segmentation=True):
+            assert image is not None
+            area = np.sum((backproject(seg.mask.astype(np.uint16) * 4000, intr, mask=seg.mask)[:, 2] / 476.0) ** 2)
+            assert 0.004 < area < 0.03  # m^2: a hand seen from the front, not the body or a finger
+            assert 0.035 < seg.palm_radius < 0.06
+            extent = np.ptp(image.points, axis=0)
+            assert extent[:2].max() < 0.25
+
+
+@needs_sr305
+def test_real_open_palm_tracking(hand, tmp_path):
+    folder = _subset(OPEN, ["110.png", "130.png", "150.png"], tmp_path)
+    track, images, flags = track_depth_sequence(folder, SR305 / "readme.txt", hand=hand)
+    rolls = np.array([palm_roll(hand, q) for q in track.q])
+    steps = (np.diff(rolls) + 180) % 360 - 180
+    dists = [1e3 * surface_distance(hand, q, im.points).mean() for q, im in zip(track.q, images, strict=True)]
+    print("\nopen palm: roll", rolls.round(1), "steps", steps.round(1), "surface distance mm", np.round(dists, 1))
+    # the hand turns clockwise in the image, 110 -> 150 by about 110 degrees (image-derived), in two steps
+    assert np.all(steps > 10) and np.all(steps < 90)
+    assert max(dists) < 5.0
