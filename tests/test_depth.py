@@ -246,3 +246,19 @@ def test_real_open_palm_tracking(hand, tmp_path):
     # the hand turns clockwise in the image, 110 -> 150 by about 110 degrees (image-derived), in two steps
     assert np.all(steps > 10) and np.all(steps < 90)
     assert max(dists) < 5.0
+    pip = np.degrees([[hand.joint_angles(q)[f"{f}_pip_flexion"] for f in ("index", "middle", "ring", "little")]
+                      for q in track.q])
+    print("open palm PIP deg", pip.round(0).tolist())
+    assert np.median(np.abs(pip)) < 15.0  # measured 7 deg over all 8 frames; single fingers do reach 40-90
+
+
+@needs_sr305
+def test_real_bent_fingers_pip_flexed(hand, tmp_path):
+    folder = _subset(BENT, ["0.png", "20.png", "40.png"], tmp_path)
+    track, images, _ = track_depth_sequence(folder, SR305 / "readme.txt", hand=hand)
+    pip = np.degrees([[hand.joint_angles(q)[f"{f}_pip_flexion"] for f in ("index", "middle", "ring", "little")]
+                      for q in track.q])
+    dists = [1e3 * surface_distance(hand, q, im.points).mean() for q, im in zip(track.q, images, strict=True)]
+    print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", np.round(dists, 1))
+    assert np.median(pip) > 30.0  # measured 48 deg over all 11 frames (open palm: 7)
+    assert max(dists) < 5.0

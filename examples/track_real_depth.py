@@ -1,0 +1,65 @@
+"""Track the hand model on real depth frames (RealSense SR305), like the paper's fig. 9 on real data.
+
+Runs on ``../shared/data/sr305_hand_depth`` (beside the repository); exits 0 with a message when it is absent.
+Prints per frame the palm's in-plane roll, the main joint angles (degrees) and the mean distance (mm) from the
+real surface points to the fitted model's solids; writes a PNG per frame (model over the voxels) and the joint
+angles over each sequence into ``--out`` (default a temporary folder).
+
+    .venv/bin/python examples/track_real_depth.py [--out DIR] [--sequence 20210326-230536]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from estimation.depth import load_depth_sequence, load_intrinsics, palm_roll, surface_distance, track_depth_sequence
+from estimation.figures import plot_joint_angles, plot_model_over_voxels
+from handkin import HandModel
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sr305_hand_depth"
+SEQUENCES = {"20210326-230536": "open palm, fingers stretched and apart, turning in the image plane",
+             "20210326-231615": "fingers apart but bent"}
+FINGERS = ("index", "middle", "ring", "little")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=None, help="folder for the figures (default: a temp folder)")
+    parser.add_argument("--sequence", choices=sorted(SEQUENCES), action="append", help="default: both")
+    args = parser.parse_args()
+    if not DATA.is_dir():
+        print(f"SR305 depth frames not found at {DATA}; nothing to do")
+        return 0
+    out = args.out or Path(tempfile.mkdtemp(prefix="track_real_depth_"))
+    out.mkdir(parents=True, exist_ok=True)
+    hand = HandModel()
+    intrinsics = load_intrinsics(DATA / "readme.txt")
+    for name in args.sequence or sorted(SEQUENCES):
+        folder = DATA / name
+        print(f"\n{name}: {SEQUENCES[name]}")
+        track, images, flags = track_depth_sequence(folder, intrinsics, hand=hand)
+        surfaces = load_depth_sequence(folder, intrinsics, fill_back=0.0)  # the bare visible surface
+        print("frame  roll  " + "  ".join(f"{f[:3]}:mcp/pip/dip" for f in FINGERS) + "  thumb:mcp/ip  dist[mm]")
+        for k, (q, image, surface) in enumerate(zip(track.q, images, surfaces, strict=True)):
+            a = {n: np.degrees(v) for n, v in hand.joint_angles(q).items()}
+            fingers = "  ".join("/".join(f"{a[f + j]:4.0f}" for j in ("_mcp_flexion", "_pip_flexion", "_dip_flexion"))
+                                for f in FINGERS)
+            thumb = f"{a['thumb_mcp_flexion']:4.0f}/{a['thumb_ip_flexion']:4.0f}"
+            dist = "   -" if surface is None else f"{1e3 * surface_distance(hand, q, surface.points).mean():4.1f}"
+            print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}  {','.join(sorted(flags[k]))}")
+            plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=(-70.0, -90.0),
+                                   title=f"{name} frame {k}: model over the real voxels")
+        plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")
+        pip = np.degrees([[hand.joint_angles(q)[f + "_pip_flexion"] for f in FINGERS] for q in track.q])
+        print(f"median PIP flexion over the sequence: {np.median(pip):.0f} deg")
+    print(f"\nfigures in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
