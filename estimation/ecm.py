@@ -158,16 +158,26 @@ class ECM:
         "auto": 0.2 with box membership (measured best of 0.02-0.3 on the wrist stress row and the paper's
         sequences), else 0 (none).
     locked_joints : tuple of str or "auto"
-        Joint method: URDF joints held at their initial value (the previous frame's when tracking). "auto" holds
-        ``thumb_cmc_rotation``: the thumb's twist about its own axis, which round cylinders show only through the
-        bending plane of the thumb's MCP and IP, so that it drifts while the thumb is straight. The paper itself
-        (section 5) names the 3-DOF thumb CMC as a source of error: anatomically it is a saddle with 2 DOF whose
-        twist follows the other two. ``()`` fits the full 3-DOF ball.
+        Joint method: URDF joints held at their initial value (the previous frame's when tracking), e.g.
+        ``("thumb_cmc_rotation",)`` for the 2-DOF thumb CMC the paper suggests (section 5). "auto": none. Measured:
+        holding the twist helps the paper's sequences (wave 3.9 -> 1.9 deg geodesic), whose thumb never twists, and
+        loses the fist-and-pinch sequence, whose thumb does (68 lost frames); the default prior below is kept
+        instead.
+    joint_prior_sigma : dict of str -> float, or "auto", radians
+        Per-joint spreads of the temporal prior replacing ``prior_sigma`` for those joints. "auto" for the joint
+        method: ``{"thumb_cmc_rotation": 0.02}``: the thumb's twist about its own axis, which round cylinders
+        show only through the bending plane of the thumb's MCP and IP, may move about a degree a frame, so that
+        it does not drift while the thumb is straight (measured: wave 3.9 -> 2.8 deg geodesic, fist-and-pinch
+        unchanged).
     pose_tol : float, None or "auto", metres
         Joint method: also stop once an M-step moves no centroid (nor, by its rotation, a point 5 cm away) by more
         than this; it saves the E-steps that would only confirm convergence. "auto": 0.2 mm for the joint
         method (measured: 30-40% fewer E-steps at 2.5 mm, accuracy within 0.02 mm), None (the paper's likelihood
         rule alone) for the paper's.
+    scale_from : {"centroids", "likelihood"}
+        How the scale is estimated: weighted least squares of the component centroids about the wrist (default;
+        measured more robust to ghost voxels on the surface, which widen the segments but barely move their
+        centroids), or the closed-form maximum of the expected log-likelihood, spreads included.
     estimate_scale : bool, optional
         Joint method: also estimate the hand's overall size (uniform scale about the wrist) in closed form after
         each M-step (:meth:`_update_scale`), for hands larger or smaller than the model. Default: on for the joint
@@ -181,7 +191,8 @@ class ECM:
                  newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
                  prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
                  box_beta: float = 4.0, wrist_weight: float | str = "auto", estimate_scale: bool | None = None,
-                 locked_joints: tuple[str, ...] | str = "auto", pose_tol: float | str = "auto"):
+                 locked_joints: tuple[str, ...] | str = "auto", pose_tol: float | str = "auto",
+                 scale_from: str = "centroids", joint_prior_sigma: dict | str | None = "auto"):
         if method not in ("joint", "paper"):
             raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
         if projection not in ("newton", "ipopt"):
@@ -216,11 +227,13 @@ class ECM:
             volumes[s.segment] += np.pi * s.radius**2 * s.length
         self.volume_weights = volumes / volumes.sum()
         # The wrist component: what the paper calls "wrist mass", voxels of the forearm joined to the palm. It takes
-        # part in the membership weights only (no M-step), as a soft box from the wrist centre back along the
-        # forearm: length 6 palm-cylinder radii (about 65 mm), 0.7 hand breadths wide, 3 radii thick.
+        # part in the membership weights only (no M-step), as a soft box behind the wrist centre along the
+        # forearm, from 1 to 7 palm-cylinder radii (11 to 76 mm) back, 0.7 hand breadths wide, 3 radii thick. Starting
+        # it at the wrist centre instead let its soft edge take the heel of the palm (2.5 mm wave: 0.33 mm RMS
+        # against 0.15 mm).
         carpal = hand.description.link("palm").collisions[0]
         rp, breadth = carpal.radius, carpal.length
-        self._wrist_centre = np.array([-3.0 * rp, 0.0, 0.0])
+        self._wrist_centre = np.array([-4.0 * rp, 0.0, 0.0])
         self._wrist_var = np.array([3.0 * rp, 0.35 * breadth, 1.5 * rp]) ** 2 / 3.0
         if wrist_weight == "auto":
             wrist_weight = 0.2 if (method == "joint" and membership == "box") else 0.0
@@ -237,8 +250,21 @@ class ECM:
         if isinstance(locked_joints, str):
             if locked_joints != "auto":
                 raise ValueError(f"locked_joints must be a tuple of joint names or 'auto', got {locked_joints!r}")
-            locked_joints = ("thumb_cmc_rotation",) if method == "joint" else ()
+            locked_joints = ()
         self.locked_joints = tuple(locked_joints)
+        if scale_from not in ("centroids", "likelihood"):
+            raise ValueError(f"scale_from must be 'centroids' or 'likelihood', got {scale_from!r}")
+        self.scale_from = scale_from
+
+        if isinstance(joint_prior_sigma, str):
+            if joint_prior_sigma != "auto":
+                raise ValueError(f"joint_prior_sigma must be a dict, None or 'auto', got {joint_prior_sigma!r}")
+            joint_prior_sigma = {"thumb_cmc_rotation": 0.02} if method == "joint" else None
+        inv = np.ones(len(hand.joint_names))
+        for name, sigma in (joint_prior_sigma or {}).items():
+            inv[hand.joint_names.index(name) if name in hand.joint_names else hand.joint_index(name)] = (
+                (prior_sigma or 1.0) / float(sigma))
+        self._prior_gain = inv
         if isinstance(pose_tol, str):
             if pose_tol != "auto":
                 raise ValueError(f"pose_tol must be a number of metres, None or 'auto', got {pose_tol!r}")
@@ -297,8 +323,8 @@ class ECM:
         mu0, _ = self.hand.segment_frames(q)
         if np.linalg.norm(points.mean(axis=0) - mu0.mean(axis=0)) > self.far_threshold:
             flags.add("far-from-initial")
-            log.warning("the voxels' centroid is %.0f mm from the initial pose's; the fit may not converge",
-                        1000 * np.linalg.norm(points.mean(axis=0) - mu0.mean(axis=0)))
+            log.info("the voxels' centroid is %.0f mm from the initial pose's; the fit may not converge",
+                     1000 * np.linalg.norm(points.mean(axis=0) - mu0.mean(axis=0)))
         for n_iter in range(1, self.max_iter + 2):  # noqa: B007
             t0 = time.perf_counter()
             if self.method == "paper":
@@ -432,7 +458,7 @@ class ECM:
         r_ori = n[:, None, None] * (C_half @ U)  # (16, 3, 3), column k = C^1/2 u_k
         parts = [r_pos.reshape(-1), r_ori.reshape(-1)]
         if q_prior is not None and self.prior_sigma:
-            parts.append((q[self._joint_q] - q_prior[self._joint_q]) / self.prior_sigma)
+            parts.append(self._prior_gain * (q[self._joint_q] - q_prior[self._joint_q]) / self.prior_sigma)
         r = np.concatenate(parts)
         if not with_jacobian:
             return r
@@ -450,14 +476,16 @@ class ECM:
         blocks = [J_pos.reshape(-1, self.hand.nv), J_ori.reshape(-1, self.hand.nv)]
         if q_prior is not None and self.prior_sigma:
             Jp = np.zeros((len(self._joint_v), self.hand.nv))
-            Jp[np.arange(len(self._joint_v)), self._joint_v] = 1.0 / self.prior_sigma
+            Jp[np.arange(len(self._joint_v)), self._joint_v] = self._prior_gain / self.prior_sigma
             blocks.append(Jp)
         return r, np.vstack(blocks)
 
     def _update_scale(self, q, E) -> float:
-        """The hand's scale maximising the expected log-likelihood at pose q, in closed form.
+        """The hand's scale at pose q, in closed form (``scale_from``).
 
-        With ``mu_i(s) = p0 + s l_i`` and ``Sigma_i(s) = s^2 R_i Lambda_i R_i^T``, the negative expected
+        "centroids": ``s = B / sum N_i l_i^T P_i l_i``, the weighted least-squares fit of the voxel means ``m_i``
+        by ``p0 + s l_i``. "likelihood": with ``mu_i(s) = p0 + s l_i`` and ``Sigma_i(s) = s^2 R_i Lambda_i R_i^T``,
+        the negative expected
         log-likelihood is ``A / (2 s^2) - B / s + const + 3 N log s`` with ``A = sum N_i (tr(P_i C_i) + a_i^T P_i
         a_i)``, ``B = sum N_i l_i^T P_i a_i``, ``a_i = m_i - p0``, ``P_i = R_i Lambda_i^-1 R_i^T``; its minimum is
         the positive root of ``3 N s^2 + B s - A = 0``. Clipped to [0.7, 1.4].
@@ -467,8 +495,11 @@ class ECM:
         P = np.einsum("sij,sj,skj->sik", R, 1.0 / self.lam, R)
         a, l = E.means - p0, mu - p0
         N_i = E.counts
-        A = np.sum(N_i * (np.einsum("sij,sji->s", P, E.scatter) + np.einsum("si,sij,sj->s", a, P, a)))
         B = np.sum(N_i * np.einsum("si,sij,sj->s", l, P, a))
+        if self.scale_from == "centroids":
+            Cc = np.sum(N_i * np.einsum("si,sij,sj->s", l, P, l))
+            return float(np.clip(B / Cc, 0.7, 1.4)) if Cc > 0 else 1.0
+        A = np.sum(N_i * (np.einsum("sij,sji->s", P, E.scatter) + np.einsum("si,sij,sj->s", a, P, a)))
         N = N_i.sum()
         if N <= 0 or A <= 0:
             return 1.0

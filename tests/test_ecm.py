@@ -156,6 +156,9 @@ def test_bad_voxel_input(hand, points, match):
 
 
 def test_far_voxels_are_flagged(hand, caplog):
+    import logging
+
+    caplog.set_level(logging.INFO, logger="estimation.ecm")
     q = hand.neutral()
     image = voxelize(hand, hand.configuration(position=(0.5, 0.0, 0.0)), 0.006)
     with warnings.catch_warnings():
