@@ -108,6 +108,30 @@ def _track_frames(hand, frames, q0, method: str, *, projection="newton", quiet=T
     return track
 
 
+def _track_depth(args, hand) -> int:
+    from handkin.io import save_poses
+
+    from .depth import list_depth_images, load_intrinsics, track_depth_sequence
+
+    if args.init not in ("auto", "first-truth"):
+        raise UsageError("a depth folder is tracked from --init auto (no truth exists for real depth images)")
+    intrinsics = load_intrinsics(args.intrinsics)  # before the progress bar, so that a bad file is one line
+    total = len(list_depth_images(args.dir))
+    with _progress(total, "tracking depth", args.quiet) as bar:
+        track, _, _ = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
+                                           progress=lambda k: bar.update(1))
+    save_poses(args.out, track)
+    if args.csv:
+        from .export import write_csv
+
+        write_csv(args.csv, hand, track)
+    kept = int(np.count_nonzero(track.flags & 16))
+    if not args.quiet:
+        print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
+              + (f"; {kept} frames without a usable hand kept the previous pose" if kept else ""))
+    return 1 if kept == track.frames else 0
+
+
 def cmd_track(args) -> int:
     from handkin import HandModel
     from handkin.io import open_sequence, save_poses
@@ -115,6 +139,13 @@ def cmd_track(args) -> int:
     from .metrics import evaluate_tracks, format_table1
 
     hand = HandModel()
+    if args.intrinsics is not None:
+        return _track_depth(args, hand)
+    if not Path(args.dir).is_dir():
+        raise UsageError(f"{args.dir}: no such folder")
+    if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):
+        raise UsageError(f"{args.dir} holds PNG images, not a voxel sequence: give --intrinsics FILE to track "
+                         "depth images")
     try:
         sequence = open_sequence(args.dir)
     except (ValueError, OSError) as exc:
@@ -269,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="joint: joint-space ECM (default); paper: the paper's ECM")
     s.add_argument("--projection", choices=("newton", "ipopt"), default="newton",
                    help="projection step of --method paper")
+    s.add_argument("--intrinsics", type=Path,
+                   help="DIR is a folder of depth PNGs with these camera intrinsics (JSON, or the SR305 readme)")
+    s.add_argument("--voxel-size", type=float, default=0.004, help="voxel size for depth input, metres")
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("bench", parents=[common], help="the paper's Table 1 on fold, fold-turn and wave")

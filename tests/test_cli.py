@@ -1,6 +1,7 @@
 """The handpose command line: commands, JSON schema, one-line errors and exit codes."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -106,3 +107,35 @@ def test_track_with_automatic_initialisation(tracked, tmp_path):
     assert main(["track", str(seq), "--out", str(out), "--init", "auto", "--quiet"]) == 0
     track, truth = load_poses(out), open_sequence(seq).truth
     assert np.linalg.norm(track.positions[-1] - truth.positions[-1], axis=1).max() < 0.01
+
+
+DEPTH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sr305_hand_depth"
+
+
+def test_track_depth_folder_needs_intrinsics(tmp_path, capsys):
+    folder = tmp_path / "depth"
+    folder.mkdir()
+    import cv2
+
+    cv2.imwrite(str(folder / "0.png"), np.zeros((4, 4), np.uint16))
+    assert main(["track", str(folder), "--out", str(tmp_path / "p.npz")]) == 2
+    assert "--intrinsics" in _one_line_error(capsys)
+    bad = tmp_path / "intrinsics.json"
+    bad.write_text("{not json")
+    assert main(["track", str(folder), "--intrinsics", str(bad), "--init", "auto",
+                 "--out", str(tmp_path / "p.npz")]) == 2
+    _one_line_error(capsys)
+
+
+@pytest.mark.skipif(not DEPTH.is_dir(), reason=f"real depth data not found at {DEPTH}")
+def test_track_real_depth_from_the_command_line(tmp_path):
+    import shutil
+
+    folder = tmp_path / "open"
+    folder.mkdir()
+    for name in ("110.png", "130.png"):
+        shutil.copy(DEPTH / "20210326-230536" / name, folder / name)
+    out = tmp_path / "depth.npz"
+    assert main(["track", str(folder), "--intrinsics", str(DEPTH / "readme.txt"), "--init", "auto",
+                 "--out", str(out), "--quiet"]) == 0
+    assert load_poses(out).q.shape == (2, 28)
