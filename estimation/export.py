@@ -44,14 +44,13 @@ import io
 import logging
 import math
 import os
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from handkin import ConfigurationError, HandModel
-from handkin.io import PoseTrack
+from handkin.io import PoseTrack, atomic_write
 from handkin.rotations import matrix_to_euler, rotvec_to_matrix
 
 __all__ = ["BVH_UNITS_PER_METRE", "CSV_POSE_COLUMNS", "bvh_joint_names", "csv_header", "read_csv", "write_bvh",
@@ -74,20 +73,8 @@ _BVH_DIGITS = 6
 
 
 def _atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder, then ``os.replace`` it."""
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"{path}: folder {str(path.parent)!r} does not exist")
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write ``text`` to ``path`` atomically (:func:`handkin.io.atomic_write`)."""
+    path = atomic_write(path, text)
     logger.debug("wrote %s", path)
     return path
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import secrets
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from handkin import HandModel, JointType
-from handkin.io import PoseTrack, VoxelImage
+from handkin.io import PoseTrack, VoxelImage, atomic_write
 
 from .export import _configurations
 from .metrics import Accuracy, evaluate
@@ -91,13 +90,7 @@ def _save(fig: Figure, path: str | os.PathLike | None) -> None:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
 
         FigureCanvasAgg(fig)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        fig.savefig(tmp, format="png", dpi=fig.dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda stream: fig.savefig(stream, format="png", dpi=fig.dpi))
     logger.debug("wrote %s", path)
 
 

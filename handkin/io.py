@@ -41,6 +41,7 @@ __all__ = [
     "Sequence",
     "SequenceWriter",
     "VoxelImage",
+    "atomic_write",
     "load_poses",
     "load_voxel_image",
     "open_sequence",
@@ -172,11 +173,34 @@ def _frozen(array: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
+def atomic_write(path: str | os.PathLike[str], data: bytes | str | Callable[[IO[bytes]], None], *,
+                 missing_folder: type[Exception] = FileNotFoundError) -> Path:
+    """Write ``path`` through a temporary file in its folder, then ``os.replace`` it into place.
+
+    The one atomic writer of the project (voxel, pose and sequence files, URDF, CSV, BVH, JSON, figures): a
+    failure at any point leaves neither a half-written file nor the temporary one behind.
+
+    Parameters
+    ----------
+    path : path-like; its folder must exist (else ``missing_folder`` is raised)
+    data : bytes, str (written as UTF-8) or a callable that writes to the binary stream it is given
+    """
+    if isinstance(data, str):
+        payload = data.encode("utf-8")
+        data = lambda stream: stream.write(payload)  # noqa: E731
+    elif isinstance(data, bytes):
+        payload = data
+        data = lambda stream: stream.write(payload)  # noqa: E731
+    _atomic_write(Path(path), data, missing_folder=missing_folder)
+    return Path(path)
+
+
+def _atomic_write(path: Path, write: Callable[[IO[bytes]], None], *,
+                  missing_folder: type[Exception] = VoxelFileError) -> None:
     """Write ``path`` through a temporary file in its folder, then ``os.replace`` it into place."""
     path = Path(path)
     if not path.parent.is_dir():
-        raise VoxelFileError(f"{path}: folder {str(path.parent)!r} does not exist")
+        raise missing_folder(f"{path}: folder {str(path.parent)!r} does not exist")
     while True:
         tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
         try:  # O_EXCL: never clobber; 0o666 so the umask applies as for any new file

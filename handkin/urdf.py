@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -429,16 +428,11 @@ def urdf_string(d: HandDescription) -> str:
 
 def write_urdf(d: HandDescription, path: str | os.PathLike) -> Path:
     """Write the URDF to ``path`` atomically (a temporary file in the same folder, then renamed)."""
+    from .io import atomic_write
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(urdf_string(d))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, urdf_string(d))
     return path
 
 
