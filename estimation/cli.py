@@ -105,9 +105,19 @@ def _track_frames(hand, frames, q0, method: str, *, projection="newton", quiet=T
     return track
 
 
-def _track_depth(args, hand) -> int:
+def _save_track(args, hand, track) -> int:
+    """Write the pose file (and the CSV when asked); return how many frames kept the previous pose."""
     from handkin.io import save_poses
 
+    save_poses(args.out, track)
+    if args.csv:
+        from .export import write_csv
+
+        write_csv(args.csv, hand, track)
+    return int(np.count_nonzero(track.flags & 16))
+
+
+def _track_depth(args, hand) -> int:
     from .depth import list_depth_images, load_intrinsics, track_depth_sequence
 
     if args.init not in ("auto", "first-truth"):
@@ -117,12 +127,7 @@ def _track_depth(args, hand) -> int:
     with _progress(total, "tracking depth", args.quiet) as bar:
         track, _, _ = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
                                            progress=lambda k: bar.update(1))
-    save_poses(args.out, track)
-    if args.csv:
-        from .export import write_csv
-
-        write_csv(args.csv, hand, track)
-    kept = int(np.count_nonzero(track.flags & 16))
+    kept = _save_track(args, hand, track)
     if not args.quiet:
         print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
               + (f"; {kept} frames without a usable hand kept the previous pose" if kept else ""))
@@ -131,7 +136,7 @@ def _track_depth(args, hand) -> int:
 
 def cmd_track(args) -> int:
     from handkin import HandModel
-    from handkin.io import open_sequence, save_poses
+    from handkin.io import open_sequence
 
     from .metrics import evaluate_tracks, format_table1
 
@@ -150,12 +155,7 @@ def cmd_track(args) -> int:
     q0 = _initial_pose(hand, args.init, sequence)
     frames = list(sequence)
     track = _track_frames(hand, frames, q0, args.method, projection=args.projection, quiet=args.quiet)
-    save_poses(args.out, track)
-    if args.csv:
-        from .export import write_csv
-
-        write_csv(args.csv, hand, track)
-    failed = int(np.count_nonzero(track.flags & 16))
+    failed = _save_track(args, hand, track)
     if not args.quiet:
         print(f"tracked {len(frames)} frames at {len(frames) / track.seconds.sum():.0f} frames/s; poses in {args.out}"
               + (f"; {failed} frames kept the previous pose" if failed else ""))
