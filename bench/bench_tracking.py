@@ -22,15 +22,15 @@ from handkin.voxelize import voxelize
 
 def track_timed(hand, ecm, images, q0):
     """Track like estimation.tracker.Tracker but keep each fit's stage timings."""
-    q = q0
+    q, scale = q0, 1.0
     totals = {"e_step": 0.0, "m_step": 0.0, "projection": 0.0}
     iters = 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         for image in images:
-            fit = ecm.fit(image, q, q_prior=q)
-            q = fit.q
+            fit = ecm.fit(image, q, q_prior=q, scale=scale)
+            q, scale = fit.q, fit.scale
             iters += fit.n_iter
             for k in totals:
                 totals[k] += fit.timings[k]
