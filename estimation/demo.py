@@ -1,10 +1,18 @@
 """``handpose demo``: the whole system on its embedded default, writing a report folder.
 
-The default run: a short wave sequence of the default hand, voxelized at the paper's 2.5 mm, tracked from the
-first true pose by the default (joint-space) ECM, then the accuracy table against ground truth and the
-paper-style figures. The report folder holds ``voxels/`` + ``truth.npz`` + ``meta.json`` (the sequence),
-``poses.npz`` (the tracking result), ``poses.csv`` (joint trajectory), ``accuracy.txt`` / ``accuracy.json`` and
-the figures.
+The default run: the synthetic capture rig (:class:`estimation.rig.SyntheticRig`, four color + thermal cameras
+around a table) renders a short wave sequence of a hand whose surface is *not* the estimator's model (capsule
+fingers, an ellipsoidal palm), with background frames, a cast shadow, sensor noise and thermal gain jumps. Color
+(Horprasert) and thermal (temperature window, gain-compensated) silhouettes are combined per camera and carved
+at the paper's 2.5 mm; the default (joint-space) ECM, with a uniform outlier component for the hull's phantom volume
+(:data:`OUTLIER_WEIGHT`), tracks the voxel images from the first true pose; the
+report compares the estimate with the rendered hand's true poses.
+
+The report folder holds ``sequence/`` (the carved voxels, ``truth.npz`` and ``meta.json``, a sequence folder
+that ``handpose track`` reads), ``poses.npz`` (the tracking result), ``poses.csv`` (joint trajectory for
+simulators), ``accuracy.txt`` / ``accuracy.json`` (Table 1 layout against ground truth, plus the pipeline's
+timings and the carved hull's IoU against the rendered solid), ``capture.png`` (the first frame's four color
+views and their silhouettes) and ``figures/`` (figures like the paper's fig. 3, 6 and 7, and the joint angles).
 """
 
 from __future__ import annotations
@@ -12,73 +20,140 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-__all__ = ["run_demo"]
+__all__ = ["OUTLIER_WEIGHT", "run_demo"]
 
 log = logging.getLogger(__name__)
 
 
-def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, quiet: bool = False) -> Path:
+def _capture_mosaic(color, masks, truth_masks, scale: float = 0.5) -> np.ndarray:
+    """Top row the color views, bottom row their silhouettes (white) with the true outline (red), BGR uint8."""
+    top, bottom = [], []
+    for img, mask, true in zip(color, masks, truth_masks, strict=True):
+        sil = np.repeat((np.asarray(mask, dtype=np.uint8) * 200)[..., None], 3, axis=2)
+        contours, _ = cv2.findContours(np.asarray(true, dtype=np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(sil, contours, -1, (0, 0, 255), 1)
+        size = (int(img.shape[1] * scale), int(img.shape[0] * scale))
+        top.append(cv2.resize(np.ascontiguousarray(img[..., ::-1]), size, interpolation=cv2.INTER_AREA))
+        bottom.append(cv2.resize(sil, size, interpolation=cv2.INTER_AREA))
+    return np.concatenate([np.concatenate(top, axis=1), np.concatenate(bottom, axis=1)], axis=0)
+
+
+#: Prior of the ECM's uniform outlier component in the demo's tracker. A visual hull from four views holds
+#: phantom volume the hand does not (between curled fingers and under the palm); without the outlier component
+#: the mixture stretches over it. Measured on the default 40-frame demo: RMS centroid distance 11.7 mm and 21
+#: lost frames with 0 (the ECM's default), 3.1 mm / 7 lost with 0.1, 2.5 mm / 5 lost with 0.2.
+OUTLIER_WEIGHT = 0.2
+
+
+def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, quiet: bool = False,
+             seed: int = 0, outlier_weight: float = OUTLIER_WEIGHT) -> Path:
     """Run the demo and return the report folder.
 
     Parameters
     ----------
-    out : path of the report folder (created; an existing demo report there is replaced frame by frame)
-    frames : int, frames of the wave sequence
+    out : path of the report folder (created; an existing demo report there is replaced)
+    frames : int, frames of the wave sequence (the paper's 200-frame wave sampled at evenly spaced instants)
     voxel_size : float, metres
-    quiet : bool, no progress bar
+    quiet : bool, no progress bars and no printed table
+    seed : int, the rig's backgrounds and the sensor noise
+    outlier_weight : float, the tracker's ECM outlier prior (see :data:`OUTLIER_WEIGHT`; 0 is the ECM default)
+
+    Returns
+    -------
+    pathlib.Path, the report folder
     """
     from tqdm import tqdm
 
     from handkin import HandModel
-    from handkin.io import PoseTrack, SequenceWriter, save_poses
+    from handkin.io import PoseTrack, SequenceWriter, VoxelImage, save_poses
     from handkin.sequences import make_sequence
-    from handkin.voxelize import voxelize
 
+    from .ecm import ECM
+    from .export import write_csv
+    from .figures import make_report_figures
     from .metrics import evaluate_tracks, format_table1
+    from .rig import SyntheticRig, run_pipeline
     from .tracker import Tracker
 
+    if int(frames) != frames or frames < 2:
+        raise ValueError(f"frames must be an integer >= 2, got {frames!r}")
+    frames = int(frames)
+    t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     hand = HandModel()
-    # Sample the paper's 200-frame wave at `frames` evenly spaced instants, so a short demo shows the whole wave.
+    rig = SyntheticRig(seed=seed)
+    surface = rig.surface(hand)
     qs = make_sequence("wave", hand, 200)[np.linspace(0, 199, frames).round().astype(int)]
-    images = []
+    qs = np.array([rig.place(hand, q) for q in qs])
+    positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
+    truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
+                      positions=np.array(positions), rotations=np.array(rotations))
+
+    bar_kw = {"disable": quiet, "leave": False, "file": sys.stderr, "unit": "frame"}
+    with tqdm(total=frames, desc="capture: render, silhouettes, carve", **bar_kw) as bar:
+        result = run_pipeline(rig, hand, qs, rng=np.random.default_rng(seed + 1), voxel_size=voxel_size,
+                              progress=lambda k: bar.update(1))
+    carver = result.carver
+    ious = []
+    for image, q in zip(result.images, qs, strict=True):
+        solid = surface.volume_grid(hand, q, carver.origin, carver.shape, carver.voxel_size)
+        ious.append(float(np.count_nonzero(image.grid & solid) / max(np.count_nonzero(image.grid | solid), 1)))
+    images = [VoxelImage(points=im.points, voxel_size=im.voxel_size) for im in result.images]  # no grids on disk
     meta = {"name": "wave", "frames": frames, "voxel_size": voxel_size, "hand_scale": 1.0,
-            "source": "handpose demo: synthetic voxel-filled cylinders (handkin.voxelize)"}
+            "source": "handpose demo: estimation.rig.SyntheticRig, 4 color + 4 thermal cameras, "
+                      "Horprasert AND thermal-window silhouettes, shape-from-silhouette"}
     with SequenceWriter(out / "sequence", meta, overwrite=True) as writer:
-        for k, q in enumerate(tqdm(qs, desc="voxelizing", unit="frame", disable=quiet, leave=False, file=sys.stderr)):
-            image = voxelize(hand, q, voxel_size)
+        for k, image in enumerate(images):
             writer.write_frame(k, image)
-            images.append(image)
-        positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
-        truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
-                          positions=np.array(positions), rotations=np.array(rotations))
         writer.write_truth(truth)
-    with tqdm(total=frames, desc="tracking", unit="frame", disable=quiet, leave=False, file=sys.stderr) as bar:
-        track = Tracker(hand).track(images, qs[0], progress=lambda k: bar.update(1))
+    cv2.imwrite(str(out / "capture.png"),
+                _capture_mosaic(result.first_frame.color, result.first_masks, result.first_frame.hand_masks))
+
+    with tqdm(total=frames, desc="tracking", **bar_kw) as bar:
+        track = Tracker(hand, ECM(hand, outlier_weight=outlier_weight)).track(images, qs[0],
+                                                                             progress=lambda k: bar.update(1))
     save_poses(out / "poses.npz", track)
+    write_csv(out / "poses.csv", hand, track)
     acc = evaluate_tracks(track, truth)
-    table = format_table1({"wave": acc}, title=f"handpose demo: wave, {frames} frames, {voxel_size * 1000:g} mm voxels")
-    (out / "accuracy.txt").write_text(table + "\n")
-    (out / "accuracy.json").write_text(json.dumps({"wave": acc.as_dict()}, indent=2))
-    try:
-        from .export import write_csv
-
-        write_csv(out / "poses.csv", hand, track)
-    except ImportError:  # the export module is optional in a partial checkout
-        log.info("estimation.export not available; no CSV written")
-    try:
-        from .figures import make_report_figures
-    except ImportError:
-        log.info("estimation.figures not available; no figures written")
-    else:
-        from handkin.io import open_sequence
-
-        make_report_figures(hand, track, out / "figures", truth=truth, sequence=open_sequence(out / "sequence"))
+    per_frame = result.per_frame()
+    table = format_table1({"wave": acc}, title=f"handpose demo: rendered wave, {frames} frames, "
+                                               f"{voxel_size * 1000:g} mm voxels, 4 color + 4 thermal cameras")
+    lines = [
+        table,
+        "",
+        f"carved hull vs rendered solid: IoU mean {np.mean(ious):.3f} (min {np.min(ious):.3f}, "
+        f"max {np.max(ious):.3f}); voxels per frame {np.mean([len(i) for i in images]):.0f}",
+        "seconds per frame: " + ", ".join(f"{k} {v:.3f}" for k, v in per_frame.items())
+        + f", tracking {float(np.mean(track.seconds)):.3f}",
+    ]
+    with tqdm(total=1, desc="figures", **bar_kw) as bar:
+        figures = make_report_figures(hand, track, out / "figures", truth=truth, sequence=images)
+        bar.update(1)
+    wall = time.perf_counter() - t_start
+    lines.append(f"wall time {wall:.1f} s")
+    (out / "accuracy.txt").write_text("\n".join(lines) + "\n")
+    report = {
+        "wave": acc.as_dict(),
+        "hull_iou": {"mean": float(np.mean(ious)), "min": float(np.min(ious)), "max": float(np.max(ious)),
+                     "per_frame": ious},
+        "seconds_per_frame": {**per_frame, "tracking": float(np.mean(track.seconds))},
+        "seconds_fit": float(result.timings["fit"]),
+        "wall_seconds": wall,
+        "frames": frames,
+        "voxel_size": voxel_size,
+        "combine": "and",
+        "outlier_weight": outlier_weight,
+        "figures": {k: str(v.relative_to(out)) for k, v in figures.items()},
+    }
+    (out / "accuracy.json").write_text(json.dumps(report, indent=2))
     if not quiet:
-        print(table)
+        print("\n".join(lines))
+    log.info("demo report in %s", out)
     return out

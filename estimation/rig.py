@@ -1,0 +1,712 @@
+"""A synthetic capture rig: rendered color and thermal frames of a posed hand, and the pipeline that turns
+them into voxel images (DESIGN.md, "Synthetic path for ground truth"; the integrated system of the paper).
+
+The rendered hand is deliberately **not** the estimator's model. :class:`HandSurface` builds, from the model's
+collision cylinders, 15 finger and thumb *capsules* (a cylinder with hemispherical caps) whose radii are 5 %
+smaller than the cylinders' and whose caps reach half a radius past each cylinder end, and replaces the
+palm's five cylinders by one *ellipsoid* with the same second moments. The tracker is therefore judged on a
+shape it does not share (rounder, thinner fingers, a smooth palm, no carpal cylinder).
+
+:class:`SyntheticRig` places four 640 x 480 cameras (each from :func:`estimation.cameras.ring_rig`, 60 cm from
+the centre of a 30 cm workspace over a table plane ``z = 0``): one nearly overhead and three low around the
+hand, the layout that carved the tightest hulls of those tried; the hand is placed palm down about 10 cm above
+the table (:meth:`SyntheticRig.place`). Each camera has a co-registered thermal channel (the same calibration, as behind
+a beam splitter), so per camera a color and a thermal frame see the same rays and their silhouettes can be
+combined pixel by pixel. Rendering, all vectorised:
+
+- **silhouettes** exactly: every primitive is convex, so its image is the convex hull of the projections of
+  its surface (sampled at 1 % of a radius), filled with :func:`cv2.fillConvexPoly`; primitives are painted
+  far to near, and each hand pixel is then ray cast against its primitive (analytic capsule / ellipsoid
+  intersection) for a Lambert shade of a skin color;
+- **background**: a tiled, textured table and a wall, each pixel with its own random color (fixed per rig
+  seed), plus Gaussian sensor noise every frame;
+- **cast shadow**: each primitive's shadow on the table along the light direction is the convex hull of its
+  points projected onto ``z = 0``; table pixels inside it are darkened by ``shadow_factor`` (chromaticity
+  kept, as a shadow does), which the Horprasert model labels SHADOW;
+- **thermal**: a structured 20-22 C background, the hand at 26.6-27.4 C (inside the paper's 26-28 C skin
+  window), noise, and on some frames an automatic-gain jump ``I_t = m I_0`` with ``m`` uniform in
+  ``[0.8, 1.2]`` applied to the whole frame.
+
+:func:`run_pipeline` is the whole front end on these frames: Horprasert color silhouettes and gain-compensated
+thermal silhouettes per camera, combined (AND by default, see :class:`SilhouettePipeline`), cleaned, and
+carved by :class:`estimation.carving.VoxelCarver` at the paper's 2.5 mm over the workspace, with per-stage
+timings.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from estimation.cameras import CameraRig, ring_rig
+from estimation.carving import VoxelCarver
+from estimation.silhouettes import HorprasertModel, ThermalSilhouette, clean_mask
+from handkin.io import VoxelImage
+from handkin.model import HandModel
+
+__all__ = [
+    "HandSurface",
+    "PipelineResult",
+    "RigFrame",
+    "SilhouettePipeline",
+    "SyntheticRig",
+    "run_pipeline",
+]
+
+logger = logging.getLogger(__name__)
+
+_DEFAULT_ELEVATIONS = (80.0, 10.0, 10.0, 10.0)
+_DEFAULT_AZIMUTHS = (0.0, 0.0, 90.0, 180.0)
+_SHIFT = 4  # sub-pixel bits for cv2.fillConvexPoly
+_SCALE = float(1 << _SHIFT)
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` nearly uniform unit vectors (n, 3)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    rho = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+
+
+# ---------------------------------------------------------------------------------------------- the hand surface
+class HandSurface:
+    """The rendered hand: capsules for the digit segments and an ellipsoid for the palm, in component frames.
+
+    Parameters
+    ----------
+    hand : HandModel
+        Gives the segments, their component frames and the collision cylinders the shapes are derived from.
+    radius_scale : float
+        Capsule radius over cylinder radius (0.95: 5 % thinner than the estimator's model).
+    cap_overhang : float
+        How far each hemispherical cap reaches past its cylinder's end, in capsule radii (0.5).
+    palm_scale : float
+        Scale of the second-moment ellipsoid of the palm's cylinders.
+    samples : int
+        Surface samples per primitive for its image outline (accuracy ``~ 5 / samples`` of a radius).
+
+    Attributes
+    ----------
+    n_capsules : int
+        Capsules come first (indices ``0 .. n_capsules - 1``), the palm ellipsoid is the last primitive.
+    segments : (P,) int
+        Segment of each primitive.
+    """
+
+    def __init__(self, hand: HandModel, *, radius_scale: float = 0.95, cap_overhang: float = 0.5,
+                 palm_scale: float = 1.0, samples: int = 400):
+        if not 0.0 < radius_scale <= 2.0:
+            raise ValueError(f"radius_scale must be in (0, 2], got {radius_scale}")
+        if not 0.0 <= cap_overhang <= 1.0:
+            raise ValueError(f"cap_overhang must be in [0, 1] radii, got {cap_overhang}")
+        if int(samples) != samples or samples < 40:
+            raise ValueError(f"samples must be an integer >= 40, got {samples}")
+        palm = hand.segment_index("palm")
+        seg, a, b, r = [], [], [], []
+        palm_solids = []
+        for s in hand.solids:
+            if s.segment == palm:
+                palm_solids.append(s)
+                continue
+            rad = radius_scale * s.radius
+            half = max(s.length / 2.0 - (1.0 - cap_overhang) * rad, 0.0)
+            seg.append(s.segment)
+            a.append(s.centre - half * s.axis)
+            b.append(s.centre + half * s.axis)
+            r.append(rad)
+        self.n_capsules = len(seg)
+        self.cap_a = np.array(a)
+        self.cap_b = np.array(b)
+        self.cap_r = np.array(r)
+        self.ell_centre, self.ell_axes, self.ell_semi = self._palm_ellipsoid(palm_solids, palm_scale)
+        self.segments = np.array(seg + [palm], dtype=np.int64)
+        self.palm_segment = palm
+        # outline samples in component frames, (P, M, 3)
+        half_n = int(samples) // 2
+        sphere = _fibonacci_sphere(half_n)
+        caps = np.concatenate([self.cap_a[:, None] + self.cap_r[:, None, None] * sphere,
+                               self.cap_b[:, None] + self.cap_r[:, None, None] * sphere], axis=1)
+        ell = self.ell_centre + (_fibonacci_sphere(2 * half_n) * self.ell_semi) @ self.ell_axes.T
+        self._outline = np.concatenate([caps, ell[None]], axis=0)
+
+    @staticmethod
+    def _palm_ellipsoid(solids, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ellipsoid with the mean and second moments of the union of the palm cylinders (1 mm lattice)."""
+        ends = np.concatenate([[s.centre - s.axis * s.length / 2, s.centre + s.axis * s.length / 2] for s in solids])
+        rmax = max(s.radius for s in solids)
+        lo, hi = ends.min(axis=0) - rmax, ends.max(axis=0) + rmax
+        axes = [np.arange(lo[i], hi[i], 0.001) for i in range(3)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        inside = np.zeros(len(pts), dtype=bool)
+        for s in solids:
+            d = pts - s.centre
+            t = d @ s.axis
+            radial2 = np.einsum("ij,ij->i", d, d) - t * t
+            inside |= (np.abs(t) <= s.length / 2) & (radial2 <= s.radius**2)
+        pts = pts[inside]
+        centre = pts.mean(axis=0)
+        lam, vec = np.linalg.eigh(np.cov(pts.T))
+        if np.linalg.det(vec) < 0:
+            vec[:, 0] = -vec[:, 0]
+        return centre, vec, scale * np.sqrt(5.0 * lam)  # a uniform solid ellipsoid has variance a^2 / 5
+
+    @property
+    def n_primitives(self) -> int:
+        return self.n_capsules + 1
+
+    def placed(self, hand: HandModel, q) -> dict[str, np.ndarray]:
+        """World placement of every primitive at pose ``q``.
+
+        Returns
+        -------
+        dict with ``cap_a``, ``cap_b`` (C, 3) capsule axis ends, metres; ``cap_r`` (C,); ``ell_centre`` (3,),
+        ``ell_axes`` (3, 3) columns, ``ell_semi`` (3,); ``outline`` (P, M, 3) surface samples; ``centres``
+        (P, 3) primitive centres.
+        """
+        mu, R = hand.segment_frames(q)
+        s = self.segments
+        cs = s[: self.n_capsules]
+        cap_a = mu[cs] + np.einsum("cij,cj->ci", R[cs], self.cap_a)
+        cap_b = mu[cs] + np.einsum("cij,cj->ci", R[cs], self.cap_b)
+        p = self.palm_segment
+        ell_centre = mu[p] + R[p] @ self.ell_centre
+        ell_axes = R[p] @ self.ell_axes
+        outline = mu[s][:, None] + np.einsum("pij,pmj->pmi", R[s], self._outline)
+        centres = np.concatenate([(cap_a + cap_b) / 2, ell_centre[None]])
+        return {"cap_a": cap_a, "cap_b": cap_b, "cap_r": self.cap_r, "ell_centre": ell_centre,
+                "ell_axes": ell_axes, "ell_semi": self.ell_semi, "outline": outline, "centres": centres}
+
+    def contains(self, hand: HandModel, q, points) -> np.ndarray:
+        """Whether world points (N, 3) metres are inside the rendered solid at pose ``q``, (N,) bool."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        pl = self.placed(hand, q)
+        local = (pts - pl["ell_centre"]) @ pl["ell_axes"] / pl["ell_semi"]
+        inside = np.einsum("ij,ij->i", local, local) <= 1.0
+        for a, b, r in zip(pl["cap_a"], pl["cap_b"], pl["cap_r"], strict=True):
+            ba = b - a
+            h = np.clip((pts - a) @ ba / max(ba @ ba, 1e-18), 0.0, 1.0)
+            d = pts - a - h[:, None] * ba
+            inside |= np.einsum("ij,ij->i", d, d) <= r * r
+        return inside
+
+    def volume_grid(self, hand: HandModel, q, origin, shape, voxel_size: float) -> np.ndarray:
+        """The rendered solid voxelised on a lattice (voxel centre inside), (X, Y, Z) bool.
+
+        ``origin`` (3,) is the centre of voxel (0, 0, 0), as :class:`~estimation.carving.VoxelCarver` uses.
+        """
+        origin = np.asarray(origin, dtype=np.float64)
+        shape = tuple(int(s) for s in shape)
+        outline = self.placed(hand, q)["outline"].reshape(-1, 3)
+        lo = np.clip(np.floor((outline.min(axis=0) - origin) / voxel_size).astype(int) - 1, 0, None)
+        hi = np.minimum(np.ceil((outline.max(axis=0) - origin) / voxel_size).astype(int) + 2, shape)
+        grid = np.zeros(shape, dtype=bool)
+        if np.any(hi <= lo):
+            return grid
+        idx = np.stack(np.meshgrid(*[np.arange(lo[i], hi[i]) for i in range(3)], indexing="ij"), axis=-1)
+        centres = origin + voxel_size * idx.reshape(-1, 3)
+        grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = self.contains(hand, q, centres).reshape(idx.shape[:3])
+        return grid
+
+
+def _ray_capsules(o, d, a, b, r) -> tuple[np.ndarray, np.ndarray]:
+    """First hit ``t`` (N,) (NaN on a miss) and unit normals (N, 3) of rays ``o + t d`` with capsules (per ray)."""
+    ba = b - a
+    oa = o - a
+    baba = np.einsum("ij,ij->i", ba, ba)
+    bard = np.einsum("ij,ij->i", ba, d)
+    baoa = np.einsum("ij,ij->i", ba, oa)
+    rdoa = np.einsum("ij,ij->i", d, oa)
+    oaoa = np.einsum("ij,ij->i", oa, oa)
+    A = baba - bard * bard
+    B = baba * rdoa - baoa * bard
+    C = baba * oaoa - baoa * baoa - r * r * baba
+    h = B * B - A * C
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-B - np.sqrt(h)) / A
+        y = baoa + t * bard
+        body = (h >= 0) & (A > 1e-18) & (y > 0) & (y < baba)
+        # caps: the sphere at the nearer end
+        oc = np.where((y <= 0)[:, None] | ~np.isfinite(y)[:, None], oa, o - b)
+        bb = np.einsum("ij,ij->i", d, oc)
+        cc = np.einsum("ij,ij->i", oc, oc) - r * r
+        hc = bb * bb - cc
+        tc = -bb - np.sqrt(hc)
+    t = np.where(body, t, np.where(hc >= 0, tc, np.nan))
+    p = o + t[:, None] * d
+    hh = np.clip(np.einsum("ij,ij->i", p - a, ba) / np.maximum(baba, 1e-18), 0.0, 1.0)
+    n = p - a - hh[:, None] * ba
+    return t, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _ray_ellipsoid(o, d, centre, axes, semi) -> tuple[np.ndarray, np.ndarray]:
+    """First hit ``t`` (N,) and unit normals (N, 3) of rays with one ellipsoid."""
+    ol = (o - centre) @ axes / semi
+    dl = d @ axes / semi
+    aa = np.einsum("ij,ij->i", dl, dl)
+    bb = np.einsum("ij,ij->i", ol, dl)
+    cc = np.einsum("ij,ij->i", ol, ol) - 1.0
+    with np.errstate(invalid="ignore"):
+        t = (-bb - np.sqrt(bb * bb - aa * cc)) / aa
+    pl = ol + t[:, None] * dl
+    n = (pl / semi) @ axes.T
+    return t, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- the rig
+@dataclass(frozen=True)
+class RigFrame:
+    """One rendered instant of the rig.
+
+    Attributes
+    ----------
+    color : list of (H, W, 3) uint8, one per camera
+    thermal : list of (H, W) float32, degrees C (after the gain jump)
+    hand_masks : list of (H, W) bool, the true image of the hand
+    shadow_masks : list of (H, W) bool, visible cast shadow on the table (hand pixels excluded)
+    gains : (n,) float, the thermal gain ``m`` applied to each camera's frame (1.0: no jump)
+    """
+
+    color: list
+    thermal: list
+    hand_masks: list
+    shadow_masks: list
+    gains: np.ndarray
+
+
+class SyntheticRig:
+    """Four color + thermal cameras around a table, rendering a posed hand (see the module notes).
+
+    Parameters
+    ----------
+    seed : int
+        Fixes the background textures (per-pixel colors and thermal structure) and the sensor noise bank.
+    n_cameras, width, height, fov_deg : camera ring (:func:`estimation.cameras.ring_rig`)
+    radius : float, metres, optical centres to the workspace centre
+    elevation_deg, azimuth_deg : float or (n,) float, degrees, per camera: above the horizontal, and from the
+        world ``x`` axis (the hand's fingers point along ``+x``). Default for four cameras: one nearly overhead
+        (80 deg) and three low (10 deg) at azimuths 0, 90 and 180 deg - measured against an even ring at 15-40
+        deg and other mixes, it carves the tightest hull of a palm-down hand (IoU 0.76 against the rendered
+        solid at the open pose, 0.6-0.65 for an even ring), because the overhead view shows the gaps between
+        the fingers and the low ones the hand's thickness; for other counts an even ring at 30 deg.
+    workspace : float, metres, edge of the square workspace
+    hand_height : float, metres, height of the workspace centre (and of the placed palm) above the table
+    light : (3,) float, direction the light travels (towards the table)
+    shadow_factor : float, brightness of the table in the cast shadow
+    color_noise : float, intensity levels, std of the per-frame Gaussian sensor noise
+    thermal_noise : float, degrees C
+    gain_jump_probability : float, chance per camera and frame of an automatic-gain jump
+    gain_range : (float, float), the jump's ``m`` is uniform in this range
+    skin_rgb : (3,) float, the hand's albedo in intensity levels (channel order as the frames)
+    surface : dict, keywords of :class:`HandSurface`
+
+    Attributes
+    ----------
+    rig : CameraRig
+    bounds : (2, 3) float, metres, the workspace box (for :class:`~estimation.carving.VoxelCarver`)
+    centre : (3,) float, metres
+    """
+
+    def __init__(self, *, seed: int = 0, n_cameras: int = 4, width: int = 640, height: int = 480,
+                 fov_deg: float = 50.0, radius: float = 0.6, elevation_deg=None, azimuth_deg=None,
+                 workspace: float = 0.30,
+                 hand_height: float = 0.10, light=(0.35, 0.2, -1.0), shadow_factor: float = 0.6,
+                 color_noise: float = 2.0, thermal_noise: float = 0.08, gain_jump_probability: float = 0.3,
+                 gain_range=(0.8, 1.2), skin_rgb=(222.0, 170.0, 140.0), surface: dict | None = None):
+        if not 0.0 < shadow_factor < 1.0:
+            raise ValueError(f"shadow_factor must be in (0, 1), got {shadow_factor}")
+        if not 0.0 <= gain_jump_probability <= 1.0:
+            raise ValueError(f"gain_jump_probability must be in [0, 1], got {gain_jump_probability}")
+        g_lo, g_hi = (float(g) for g in gain_range)
+        if not 0.0 < g_lo <= g_hi:
+            raise ValueError(f"gain_range must be (lo, hi) with 0 < lo <= hi, got {gain_range}")
+        light = np.asarray(light, dtype=np.float64)
+        if light.shape != (3,) or not light[2] < 0:
+            raise ValueError(f"light must be a (3,) direction pointing down (z < 0), got {light}")
+        self.seed = int(seed)
+        self.centre = np.array([0.0, 0.0, float(hand_height)])
+        self.workspace = float(workspace)
+        half = self.workspace / 2.0
+        self.bounds = np.array([[-half, -half, 0.01], [half, half, float(hand_height) + 0.15]])
+        n = int(n_cameras)
+        if n < 1 or n != n_cameras:
+            raise ValueError(f"n_cameras must be a positive integer, got {n_cameras}")
+        if elevation_deg is None:
+            elevation_deg = _DEFAULT_ELEVATIONS if n == 4 else 30.0
+        if azimuth_deg is None:
+            azimuth_deg = _DEFAULT_AZIMUTHS if n == 4 else 45.0 + 360.0 * np.arange(n) / n
+        try:
+            els = np.broadcast_to(np.asarray(elevation_deg, dtype=np.float64), (n,))
+            azs = np.broadcast_to(np.asarray(azimuth_deg, dtype=np.float64), (n,))
+        except ValueError as exc:
+            raise ValueError(f"elevation_deg and azimuth_deg must be one angle or {n}, got {elevation_deg}, "
+                             f"{azimuth_deg}") from exc
+        cams = [ring_rig(self.centre, radius, 1, width=width, height=height, fov_deg=fov_deg, elevation_deg=float(e),
+                         azimuth0_deg=float(a))[0] for e, a in zip(els, azs, strict=True)]
+        self.rig: CameraRig = CameraRig(tuple(replace(cam, name=f"cam{i + 1}") for i, cam in enumerate(cams)))
+        self.light = light / np.linalg.norm(light)
+        self.shadow_factor = float(shadow_factor)
+        self.color_noise = float(color_noise)
+        self.thermal_noise = float(thermal_noise)
+        self.gain_jump_probability = float(gain_jump_probability)
+        self.gain_range = (g_lo, g_hi)
+        self.skin_rgb = np.asarray(skin_rgb, dtype=np.float32)
+        self._surface_kw = dict(surface or {})
+        self._surfaces: dict[int, tuple[HandModel, HandSurface]] = {}
+        rng = np.random.default_rng(self.seed)
+        self._build_backgrounds(rng)
+        # a bank of unit Gaussian noise; each frame reads it at a random offset (fast, and per pixel independent
+        # enough across frames for a per-pixel background model)
+        self._noise = rng.standard_normal(2 * height * width * 3, dtype=np.float32)
+
+    # ------------------------------------------------------------------ set-up
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rig[0].shape
+
+    def _build_backgrounds(self, rng: np.random.Generator) -> None:
+        """Static color (H, W, 3) float32 and thermal (H, W) float32 backgrounds and table masks per camera."""
+        table_half = 0.5
+        self._bg_color, self._bg_thermal, self._table = [], [], []
+        tile_colors = rng.uniform([70, 95, 90], [120, 150, 145], size=(16, 16, 3))  # grey-green tiles
+        for cam in self.rig:
+            h, w = cam.shape
+            vv, uu = np.mgrid[0:h, 0:w]
+            pix = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
+            o, d = cam.pixel_to_ray(pix)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = -o[:, 2] / d[:, 2]
+            hit = o + t[:, None] * d
+            table = (t > 0) & (np.abs(hit[:, 0]) < table_half) & (np.abs(hit[:, 1]) < table_half)
+            # the table: tiles of 5 cm in world coordinates, a soft stain pattern, per-pixel color jitter
+            x = np.where(table, hit[:, 0], 0.0)
+            y = np.where(table, hit[:, 1], 0.0)
+            ti = np.clip(((x + table_half) / 0.05).astype(int) % 16, 0, 15)
+            tj = np.clip(((y + table_half) / 0.05).astype(int) % 16, 0, 15)
+            stain = 0.85 + 0.15 * np.sin(40 * x + 3 * np.sin(25 * y)) * np.cos(31 * y)
+            table_rgb = tile_colors[ti, tj] * stain[:, None]
+            # the wall: bluish grey, a vertical gradient in the image and broad blotches
+            ramp = 1.0 - 0.25 * vv.ravel() / h
+            blot = cv2.GaussianBlur(rng.uniform(-1, 1, size=(h, w)).astype(np.float32), (0, 0), 25).ravel()
+            blot = blot / max(float(np.abs(blot).max()), 1e-6)
+            wall_rgb = np.array([150.0, 160.0, 185.0]) * (ramp + 0.1 * blot)[:, None]
+            rgb = np.where(table[:, None], table_rgb, wall_rgb) + rng.uniform(-18, 18, size=(h * w, 3))
+            self._bg_color.append(np.clip(rgb, 15, 235).reshape(h, w, 3).astype(np.float32))
+            # thermal: the table 21 +- 0.5 C with the tile seams and a warm patch, the wall 20.2-21.5 C
+            seams = 0.3 * (np.minimum(np.abs(((x + table_half) % 0.05) - 0.025), 0.004) / 0.004 - 1.0)
+            patch = 0.6 * np.exp(-((x - 0.2) ** 2 + (y + 0.15) ** 2) / 0.01)
+            therm = np.where(table, 21.0 + 0.4 * np.sin(12 * x) * np.cos(9 * y) + seams + patch,
+                             20.4 + 1.0 * vv.ravel() / h + 0.3 * blot)
+            therm = therm + rng.normal(0.0, 0.05, size=h * w)  # fixed pattern
+            self._bg_thermal.append(np.clip(therm, 20.0, 22.0).reshape(h, w).astype(np.float32))
+            self._table.append(table.reshape(h, w))
+
+    def surface(self, hand: HandModel) -> HandSurface:
+        """The rendered surface of ``hand`` (built once per model)."""
+        entry = self._surfaces.get(id(hand))
+        if entry is None or entry[0] is not hand:
+            entry = (hand, HandSurface(hand, **self._surface_kw))
+            self._surfaces[id(hand)] = entry
+        return entry[1]
+
+    def place(self, hand: HandModel, q) -> np.ndarray:
+        """A pose of the paper's sequences (palm link near the origin) moved into the workspace, palm down.
+
+        The sequences hold the hand with its palmar side towards ``-z`` (fingers flex towards ``-z``), so the
+        pose is only translated: the middle of the hand goes to the workspace centre, ``hand_height`` above
+        the table.
+        """
+        q = np.array(hand.validate(q), dtype=np.float64)
+        q[:3] += self.centre + np.array([-0.075, 0.0, 0.0])
+        return q
+
+    def _noise_block(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        start = int(rng.integers(0, self._noise.size - size))
+        return self._noise[start:start + size]
+
+    # ------------------------------------------------------------------ frames
+    def backgrounds(self, rng: np.random.Generator, k: int = 10) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """``k`` empty-scene frames per camera.
+
+        Returns
+        -------
+        color : list (one per camera) of (K, H, W, 3) uint8
+        thermal : list (one per camera) of (K, H, W) float32, degrees C, without gain jumps (the reference)
+        """
+        if int(k) != k or k < 2:
+            raise ValueError(f"k must be an integer >= 2, got {k}")
+        color, thermal = [], []
+        for bg_c, bg_t in zip(self._bg_color, self._bg_thermal, strict=True):
+            h, w = bg_t.shape
+            c = np.empty((int(k), h, w, 3), dtype=np.uint8)
+            t = np.empty((int(k), h, w), dtype=np.float32)
+            for i in range(int(k)):
+                noise = self._noise_block(rng, h * w * 3).reshape(h, w, 3)
+                c[i] = np.clip(bg_c + self.color_noise * noise, 0, 255)
+                t[i] = bg_t + self.thermal_noise * self._noise_block(rng, h * w).reshape(h, w)
+            color.append(c)
+            thermal.append(t)
+        return color, thermal
+
+    def render(self, hand: HandModel, q, rng: np.random.Generator) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Color frames (list of (H, W, 3) uint8) and thermal frames (list of (H, W) float32, degrees C) of the
+        hand at world pose ``q`` (see :meth:`place`)."""
+        frame = self.render_frame(hand, q, rng)
+        return frame.color, frame.thermal
+
+    def render_frame(self, hand: HandModel, q, rng: np.random.Generator) -> RigFrame:
+        """:meth:`render` with the ground truth of the images: hand and shadow masks and the thermal gains."""
+        surf = self.surface(hand)
+        pl = surf.placed(hand, q)
+        outline = pl["outline"]
+        n_prim = surf.n_primitives
+        # shadow polygons on the table, one per primitive (parallel projection of a convex set is convex)
+        lx, ly, lz = self.light
+        on_table = outline[..., :2] - outline[..., 2:3] * np.array([lx / lz, ly / lz])
+        shadow_polys = []
+        for p in range(n_prim):
+            hull = cv2.convexHull(on_table[p].astype(np.float32)).reshape(-1, 2).astype(np.float64)
+            shadow_polys.append(np.concatenate([hull, np.zeros((len(hull), 1))], axis=1))
+        shadow_split = np.cumsum([len(s) for s in shadow_polys])[:-1]
+        shadow_pts = np.concatenate(shadow_polys)
+        flat_outline = outline.reshape(-1, 3)
+        m = outline.shape[1]
+        temps = self._temperatures(hand, surf)
+        color, thermal, hand_masks, shadow_masks, gains = [], [], [], [], []
+        for c, cam in enumerate(self.rig):
+            h, w = cam.shape
+            # cast shadow
+            shadow = np.zeros((h, w), dtype=np.uint8)
+            for poly in np.split(cam.project(shadow_pts), shadow_split):
+                cv2.fillConvexPoly(shadow, np.round(poly * _SCALE).astype(np.int32), 1, cv2.LINE_8, _SHIFT)
+            shadow = shadow.astype(bool) & self._table[c]
+            # hand: primitives painted far to near into an id map
+            uv = cam.project(flat_outline).reshape(n_prim, m, 2)
+            depth = cam.to_camera(pl["centres"])[:, 2]
+            ids = np.zeros((h, w), dtype=np.uint8)
+            for p in np.argsort(-depth):
+                hull = cv2.convexHull(np.round(uv[p] * _SCALE).astype(np.int32))
+                cv2.fillConvexPoly(ids, hull, int(p) + 1, cv2.LINE_8, _SHIFT)
+            flat = np.flatnonzero(ids)
+            prim = ids.ravel()[flat].astype(np.int64) - 1
+            shade = self._shade(cam, flat, prim, pl, surf)
+            # color frame
+            img = self._bg_color[c].copy()
+            img[shadow] *= self.shadow_factor
+            img = img.reshape(-1, 3)
+            img[flat] = shade[:, None] * self.skin_rgb
+            img = img.reshape(h, w, 3)
+            img += self.color_noise * self._noise_block(rng, h * w * 3).reshape(h, w, 3)
+            color.append(np.clip(img, 0, 255).astype(np.uint8))
+            # thermal frame
+            therm = self._bg_thermal[c].copy().ravel()
+            therm[flat] = temps[prim]
+            therm = therm.reshape(h, w) + self.thermal_noise * self._noise_block(rng, h * w).reshape(h, w)
+            g = 1.0
+            if rng.random() < self.gain_jump_probability:
+                g = float(rng.uniform(*self.gain_range))
+                therm *= np.float32(g)
+            thermal.append(therm.astype(np.float32, copy=False))
+            hand_mask = ids.astype(bool)
+            hand_masks.append(hand_mask)
+            shadow_masks.append(shadow & ~hand_mask)
+            gains.append(g)
+        return RigFrame(color=color, thermal=thermal, hand_masks=hand_masks, shadow_masks=shadow_masks,
+                        gains=np.array(gains))
+
+    def _temperatures(self, hand: HandModel, surf: HandSurface) -> np.ndarray:
+        """Skin temperature of each primitive, degrees C: the palm warmest, the fingertips coolest."""
+        names = [hand.segment_names[s] for s in surf.segments]
+        table = {"palm": 27.4, "metacarpal": 27.3, "proximal": 27.15, "middle": 26.95, "distal": 26.7}
+        return np.array([next(v for k, v in table.items() if n.endswith(k)) for n in names], dtype=np.float32)
+
+    def _shade(self, cam, flat, prim, pl, surf: HandSurface) -> np.ndarray:
+        """Lambert shade (N,) of hand pixels ``flat`` (flat indices) by ray casting their primitives ``prim``."""
+        w = cam.width
+        pix = np.stack([flat % w, flat // w], axis=1).astype(np.float64)
+        o, d = cam.pixel_to_ray(pix)
+        normal = -d.copy()  # pixels whose ray grazes past the exact solid face the camera
+        capsule = prim < surf.n_capsules
+        if np.any(capsule):
+            k = prim[capsule]
+            t, n = _ray_capsules(o[capsule], d[capsule], pl["cap_a"][k], pl["cap_b"][k], pl["cap_r"][k])
+            normal[capsule] = np.where(np.isfinite(t)[:, None], n, normal[capsule])
+        if np.any(~capsule):
+            t, n = _ray_ellipsoid(o[~capsule], d[~capsule], pl["ell_centre"], pl["ell_axes"], pl["ell_semi"])
+            normal[~capsule] = np.where(np.isfinite(t)[:, None], n, normal[~capsule])
+        lambert = np.clip(normal @ -self.light, 0.0, None)
+        fill = np.clip(np.einsum("ij,ij->i", normal, -d), 0.0, None)
+        return (0.3 + 0.5 * lambert + 0.2 * fill).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------- the pipeline
+class SilhouettePipeline:
+    """Per-camera color and thermal silhouettes combined into one mask per camera.
+
+    Parameters
+    ----------
+    combine : {"and", "or"}
+        ``"and"`` (default): a pixel is hand when both modalities say so. Each modality's false positives
+        (color: background pixels that changed, highlights; thermal: warm objects, a warm patch the hand left
+        on the table) are vetoed by the other, and the color model's sensitivity to skin-colored background
+        is irrelevant where the thermal window is clean. What AND loses - pixels one modality misses, such as
+        holes where the background happens to have the skin's chromaticity - are single pixels that
+        :func:`~estimation.silhouettes.clean_mask` closes, because both modalities here have sharp, complete
+        outlines. ``"or"`` keeps the union: robust to one modality failing outright (a thermal camera
+        saturating, a color camera in the dark), at the price of the union of both modalities' false
+        positives, which carving removes only when the other cameras disagree.
+    detection_rate, min_brightness : Horprasert parameters (:class:`~estimation.silhouettes.HorprasertModel`)
+    window : (float, float), the thermal skin window, degrees C
+    clean : dict or None, keywords of :func:`~estimation.silhouettes.clean_mask` for the combined mask;
+        None skips cleaning
+    """
+
+    def __init__(self, *, combine: str = "and", detection_rate: float = 0.9999, min_brightness: float = 0.3,
+                 window=(26.0, 28.0), clean: dict | None = None):
+        if combine not in ("and", "or"):
+            raise ValueError(f"combine must be 'and' or 'or', got {combine!r}")
+        self.combine = combine
+        self.detection_rate = float(detection_rate)
+        self.min_brightness = float(min_brightness)
+        self.window = tuple(float(v) for v in window)
+        self.clean = {"opening": 3, "min_area": 300, "closing": 5} if clean is None else clean
+
+    def fit(self, color_backgrounds: Sequence, thermal_backgrounds: Sequence) -> SilhouettePipeline:
+        """Fit one Horprasert model per camera on (K, H, W, 3) frames and a thermal reference on the mean of
+        (K, H, W) frames."""
+        if len(color_backgrounds) != len(thermal_backgrounds):
+            raise ValueError("need as many color as thermal background stacks (one per camera), got "
+                             f"{len(color_backgrounds)} and {len(thermal_backgrounds)}")
+        self.color_ = [HorprasertModel(detection_rate=self.detection_rate, min_brightness=self.min_brightness)
+                       .fit(frames) for frames in color_backgrounds]
+        self.thermal_ = [ThermalSilhouette(window=self.window, compensate_gain=True)
+                         .fit(np.mean(np.asarray(frames, dtype=np.float64), axis=0))
+                         for frames in thermal_backgrounds]
+        return self
+
+    def masks(self, color: Sequence, thermal: Sequence, *, details: bool = False):
+        """One combined, cleaned (H, W) bool mask per camera; with ``details`` also the raw color and thermal
+        masks, as ``(masks, color_masks, thermal_masks)``."""
+        if not hasattr(self, "color_"):
+            raise ValueError("SilhouettePipeline is not fitted: call fit(color_backgrounds, thermal_backgrounds)")
+        if len(color) != len(self.color_) or len(thermal) != len(self.thermal_):
+            raise ValueError(f"need {len(self.color_)} color and thermal frames, got {len(color)} and {len(thermal)}")
+        out, cms, tms = [], [], []
+        for model, therm, cf, tf in zip(self.color_, self.thermal_, color, thermal, strict=True):
+            cm = model.segment(cf)
+            tm = therm.segment(tf)
+            m = cm & tm if self.combine == "and" else cm | tm
+            out.append(self._clean(m))
+            cms.append(cm)
+            tms.append(tm)
+        return (out, cms, tms) if details else out
+
+    def _clean(self, mask: np.ndarray, pad: int = 16) -> np.ndarray:
+        """:func:`clean_mask` on the bounding box of the mask (plus ``pad`` pixels): the same result, faster."""
+        if self.clean is None:
+            return mask
+        rows = np.flatnonzero(mask.any(axis=1))
+        if rows.size == 0:
+            return mask.copy()
+        cols = np.flatnonzero(mask.any(axis=0))
+        r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
+        c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
+        kw = dict(self.clean)
+        area = kw.get("min_area", 0.002)
+        if 0 < area < 1:  # a fraction of the whole image, not of the box
+            kw["min_area"] = max(area * mask.size, 1.0)
+        out = np.zeros_like(mask, dtype=bool)
+        out[r0:r1, c0:c1] = clean_mask(mask[r0:r1, c0:c1], **kw)
+        return out
+
+
+@dataclass
+class PipelineResult:
+    """What :func:`run_pipeline` returns.
+
+    Attributes
+    ----------
+    images : list of VoxelImage, one per frame
+    truth_q : (T, nq) float, the rendered (world) poses
+    first_frame : RigFrame, the rendering of frame 0
+    first_masks : list of (H, W) bool, its combined silhouettes
+    timings : dict of str -> float, seconds in total over the frames: ``render``, ``silhouettes``, ``carving``,
+        and ``fit`` (background models, once)
+    carver : VoxelCarver
+    """
+
+    images: list[VoxelImage]
+    truth_q: np.ndarray
+    first_frame: RigFrame
+    first_masks: list
+    timings: dict = field(default_factory=dict)
+    carver: VoxelCarver | None = None
+
+    def per_frame(self) -> dict[str, float]:
+        """Mean seconds per frame of the per-frame stages."""
+        n = max(len(self.images), 1)
+        return {k: v / n for k, v in self.timings.items() if k != "fit"}
+
+
+def run_pipeline(rig: SyntheticRig, hand: HandModel, qs, *, rng: np.random.Generator | None = None,
+                 voxel_size: float = 0.0025, combine: str = "and", n_backgrounds: int = 20,
+                 silhouettes: SilhouettePipeline | None = None, progress: Callable[[int], None] | None = None,
+                 on_image: Callable | None = None) -> PipelineResult:
+    """Render, segment and carve a pose sequence with the synthetic rig.
+
+    Parameters
+    ----------
+    rig : SyntheticRig
+    hand : HandModel, whose pose ``qs`` the rendered surface follows
+    qs : (T, nq) float, world poses (e.g. :meth:`SyntheticRig.place` of a sequence)
+    rng : numpy Generator for the sensor noise and gain jumps (default seeded 0)
+    voxel_size : float, metres (the paper's real data: 2.5 mm)
+    combine : {"and", "or"}, see :class:`SilhouettePipeline`
+    n_backgrounds : int, empty frames per camera for the background models (20: with fewer, the per-pixel
+        spreads are so uncertain that Horprasert's thresholds pass several % of background pixels)
+    silhouettes : SilhouettePipeline, optional, already fitted (then no background frames are rendered and
+        ``combine`` and ``n_backgrounds`` are not used)
+    progress : callable, called with the frame index after each frame
+    on_image : callable, called with each VoxelImage as it is carved
+
+    Returns
+    -------
+    PipelineResult
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    qs = np.atleast_2d(np.asarray(qs, dtype=np.float64))
+    timings = {"fit": 0.0, "render": 0.0, "silhouettes": 0.0, "carving": 0.0}
+    t0 = time.perf_counter()
+    sil = silhouettes or SilhouettePipeline(combine=combine).fit(*rig.backgrounds(rng, n_backgrounds))
+    carver = VoxelCarver(rig.rig, rig.bounds, voxel_size, cleanup="largest")
+    timings["fit"] = time.perf_counter() - t0
+    images, first_frame, first_masks = [], None, None
+    for k, q in enumerate(qs):
+        t0 = time.perf_counter()
+        frame = rig.render_frame(hand, q, rng)
+        t1 = time.perf_counter()
+        masks = sil.masks(frame.color, frame.thermal)
+        t2 = time.perf_counter()
+        image = carver.carve(masks)
+        t3 = time.perf_counter()
+        timings["render"] += t1 - t0
+        timings["silhouettes"] += t2 - t1
+        timings["carving"] += t3 - t2
+        if k == 0:
+            first_frame, first_masks = frame, masks
+        images.append(image)
+        if on_image is not None:
+            on_image(image)
+        if progress is not None:
+            progress(k)
+    logger.info("pipeline over %d frames: %s", len(qs),
+                ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()))
+    return PipelineResult(images=images, truth_q=qs, first_frame=first_frame, first_masks=first_masks,
+                          timings=timings, carver=carver)
