@@ -133,7 +133,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         "seconds per frame: " + ", ".join(f"{k} {v:.3f}" for k, v in per_frame.items())
         + f", tracking {float(np.mean(track.seconds)):.3f}",
     ]
-    with tqdm(total=1, desc="figures", **bar_kw) as bar:
+    with tqdm(total=1, desc="figures", **{**bar_kw, "unit": "report"}) as bar:
         figures = make_report_figures(hand, track, out / "figures", truth=truth, sequence=images)
         bar.update(1)
     wall = time.perf_counter() - t_start

@@ -60,7 +60,9 @@ def test_render_shapes_and_dtypes(hand, rig, poses, frame):
     assert len(bg_color) == len(bg_thermal) == 4
     assert bg_color[0].shape == (3, 480, 640, 3) and bg_color[0].dtype == np.uint8
     assert bg_thermal[0].shape == (3, 480, 640)
-    assert 19.5 < float(bg_thermal[0].min()) and float(bg_thermal[0].max()) < 22.5
+    scene = bg_thermal[0][:, ~rig.warm_masks[0]]
+    assert 19.5 < float(scene.min()) and float(scene.max()) < 22.5
+    assert 26.5 < float(np.median(bg_thermal[0][:, rig.warm_masks[0]])) < 27.5  # the mug
     # the hand is in the skin window in every camera (before the gain jump)
     for t, m, g in zip(frame.thermal, frame.hand_masks, frame.gains, strict=True):
         skin = t[m] / g
@@ -121,16 +123,20 @@ def test_ray_casting_matches_the_solids():
     assert np.allclose(np.linalg.norm(p @ axes / semi, axis=1), 1.0, atol=1e-9)
 
 
-def test_silhouettes_cover_the_hand_and_not_its_shadow(silhouettes, frame):
+def test_silhouettes_cover_the_hand_and_not_its_shadow(rig, silhouettes, frame):
     masks, color_masks, thermal_masks = silhouettes.masks(frame.color, frame.thermal, details=True)
-    for c, (m, cm, tm, true, shadow) in enumerate(zip(masks, color_masks, thermal_masks, frame.hand_masks,
-                                                       frame.shadow_masks, strict=True)):
+    for c, (m, cm, tm, true, shadow, warm) in enumerate(zip(masks, color_masks, thermal_masks, frame.hand_masks,
+                                                             frame.shadow_masks, rig.warm_masks, strict=True)):
+        assert np.count_nonzero(warm) > 1000
         iou = mask_iou(m, true)
         color_iou = mask_iou(clean_mask(cm, opening=3, min_area=300, closing=5), true)  # each modality alone
         print(f"camera {c + 1}: IoU combined {iou:.3f}, color (raw {mask_iou(cm, true):.3f}) cleaned "
               f"{color_iou:.3f}, thermal {mask_iou(tm, true):.3f}")
         assert iou > 0.95
-        assert color_iou > 0.9 and mask_iou(tm, true) > 0.95
+        assert color_iou > 0.9
+        assert np.mean(tm[true]) > 0.99 and mask_iou(tm & ~warm, true & ~warm) > 0.95  # thermal: the hand and the mug
+        mug = warm & ~true  # where the mug is not behind the hand
+        assert np.mean(tm[mug]) > 0.95 and np.mean(cm[mug]) < 0.01 and np.mean(m[mug]) < 0.005
         labels = silhouettes.color_[c].classify(frame.color[c])
         shade = labels[shadow]
         assert np.mean(shade == Label.SHADOW) > 0.9  # the cast shadow reads as shadow ...
@@ -150,9 +156,10 @@ def test_thermal_gain_jumps_are_compensated(hand, poses):
         m = float(f.gains[0])
         gains.append(m)
         assert model.estimate_gain(f.thermal[0]) == pytest.approx(m, rel=2e-3)
-        assert mask_iou(model.segment(f.thermal[0]), f.hand_masks[0]) > 0.97
+        scene = ~rig.warm_masks[0]
+        assert mask_iou(model.segment(f.thermal[0]) & scene, f.hand_masks[0] & scene) > 0.97
         if abs(m - 1.0) > 0.05:
-            assert mask_iou(plain.segment(f.thermal[0]), f.hand_masks[0]) < 0.5
+            assert mask_iou(plain.segment(f.thermal[0]) & scene, f.hand_masks[0] & scene) < 0.5
     assert all(0.8 <= g <= 1.2 for g in gains) and np.ptp(gains) > 0
 
 
@@ -167,6 +174,19 @@ def test_carved_hull_against_the_rendered_solid(hand, rig, poses, silhouettes, f
           f"{len(image)} voxels vs {np.count_nonzero(solid)}")
     assert iou > 0.6
     assert inside > 0.97  # a visual hull contains its object (up to the pixel and voxel discretisation)
+
+
+def test_and_keeps_the_warm_object_out_of_the_hull(rig, silhouettes, frame):
+    carver = VoxelCarver(rig.rig, rig.bounds, 0.0025)
+    either = SilhouettePipeline(combine="or")
+    either.color_, either.thermal_ = silhouettes.color_, silhouettes.thermal_
+    x, y, r, height, _ = rig.warm_object
+    for model, ghosts in ((silhouettes, False), (either, True)):
+        points = carver.carve(model.masks(frame.color, frame.thermal)).points
+        at_mug = np.count_nonzero((np.hypot(points[:, 0] - x, points[:, 1] - y) < r + 0.005)
+                                  & (points[:, 2] < height + 0.005))
+        print(f"combine={model.combine}: {len(points)} voxels, {at_mug} of them at the warm mug")
+        assert (at_mug > 5000) if ghosts else (at_mug == 0)
 
 
 def test_pipeline_and_tracking_smoke(hand, rig, poses, silhouettes):
