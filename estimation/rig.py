@@ -10,9 +10,9 @@ shape it does not share (rounder, thinner fingers, a smooth palm, no carpal cyli
 :class:`SyntheticRig` places four 640 x 480 cameras (each from :func:`estimation.cameras.ring_rig`, 60 cm from
 the centre of a 30 cm workspace over a table plane ``z = 0``): one nearly overhead and three low around the
 hand, the layout that carved the tightest hulls of those tried; the hand is placed palm down about 10 cm above
-the table (:meth:`SyntheticRig.place`). Each camera has a co-registered thermal channel (the same calibration, as behind
-a beam splitter), so per camera a color and a thermal frame see the same rays and their silhouettes can be
-combined pixel by pixel. Rendering, all vectorised:
+the table (:meth:`SyntheticRig.place`). Each camera has a co-registered thermal channel (the same
+calibration, as behind a beam splitter), so per camera a color and a thermal frame see the same rays and their
+silhouettes can be combined pixel by pixel. Rendering, all vectorised:
 
 - **silhouettes** exactly: every primitive is convex, so its image is the convex hull of the projections of
   its surface (sampled at 1 % of a radius), filled with :func:`cv2.fillConvexPoly`; primitives are painted
@@ -26,8 +26,8 @@ combined pixel by pixel. Rendering, all vectorised:
 - **a warm object**: a mug at skin temperature on the table, static (the color model learns it as
   background) but inside the thermal skin window;
 - **thermal**: a structured 20-22 C background, the hand at 26.6-27.4 C (inside the paper's 26-28 C skin
-  window), noise, and on some frames an automatic-gain jump ``I_t = m I_0`` with ``m`` uniform in
-  ``[0.8, 1.2]`` applied to the whole frame.
+  window), a 0.7 pixel blur of the optics, noise, and on some frames an automatic-gain jump
+  ``I_t = m I_0`` with ``m`` uniform in ``[0.8, 1.2]`` applied to the whole frame.
 
 :func:`run_pipeline` is the whole front end on these frames: Horprasert color silhouettes and gain-compensated
 thermal silhouettes per camera, combined (AND by default, see :class:`SilhouettePipeline`), cleaned, and
@@ -304,6 +304,9 @@ class SyntheticRig:
     shadow_factor : float, brightness of the table in the cast shadow
     color_noise : float, intensity levels, std of the per-frame Gaussian sensor noise
     thermal_noise : float, degrees C
+    thermal_blur : float, pixels, std of the thermal optics' Gaussian blur (0: sharp). The skin window then
+        drops edge pixels that are less than ~80 % hand, so thermal silhouettes are a fraction of a pixel
+        smaller than the hand's image
     gain_jump_probability : float, chance per camera and frame of an automatic-gain jump
     gain_range : (float, float), the jump's ``m`` is uniform in this range
     skin_rgb : (3,) float, the hand's albedo in intensity levels (channel order as the frames)
@@ -324,7 +327,8 @@ class SyntheticRig:
                  fov_deg: float = 50.0, radius: float = 0.6, elevation_deg=None, azimuth_deg=None,
                  workspace: float = 0.30,
                  hand_height: float = 0.10, light=(0.35, 0.2, -1.0), shadow_factor: float = 0.6,
-                 color_noise: float = 2.0, thermal_noise: float = 0.08, gain_jump_probability: float = 0.3,
+                 color_noise: float = 2.0, thermal_noise: float = 0.08, thermal_blur: float = 0.7,
+                 gain_jump_probability: float = 0.3,
                  gain_range=(0.8, 1.2), skin_rgb=(222.0, 170.0, 140.0),
                  warm_object=(0.0, -0.12, 0.03, 0.08, 27.0), surface: dict | None = None):
         if not 0.0 < shadow_factor < 1.0:
@@ -371,6 +375,9 @@ class SyntheticRig:
                 raise ValueError("warm_object must be (x, y, radius, height, celsius) with positive radius and "
                                  f"height, or None, got {warm_object}")
         self.warm_object = warm_object
+        if not thermal_blur >= 0:
+            raise ValueError(f"thermal_blur must be >= 0 pixels, got {thermal_blur}")
+        self.thermal_blur = float(thermal_blur)
         self._surface_kw = dict(surface or {})
         self._surfaces: dict[int, tuple[HandModel, HandSurface]] = {}
         rng = np.random.default_rng(self.seed)
@@ -424,7 +431,10 @@ class SyntheticRig:
                 rgb[warm] = np.array([150.0, 170.0, 210.0]) * shade[:, None] + rng.uniform(-8, 8, (len(shade), 3))
                 therm[warm] = self.warm_object[4] + rng.normal(0.0, 0.05, size=len(shade))
             self._bg_color.append(np.clip(rgb, 15, 235).reshape(h, w, 3).astype(np.float32))
-            self._bg_thermal.append(therm.reshape(h, w).astype(np.float32))
+            therm = therm.reshape(h, w).astype(np.float32)
+            if self.thermal_blur > 0:
+                therm = cv2.GaussianBlur(therm, (0, 0), self.thermal_blur)
+            self._bg_thermal.append(therm)
             self._table.append((table & ~warm).reshape(h, w))
             self._warm.append(warm.reshape(h, w))
 
@@ -556,7 +566,12 @@ class SyntheticRig:
             color.append(np.clip(img, 0, 255).astype(np.uint8))
             # thermal frame
             therm = self._bg_thermal[c].copy().ravel()
-            therm[flat] = temps[prim]
+            if self.thermal_blur > 0:  # the optics of a thermal camera: edge pixels mix skin and background
+                delta = np.zeros(h * w, dtype=np.float32)
+                delta[flat] = temps[prim] - therm[flat]
+                therm += cv2.GaussianBlur(delta.reshape(h, w), (0, 0), self.thermal_blur).ravel()
+            else:
+                therm[flat] = temps[prim]
             therm = therm.reshape(h, w) + self.thermal_noise * self._noise_block(rng, h * w).reshape(h, w)
             g = 1.0
             if rng.random() < self.gain_jump_probability:
@@ -610,8 +625,11 @@ class SilhouettePipeline:
         window - is not removed by carving either: with OR, the rig's warm object is carved into ~15 000 ghost
         voxels beside the hand; with AND, none. What AND loses - pixels one modality misses, such as holes
         where the background happens to match the skin's chromaticity - are scattered pixels that
-        :func:`~estimation.silhouettes.clean_mask` closes (measured: combined masks IoU 0.99+ against the true
-        hand images). ``"or"`` suits a rig where one modality may fail outright (a color camera in the dark).
+        :func:`~estimation.silhouettes.clean_mask` closes, and the thermal optics' blur at the outline: the
+        combined mask follows the thermal edge, about half a pixel inside the hand's image (measured at the
+        open pose: IoU 0.93-0.95 against the true hand images, 0.995 for cleaned color alone). That makes the
+        hull tighter (IoU 0.82 against the rendered solid instead of 0.76), keeping 98 % of the solid. ``"or"``
+        suits a rig where one modality may fail outright (a color camera in the dark).
     detection_rate, min_brightness : Horprasert parameters (:class:`~estimation.silhouettes.HorprasertModel`)
     window : (float, float), the thermal skin window, degrees C
     clean : dict or None, keywords of :func:`~estimation.silhouettes.clean_mask` for the combined mask;

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -60,12 +61,14 @@ def test_render_shapes_and_dtypes(hand, rig, poses, frame):
     assert len(bg_color) == len(bg_thermal) == 4
     assert bg_color[0].shape == (3, 480, 640, 3) and bg_color[0].dtype == np.uint8
     assert bg_thermal[0].shape == (3, 480, 640)
-    scene = bg_thermal[0][:, ~rig.warm_masks[0]]
+    near_mug = cv2.dilate(rig.warm_masks[0].astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    scene = bg_thermal[0][:, ~near_mug]
     assert 19.5 < float(scene.min()) and float(scene.max()) < 22.5
     assert 26.5 < float(np.median(bg_thermal[0][:, rig.warm_masks[0]])) < 27.5  # the mug
     # the hand is in the skin window in every camera (before the gain jump)
     for t, m, g in zip(frame.thermal, frame.hand_masks, frame.gains, strict=True):
-        skin = t[m] / g
+        inner = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # away from the blurred edge
+        skin = t[inner] / g
         assert 26.0 < float(np.percentile(skin, 0.1)) and float(np.percentile(skin, 99.9)) < 28.0
 
 
@@ -132,9 +135,9 @@ def test_silhouettes_cover_the_hand_and_not_its_shadow(rig, silhouettes, frame):
         color_iou = mask_iou(clean_mask(cm, opening=3, min_area=300, closing=5), true)  # each modality alone
         print(f"camera {c + 1}: IoU combined {iou:.3f}, color (raw {mask_iou(cm, true):.3f}) cleaned "
               f"{color_iou:.3f}, thermal {mask_iou(tm, true):.3f}")
-        assert iou > 0.95
-        assert color_iou > 0.9
-        assert np.mean(tm[true]) > 0.99 and mask_iou(tm & ~warm, true & ~warm) > 0.95  # thermal: the hand and the mug
+        assert iou > 0.92  # the thermal optics' blur takes about half a pixel off the outline
+        assert color_iou > 0.95
+        assert np.mean(tm[true]) > 0.9 and mask_iou(tm & ~warm, true & ~warm) > 0.92  # thermal: the hand and the mug
         mug = warm & ~true  # where the mug is not behind the hand
         assert np.mean(tm[mug]) > 0.95 and np.mean(cm[mug]) < 0.01 and np.mean(m[mug]) < 0.005
         labels = silhouettes.color_[c].classify(frame.color[c])
@@ -157,7 +160,7 @@ def test_thermal_gain_jumps_are_compensated(hand, poses):
         gains.append(m)
         assert model.estimate_gain(f.thermal[0]) == pytest.approx(m, rel=2e-3)
         scene = ~rig.warm_masks[0]
-        assert mask_iou(model.segment(f.thermal[0]) & scene, f.hand_masks[0] & scene) > 0.97
+        assert mask_iou(model.segment(f.thermal[0]) & scene, f.hand_masks[0] & scene) > 0.93
         if abs(m - 1.0) > 0.05:
             assert mask_iou(plain.segment(f.thermal[0]) & scene, f.hand_masks[0] & scene) < 0.5
     assert all(0.8 <= g <= 1.2 for g in gains) and np.ptp(gains) > 0
@@ -172,8 +175,8 @@ def test_carved_hull_against_the_rendered_solid(hand, rig, poses, silhouettes, f
     inside = inter / np.count_nonzero(solid)
     print(f"carved hull vs rendered solid: IoU {iou:.3f}, {inside:.3f} of the solid inside the hull, "
           f"{len(image)} voxels vs {np.count_nonzero(solid)}")
-    assert iou > 0.6
-    assert inside > 0.97  # a visual hull contains its object (up to the pixel and voxel discretisation)
+    assert iou > 0.7
+    assert inside > 0.95  # a visual hull contains its object (up to the blurred thermal outline and the voxels)
 
 
 def test_and_keeps_the_warm_object_out_of_the_hull(rig, silhouettes, frame):
