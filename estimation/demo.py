@@ -46,8 +46,9 @@ def _capture_mosaic(color, masks, truth_masks, scale: float = 0.5) -> np.ndarray
 
 #: Prior of the ECM's uniform outlier component in the demo's tracker. A visual hull from four views holds
 #: phantom volume the hand does not (between curled fingers and under the palm); without the outlier component
-#: the mixture stretches over it. Measured on the default 40-frame demo: RMS centroid distance 11.7 mm and 21
-#: lost frames with 0 (the ECM's default), 3.1 mm / 7 lost with 0.1, 2.5 mm / 5 lost with 0.2.
+#: the mixture stretches over it. Measured on the default 40-frame demo: RMS centroid distance 13.1 mm and 22
+#: lost frames with 0 (the ECM's default), 2.3 mm and 5 lost with 0.2 (0.1 and 0.3, measured on sharp thermal
+#: frames: 3.1 mm / 7 lost and 2.35 mm / 5 lost).
 OUTLIER_WEIGHT = 0.2
 
 
