@@ -12,7 +12,8 @@ The report folder holds ``sequence/`` (the carved voxels, ``truth.npz`` and ``me
 that ``handpose track`` reads), ``poses.npz`` (the tracking result), ``poses.csv`` (joint trajectory for
 simulators), ``accuracy.txt`` / ``accuracy.json`` (Table 1 layout against ground truth, plus the pipeline's
 timings and the carved hull's IoU against the rendered solid), ``capture.png`` (the first frame's four color
-views and their silhouettes) and ``figures/`` (figures like the paper's fig. 3, 6 and 7, and the joint angles).
+and thermal views and their silhouettes) and ``figures/`` (figures like the paper's fig. 3, 6 and 7, and the
+joint angles).
 """
 
 from __future__ import annotations
@@ -31,17 +32,20 @@ __all__ = ["OUTLIER_WEIGHT", "run_demo"]
 log = logging.getLogger(__name__)
 
 
-def _capture_mosaic(color, masks, truth_masks, scale: float = 0.5) -> np.ndarray:
-    """Top row the color views, bottom row their silhouettes (white) with the true outline (red), BGR uint8."""
-    top, bottom = [], []
-    for img, mask, true in zip(color, masks, truth_masks, strict=True):
+def _capture_mosaic(color, thermal, masks, truth_masks, scale: float = 0.5) -> np.ndarray:
+    """One column per camera: the color view, the thermal view (18-30 C, inferno), and the combined silhouette
+    (white) with the true outline of the hand (red). BGR uint8."""
+    rows: list[list[np.ndarray]] = [[], [], []]
+    for img, therm, mask, true in zip(color, thermal, masks, truth_masks, strict=True):
+        size = (int(img.shape[1] * scale), int(img.shape[0] * scale))
+        grey = np.clip((np.asarray(therm, dtype=np.float32) - 18.0) / 12.0 * 255.0, 0, 255).astype(np.uint8)
         sil = np.repeat((np.asarray(mask, dtype=np.uint8) * 200)[..., None], 3, axis=2)
         contours, _ = cv2.findContours(np.asarray(true, dtype=np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(sil, contours, -1, (0, 0, 255), 1)
-        size = (int(img.shape[1] * scale), int(img.shape[0] * scale))
-        top.append(cv2.resize(np.ascontiguousarray(img[..., ::-1]), size, interpolation=cv2.INTER_AREA))
-        bottom.append(cv2.resize(sil, size, interpolation=cv2.INTER_AREA))
-    return np.concatenate([np.concatenate(top, axis=1), np.concatenate(bottom, axis=1)], axis=0)
+        for row, view in zip(rows, (np.ascontiguousarray(img[..., ::-1]), cv2.applyColorMap(grey, cv2.COLORMAP_INFERNO),
+                                    sil), strict=True):
+            row.append(cv2.resize(view, size, interpolation=cv2.INTER_AREA))
+    return np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
 
 
 #: Prior of the ECM's uniform outlier component in the demo's tracker. A visual hull from four views holds
@@ -115,7 +119,8 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
             writer.write_frame(k, image)
         writer.write_truth(truth)
     cv2.imwrite(str(out / "capture.png"),
-                _capture_mosaic(result.first_frame.color, result.first_masks, result.first_frame.hand_masks))
+                _capture_mosaic(result.first_frame.color, result.first_frame.thermal, result.first_masks,
+                                result.first_frame.hand_masks))
 
     with tqdm(total=frames, desc="tracking", **bar_kw) as bar:
         track = Tracker(hand, ECM(hand, outlier_weight=outlier_weight)).track(images, qs[0],
