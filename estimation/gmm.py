@@ -64,14 +64,19 @@ def log_densities(points: np.ndarray, means: np.ndarray, covariances: np.ndarray
 
 
 def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarray, variances: np.ndarray,
-                      beta: float = 6.0) -> np.ndarray:
-    """Log-densities (N, K) of "soft boxes": generalised normals of shape ``beta`` along each component axis.
+                      beta: float = 6.0, *, round_sections: bool = True) -> np.ndarray:
+    """Log-densities (N, K) of "soft solids": generalised normals of shape ``beta`` with each solid's extent.
 
-    ``p(x) = prod_k exp(-|t_k / h_k|^beta) / (2 h_k Gamma(1 + 1/beta))`` with ``t = R^T (x - mu)`` and half-widths
-    ``h_k = sqrt(3 lambda_k)`` (a uniform density on ``[-h, h]`` has variance ``h^2 / 3``), so each component has
-    the second moments' extent of its solid but nearly flat inside and a sharp edge: beta = 2 is a Gaussian of
-    1.5 times the variance, beta -> infinity the uniform box. Used for the membership weights only: near a joint
-    the voxels then go to the segment whose solid holds them, not half to each as with two Gaussian tails.
+    A component whose two smallest variances are equal (a segment cylinder) is a soft cylinder,
+    ``exp(-|t_a / h|^beta - (rho / r)^beta)`` with the axial coordinate ``t_a``, half-length ``h = sqrt(3
+    lambda_a)`` (a uniform density on ``[-h, h]`` has variance ``h^2 / 3``), the radial distance ``rho`` and
+    radius ``r = 2 sqrt(lambda_r)`` (a uniform disc of radius r has variance ``r^2 / 4`` across). Any other
+    component (the palm, the wrist) is a soft box, ``prod_k exp(-|t_k / h_k|^beta)`` with ``h_k = sqrt(3
+    lambda_k)``. ``t = R^T (x - mu)``. So each component has its solid's extent, nearly flat inside with a sharp
+    edge: beta = 2 is Gaussian-like, beta -> infinity the uniform solid. Used for the membership weights only:
+    near a joint the voxels then go to the segment whose solid holds them, not half to each as with two Gaussian
+    tails. ``round_sections=False`` makes every component a box (a cylinder's square section then has the
+    half-width ``0.87 r``).
 
     Parameters
     ----------
@@ -81,20 +86,41 @@ def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarr
     from scipy.special import gammaln
 
     K = len(means)
-    h = np.sqrt(3.0 * variances)  # (K, 3)
-    # t_k / h_k for every voxel and component axis in one product: columns (s, k) of R_s e_k / h_sk.
-    A = (rotations / h[:, None, :]).transpose(1, 0, 2).reshape(3, 3 * K)
+    variances = np.asarray(variances, float)
+    scale = np.sqrt(3.0 * variances)  # (K, 3) box half-widths
+    # Group the three axes of each component: a cylinder's two equal radial axes form one group.
+    groups = []  # (component, axes, kind)
+    for s in range(K):
+        v = variances[s]
+        order = np.argsort(v)
+        if round_sections and np.isclose(v[order[0]], v[order[1]], rtol=1e-6) and v[order[2]] > v[order[1]] * 1.01:
+            radial = [int(order[0]), int(order[1])]
+            scale[s, radial] = 2.0 * np.sqrt(v[radial])
+            groups += [(s, [int(order[2])], "axis"), (s, radial, "disc")]
+        else:
+            groups += [(s, [k], "axis") for k in range(3)]
+    # t_k / scale_k for every voxel and component axis in one product: columns (s, k) of R_s e_k / scale_sk.
+    A = (rotations / scale[:, None, :]).transpose(1, 0, 2).reshape(3, 3 * K)
     T = points @ A
-    T -= np.einsum("sj,sjk->sk", means, rotations / h[:, None, :]).reshape(-1)
-    if float(beta) == 4.0:  # the default: two in-place squarings beat a general power several times over
-        np.multiply(T, T, out=T)
-        np.multiply(T, T, out=T)
+    T -= np.einsum("sj,sjk->sk", means, rotations / scale[:, None, :]).reshape(-1)
+    np.multiply(T, T, out=T)  # squares
+    G = np.zeros((3 * K, len(groups)))  # sums the squares of each group's axes
+    H = np.zeros((len(groups), K))  # sums the groups of each component
+    log_norm = np.zeros(K)
+    for g, (s, axes, kind) in enumerate(groups):
+        G[[3 * s + k for k in axes], g] = 1.0
+        H[g, s] = 1.0
+        if kind == "axis":
+            log_norm[s] -= np.log(2.0 * scale[s, axes[0]]) + gammaln(1.0 + 1.0 / beta)
+        else:  # integral of exp(-(rho/r)^beta) over the plane: pi r^2 Gamma(1 + 2/beta)
+            log_norm[s] -= np.log(np.pi * scale[s, axes[0]] ** 2) + gammaln(1.0 + 2.0 / beta)
+    # Matrix products sum over the short axes (much faster than reductions); (sum of squares)^(beta/2) per group.
+    S = T @ G
+    if float(beta) == 4.0:  # the default: a squaring beats a general power several times over
+        np.multiply(S, S, out=S)
     else:
-        np.abs(T, out=T)
-        np.power(T, beta, out=T)
-    log_norm = -np.sum(np.log(2.0 * h) + gammaln(1.0 + 1.0 / beta), axis=1)  # (K,)
-    # Sum over each component's three axes as a matrix product (much faster than a reduction over a short axis).
-    out = T @ np.kron(np.eye(K), np.ones((3, 1)))
+        np.power(S, beta / 2.0, out=S)
+    out = S @ H
     out *= -1.0
     out += log_norm
     return out

@@ -97,3 +97,18 @@ def test_paper_orientation_step_ascends_and_finds_the_scatter_axes():
     assert abs(axis @ R_true[0][:, 0]) > np.cos(np.radians(1.0))
     assert 1 <= iters[0] <= 50
     del rng
+
+
+@pytest.mark.parametrize("variances", [[4e-4, 2.5e-5, 2.5e-5], [3e-4, 5e-4, 3e-5]])  # a cylinder, a box
+def test_soft_solid_densities_integrate_to_one(variances):
+    from estimation.gmm import box_log_densities
+
+    lam = np.array([variances])
+    R = euler_to_matrix(np.array([[0.3, -0.2, 0.7]]))
+    mu = np.array([[0.1, -0.05, 0.2]])
+    step = 0.0008
+    axis = np.arange(-0.06, 0.06 + step / 2, step)
+    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3) + mu
+    for beta in (4.0, 6.0):
+        total = np.exp(box_log_densities(grid, mu, R, lam, beta)).sum() * step**3
+        assert total == pytest.approx(1.0, abs=0.01)
