@@ -242,6 +242,7 @@ class ECM:
         if wrist_weight and membership != "box":
             raise ValueError("the wrist component needs membership='box'")
         self.wrist_weight = float(wrist_weight)
+        self._lam_with_wrist = np.vstack([self.lam, self._wrist_var])
         if estimate_scale is None:
             estimate_scale = method == "joint"
         if estimate_scale and method != "joint":
@@ -340,10 +341,9 @@ class ECM:
             if self.membership == "box":
                 if self.wrist_weight > 0:  # a 17th, membership-only component for the wrist and forearm
                     means, R, cov, log_w = self._with_wrist(means, R, cov, log_w, scale)
-                    log_dens = box_log_densities(points, means, R, np.vstack([lam, self._wrist_var * scale**2]),
-                                                 self.box_beta)
+                    log_dens = box_log_densities(points, means, R, self._lam_with_wrist, self.box_beta, size=scale)
                 else:
-                    log_dens = box_log_densities(points, means, R, lam, self.box_beta)
+                    log_dens = box_log_densities(points, means, R, self.lam, self.box_beta, size=scale)
             E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
                        outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref,
                        log_dens=log_dens)

@@ -63,8 +63,49 @@ def log_densities(points: np.ndarray, means: np.ndarray, covariances: np.ndarray
     return quadratic_features(points - ref) @ W
 
 
+_LAYOUTS: dict = {}
+
+
+def _solid_layout(variances: np.ndarray, beta: float, round_sections: bool):
+    """Per-axis scales (K, 3), the group-sum matrices G (3K, n) and H (n, K), and log-normalisers (K,) of the
+    soft solids of :func:`box_log_densities`; cached, since a fit calls it with the same variances every time."""
+    key = (variances.tobytes(), variances.shape, beta, round_sections)
+    cached = _LAYOUTS.get(key)
+    if cached is not None:
+        return cached
+    from scipy.special import gammaln
+
+    K = len(variances)
+    scale = np.sqrt(3.0 * variances)  # (K, 3) box half-widths
+    # Group the three axes of each component: a cylinder's two equal radial axes form one group.
+    groups = []  # (component, axes, kind)
+    for s in range(K):
+        v = variances[s]
+        order = np.argsort(v)
+        if round_sections and np.isclose(v[order[0]], v[order[1]], rtol=1e-6) and v[order[2]] > v[order[1]] * 1.01:
+            radial = [int(order[0]), int(order[1])]
+            scale[s, radial] = 2.0 * np.sqrt(v[radial])
+            groups += [(s, [int(order[2])], "axis"), (s, radial, "disc")]
+        else:
+            groups += [(s, [k], "axis") for k in range(3)]
+    G = np.zeros((3 * K, len(groups)))  # sums the squares of each group's axes
+    H = np.zeros((len(groups), K))  # sums the groups of each component
+    log_norm = np.zeros(K)
+    for g, (s, axes, kind) in enumerate(groups):
+        G[[3 * s + k for k in axes], g] = 1.0
+        H[g, s] = 1.0
+        if kind == "axis":
+            log_norm[s] -= np.log(2.0 * scale[s, axes[0]]) + gammaln(1.0 + 1.0 / beta)
+        else:  # integral of exp(-(rho/r)^beta) over the plane: pi r^2 Gamma(1 + 2/beta)
+            log_norm[s] -= np.log(np.pi * scale[s, axes[0]] ** 2) + gammaln(1.0 + 2.0 / beta)
+    if len(_LAYOUTS) > 64:  # a few hand models at most; keep the cache small all the same
+        _LAYOUTS.clear()
+    _LAYOUTS[key] = (scale, G, H, log_norm)
+    return _LAYOUTS[key]
+
+
 def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarray, variances: np.ndarray,
-                      beta: float = 6.0, *, round_sections: bool = True) -> np.ndarray:
+                      beta: float = 6.0, *, round_sections: bool = True, size: float = 1.0) -> np.ndarray:
     """Log-densities (N, K) of "soft solids": generalised normals of shape ``beta`` with each solid's extent.
 
     A component whose two smallest variances are equal (a segment cylinder) is a soft cylinder,
@@ -82,38 +123,20 @@ def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarr
     ----------
     points : (N, 3), means : (K, 3), rotations : (K, 3, 3), variances : (K, 3) the Lambda diagonals
     beta : float > 0
+    size : float
+        Every solid scaled by this (variances times ``size**2``); the layout of the solids, computed once per set of
+        variances and cached, is shared by all sizes.
     """
-    from scipy.special import gammaln
-
     K = len(means)
-    variances = np.asarray(variances, float)
-    scale = np.sqrt(3.0 * variances)  # (K, 3) box half-widths
-    # Group the three axes of each component: a cylinder's two equal radial axes form one group.
-    groups = []  # (component, axes, kind)
-    for s in range(K):
-        v = variances[s]
-        order = np.argsort(v)
-        if round_sections and np.isclose(v[order[0]], v[order[1]], rtol=1e-6) and v[order[2]] > v[order[1]] * 1.01:
-            radial = [int(order[0]), int(order[1])]
-            scale[s, radial] = 2.0 * np.sqrt(v[radial])
-            groups += [(s, [int(order[2])], "axis"), (s, radial, "disc")]
-        else:
-            groups += [(s, [k], "axis") for k in range(3)]
+    scale, G, H, log_norm = _solid_layout(np.asarray(variances, float), float(beta), bool(round_sections))
+    if size != 1.0:
+        scale = scale * size
+        log_norm = log_norm - 3.0 * np.log(size)
     # t_k / scale_k for every voxel and component axis in one product: columns (s, k) of R_s e_k / scale_sk.
     A = (rotations / scale[:, None, :]).transpose(1, 0, 2).reshape(3, 3 * K)
     T = points @ A
     T -= np.einsum("sj,sjk->sk", means, rotations / scale[:, None, :]).reshape(-1)
     np.multiply(T, T, out=T)  # squares
-    G = np.zeros((3 * K, len(groups)))  # sums the squares of each group's axes
-    H = np.zeros((len(groups), K))  # sums the groups of each component
-    log_norm = np.zeros(K)
-    for g, (s, axes, kind) in enumerate(groups):
-        G[[3 * s + k for k in axes], g] = 1.0
-        H[g, s] = 1.0
-        if kind == "axis":
-            log_norm[s] -= np.log(2.0 * scale[s, axes[0]]) + gammaln(1.0 + 1.0 / beta)
-        else:  # integral of exp(-(rho/r)^beta) over the plane: pi r^2 Gamma(1 + 2/beta)
-            log_norm[s] -= np.log(np.pi * scale[s, axes[0]] ** 2) + gammaln(1.0 + 2.0 / beta)
     # Matrix products sum over the short axes (much faster than reductions); (sum of squares)^(beta/2) per group.
     S = T @ G
     if float(beta) == 4.0:  # the default: a squaring beats a general power several times over
