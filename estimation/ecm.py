@@ -171,9 +171,9 @@ class ECM:
         unchanged).
     pose_tol : float, None or "auto", metres
         Joint method: also stop once an M-step moves no centroid (nor, by its rotation, a point 5 cm away) by more
-        than this; it saves the E-steps that would only confirm convergence. "auto": 0.2 mm for the joint
-        method (measured: 30-40% fewer E-steps at 2.5 mm, accuracy within 0.02 mm), None (the paper's likelihood
-        rule alone) for the paper's.
+        than this; it saves the E-steps that would only confirm convergence. "auto": a fiftieth of the voxel size
+        for the joint method (0.12 mm at 6 mm, 0.05 mm at 2.5 mm; measured: at 6 mm 0.1-0.3 mm change nothing, at
+        2.5 mm 0.2 mm costs 0.17 deg on fold), None (the paper's likelihood rule alone) for the paper's.
     scale_from : {"centroids", "likelihood"}
         How the scale is estimated: weighted least squares of the component centroids about the wrist (default;
         measured more robust to ghost voxels on the surface, which widen the segments but barely move their
@@ -269,7 +269,7 @@ class ECM:
         if isinstance(pose_tol, str):
             if pose_tol != "auto":
                 raise ValueError(f"pose_tol must be a number of metres, None or 'auto', got {pose_tol!r}")
-            pose_tol = 2e-4 if method == "joint" else None
+            pose_tol = "voxel" if method == "joint" else None
         self.pose_tol = pose_tol
         self._free = np.ones(hand.nv, bool)
         for name in self.locked_joints:
@@ -306,6 +306,9 @@ class ECM:
 
     def _fit(self, image, q0, q_prior, scale: float) -> FitResult:
         points = _points_of(image)
+        pose_tol = self.pose_tol
+        if pose_tol == "voxel":  # a fiftieth of a voxel (the voxel size of a bare array taken as 6 mm)
+            pose_tol = 0.02 * (image.voxel_size if isinstance(image, VoxelImage) else 0.006)
         q = self.hand.validate(q0).copy()
         q_prior = q if q_prior is None else self.hand.validate(q_prior)
         ref = points.mean(axis=0)
@@ -373,10 +376,10 @@ class ECM:
                 if self.estimate_scale:
                     scale = self._update_scale(q, E)
                 timings["m_step"] += time.perf_counter() - t1
-                if self.pose_tol and self._moved(q_before, q, scale_before, scale) < self.pose_tol:
+                if pose_tol and self._moved(q_before, q, scale_before, scale) < pose_tol:
                     converged = True  # the pose has settled: another E-step would only confirm it
                     break
-        n_iter = max(len(trace) - 1, 0) if not (converged and self.pose_tol) else len(trace)
+        n_iter = max(len(trace) - 1, 0) if not (converged and pose_tol) else len(trace)
         if self.method == "paper" and "projection-failed" not in flags and "nan-likelihood" not in flags:
             q = self.hand.from_maximal(x)
         if not converged:
