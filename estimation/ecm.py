@@ -171,9 +171,10 @@ class ECM:
         unchanged).
     pose_tol : float, None or "auto", metres
         Joint method: also stop once an M-step moves no centroid (nor, by its rotation, a point 5 cm away) by more
-        than this; it saves the E-steps that would only confirm convergence. "auto": a fiftieth of the voxel size
-        for the joint method (0.12 mm at 6 mm, 0.05 mm at 2.5 mm; measured: at 6 mm 0.1-0.3 mm change nothing, at
-        2.5 mm 0.2 mm costs 0.17 deg on fold), None (the paper's likelihood rule alone) for the paper's.
+        than this; it saves the E-steps that would only confirm convergence. "auto": a 25th of the voxel size for
+        the joint method (0.24 mm at 6 mm, 0.1 mm at 2.5 mm; measured: at 6 mm 0.1-0.3 mm change nothing, at
+        2.5 mm 0.2 mm costs 0.13 deg on fold and 0.05 mm gains 0.04 deg for 30% more time), None (the paper's
+        likelihood rule alone) for the paper's.
     scale_from : {"centroids", "likelihood"}
         How the scale is estimated: weighted least squares of the component centroids about the wrist (default;
         measured more robust to ghost voxels on the surface, which widen the segments but barely move their
@@ -307,8 +308,8 @@ class ECM:
     def _fit(self, image, q0, q_prior, scale: float) -> FitResult:
         points = _points_of(image)
         pose_tol = self.pose_tol
-        if pose_tol == "voxel":  # a fiftieth of a voxel (the voxel size of a bare array taken as 6 mm)
-            pose_tol = 0.02 * (image.voxel_size if isinstance(image, VoxelImage) else 0.006)
+        if pose_tol == "voxel":  # a 25th of a voxel (the voxel size of a bare array taken as 6 mm)
+            pose_tol = 0.04 * (image.voxel_size if isinstance(image, VoxelImage) else 0.006)
         q = self.hand.validate(q0).copy()
         q_prior = q if q_prior is None else self.hand.validate(q_prior)
         ref = points.mean(axis=0)
