@@ -314,6 +314,7 @@ class ECM:
         q_prior = q if q_prior is None else self.hand.validate(q_prior)
         ref = points.mean(axis=0)
         features = quadratic_features(points - ref)
+        points32 = (points - ref).astype(np.float32)  # the membership densities' single-precision input
         outlier = None
         if self.outlier_weight > 0:
             box = np.prod(np.ptp(points, axis=0) + 0.02)  # metres^3, 1 cm margin
@@ -345,9 +346,10 @@ class ECM:
             if self.membership == "box":
                 if self.wrist_weight > 0:  # a 17th, membership-only component for the wrist and forearm
                     means, R, cov, log_w = self._with_wrist(means, R, cov, log_w, scale)
-                    log_dens = box_log_densities(points, means, R, self._lam_with_wrist, self.box_beta, size=scale)
+                    log_dens = box_log_densities(points32, means - ref, R, self._lam_with_wrist, self.box_beta,
+                                                 size=scale)
                 else:
-                    log_dens = box_log_densities(points, means, R, self.lam, self.box_beta, size=scale)
+                    log_dens = box_log_densities(points32, means - ref, R, self.lam, self.box_beta, size=scale)
             E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
                        outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref,
                        log_dens=log_dens)

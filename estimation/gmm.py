@@ -122,6 +122,7 @@ def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarr
     Parameters
     ----------
     points : (N, 3), means : (K, 3), rotations : (K, 3, 3), variances : (K, 3) the Lambda diagonals
+        Points given as float32 are taken as already centred (and ``means`` in the same centred frame).
     beta : float > 0
     size : float
         Every solid scaled by this (variances times ``size**2``); the layout of the solids, computed once per set of
@@ -133,17 +134,24 @@ def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarr
         scale = scale * size
         log_norm = log_norm - 3.0 * np.log(size)
     # t_k / scale_k for every voxel and component axis in one product: columns (s, k) of R_s e_k / scale_sk.
+    # In single precision about the voxels' centroid (a micrometre at 10 cm; these densities only share the voxels
+    # out): half the bytes, half the time of the products that dominate the E-step.
     A = (rotations / scale[:, None, :]).transpose(1, 0, 2).reshape(3, 3 * K)
-    T = points @ A
-    T -= np.einsum("sj,sjk->sk", means, rotations / scale[:, None, :]).reshape(-1)
+    if points.dtype == np.float32:  # already centred and cast by the caller, once per fit
+        ref = np.zeros(3)
+    else:
+        ref = points.mean(axis=0)
+        points = (points - ref).astype(np.float32)
+    T = points @ A.astype(np.float32)
+    T -= np.einsum("sj,sjk->sk", means - ref, rotations / scale[:, None, :]).reshape(-1).astype(np.float32)
     np.multiply(T, T, out=T)  # squares
     # Matrix products sum over the short axes (much faster than reductions); (sum of squares)^(beta/2) per group.
-    S = T @ G
+    S = T @ G.astype(np.float32)
     if float(beta) == 4.0:  # the default: a squaring beats a general power several times over
         np.multiply(S, S, out=S)
     else:
         np.power(S, beta / 2.0, out=S)
-    out = S @ H
+    out = (S @ H.astype(np.float32)).astype(np.float64)
     out *= -1.0
     out += log_norm
     return out
