@@ -203,3 +203,35 @@ def test_wrist_component_keeps_the_palm_off_the_forearm(hand):
     err = [np.linalg.norm(f.means[0] - mt[0]) for f in (with_wrist, without)]
     print(f"palm centroid error with the wrist component {1000 * err[0]:.2f} mm, without {1000 * err[1]:.2f} mm")
     assert err[0] < 0.004 and err[0] < 0.5 * err[1]
+
+
+def test_joint_m_step_never_leaves_the_limits(hand):
+    """Voxels of a finger bent past its PIP limit: the fitted PIP stops at the limit, every joint within."""
+    q_true = make_sequence("fold", hand, 200)[60]
+    k = hand.joint_names.index("index_pip_flexion")
+    bent = q_true.copy()
+    bent[hand.joint_index("index_pip_flexion")] = hand.joint_upper[k] + np.radians(25)  # beyond the URDF limit
+    image = voxelize(hand, bent, 0.004)
+    q0 = bent.copy()
+    q0[hand.joint_index("index_pip_flexion")] = hand.joint_upper[k] - np.radians(10)  # a nearby valid start
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = ECM(hand, max_iter=40).fit(image, q0)
+    hand.check_limits(fit.q, tol=1e-12)
+    assert fit.q[hand.joint_index("index_pip_flexion")] == pytest.approx(hand.joint_upper[k], abs=np.radians(1))
+
+
+def test_per_joint_prior_weights_its_joint(hand):
+    ecm = ECM(hand, prior_sigma=0.2, joint_prior_sigma={"thumb_cmc_rotation": 0.02})
+    k = hand.joint_names.index("thumb_cmc_rotation")
+    assert ecm._prior_gain[k] == pytest.approx(10.0)
+    assert np.all(np.delete(ecm._prior_gain, k) == 1.0)
+    q_prior = hand.neutral()
+    q = q_prior.copy()
+    q[hand.joint_index("thumb_cmc_rotation")] += 0.01
+    image = voxelize(hand, q_prior, 0.006)
+    mu, R = hand.segment_frames(q_prior)
+    cov = np.einsum("sij,sj,skj->sik", R, ecm.lam, R)
+    E = e_step(image.points, mu, cov, np.log(ecm.volume_weights))
+    r = ecm._residuals(q, E, np.zeros((16, 3, 3)), False, q_prior)
+    assert r[-len(hand.joint_names) + k] == pytest.approx(0.01 / 0.02)  # (q - q_prior) / 0.02 rad
