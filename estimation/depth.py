@@ -806,7 +806,7 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
     from .ecm import ECM, ConvergenceWarning
 
     points = image.points
-    ecm = ecm or ECM(hand, max_iter=25, outlier_weight=OUTLIER_WEIGHT)
+    ecm = ecm or ECM(hand, max_iter=25, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False)
     centroid = points.mean(axis=0)
     view = centroid / np.linalg.norm(centroid)  # from the camera to the hand
     mu0, _ = hand.segment_frames(hand.neutral())
@@ -901,7 +901,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
     from .ecm import ECM, ConvergenceWarning
 
-    ecm = ecm or ECM(hand, outlier_weight=OUTLIER_WEIGHT)
+    ecm = ecm or ECM(hand, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False)
     qs, ll, iters, resid, secs, bits, conv = [], [], [], [], [], [], []
     for n, k in enumerate(good):
         t0 = time.perf_counter()
