@@ -82,6 +82,11 @@ DEFAULT_FILL_BACK = 0.016
 DEPTH_FLAG_BITS = {"no-hand": 32}
 #: Prior of the estimator's uniform outlier component on depth data (wrist left by the cut, flying pixels).
 OUTLIER_WEIGHT = 0.05
+#: Spread (radians) of the DIP = 2/3 PIP coupling prior on depth data (:class:`estimation.ecm.ECM`
+#: ``dip_coupling``): one view shows the distal segments poorly and, without it, their DIPs stick at the -20 deg
+#: limit. Measured on the SR305 open palm: fingers with PIP and DIP within 15 deg of straight 16% -> 72%
+#: (0.3 rad: 22%, 0.1: 47%), bent sequence PIP median 52 -> 44 deg.
+DIP_COUPLING = 0.05
 
 _DEPTH_SUFFIXES = (".png",)
 
@@ -806,7 +811,8 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
     from .ecm import ECM, ConvergenceWarning
 
     points = image.points
-    ecm = ecm or ECM(hand, max_iter=25, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False)
+    ecm = ecm or ECM(hand, max_iter=25, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False,
+                     dip_coupling=DIP_COUPLING)
     centroid = points.mean(axis=0)
     view = centroid / np.linalg.norm(centroid)  # from the camera to the hand
     mu0, _ = hand.segment_frames(hand.neutral())
@@ -901,7 +907,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
     from .ecm import ECM, ConvergenceWarning
 
-    ecm = ecm or ECM(hand, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False)
+    ecm = ecm or ECM(hand, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False, dip_coupling=DIP_COUPLING)
     qs, ll, iters, resid, secs, bits, conv = [], [], [], [], [], [], []
     for n, k in enumerate(good):
         t0 = time.perf_counter()

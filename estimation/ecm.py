@@ -175,6 +175,13 @@ class ECM:
         the joint method (0.24 mm at 6 mm, 0.1 mm at 2.5 mm; measured: at 6 mm 0.1-0.3 mm change nothing, at
         2.5 mm 0.2 mm costs 0.13 deg on fold and 0.05 mm gains 0.04 deg for 30% more time), None (the paper's
         likelihood rule alone) for the paper's.
+    dip_coupling : float or None, radians
+        Joint method: a prior ``DIP = dip_ratio * PIP`` of this spread on the four fingers, the anatomical coupling
+        of the two joints (the DIP follows about two thirds of the PIP in free motion; Rijpkema and Girard 1991,
+        "Computer animation of knowledge-based human grasping", SIGGRAPH). Off by default: on the synthetic
+        sequences it would earn accuracy for free, and the PIP-DIP stress sequence shows it cannot; it is for
+        data that show the distal segments poorly (single-view depth).
+    dip_ratio : float
     scale_from : {"centroids", "likelihood"}
         How the scale is estimated: weighted least squares of the component centroids about the wrist (default;
         measured more robust to ghost voxels on the surface, which widen the segments but barely move their
@@ -193,7 +200,8 @@ class ECM:
                  prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
                  box_beta: float = 4.0, wrist_weight: float | str = "auto", estimate_scale: bool | None = None,
                  locked_joints: tuple[str, ...] | str = "auto", pose_tol: float | str = "auto",
-                 scale_from: str = "centroids", joint_prior_sigma: dict | str | None = "auto"):
+                 scale_from: str = "centroids", joint_prior_sigma: dict | str | None = "auto",
+                 dip_coupling: float | None = None, dip_ratio: float = 2.0 / 3.0):
         if method not in ("joint", "paper"):
             raise ValueError(f"method must be 'joint' or 'paper', got {method!r}")
         if projection not in ("newton", "ipopt"):
@@ -267,6 +275,16 @@ class ECM:
             inv[hand.joint_names.index(name) if name in hand.joint_names else hand.joint_index(name)] = (
                 (prior_sigma or 1.0) / float(sigma))
         self._prior_gain = inv
+        self.dip_coupling, self.dip_ratio = dip_coupling, float(dip_ratio)
+        self._coupling = None
+        if dip_coupling:
+            fingers = ("index", "middle", "ring", "little")
+            self._coupling = (
+                np.array([hand.joint_index(f"{f}_dip_flexion") for f in fingers]),
+                np.array([hand.joint_index(f"{f}_pip_flexion") for f in fingers]),
+                np.array([hand.velocity_index(f"{f}_dip_flexion") for f in fingers]),
+                np.array([hand.velocity_index(f"{f}_pip_flexion") for f in fingers]),
+            )
         if isinstance(pose_tol, str):
             if pose_tol != "auto":
                 raise ValueError(f"pose_tol must be a number of metres, None or 'auto', got {pose_tol!r}")
@@ -465,6 +483,9 @@ class ECM:
         parts = [r_pos.reshape(-1), r_ori.reshape(-1)]
         if q_prior is not None and self.prior_sigma:
             parts.append(self._prior_gain * (q[self._joint_q] - q_prior[self._joint_q]) / self.prior_sigma)
+        if self._coupling is not None:
+            dip_q, pip_q, _, _ = self._coupling
+            parts.append((q[dip_q] - self.dip_ratio * q[pip_q]) / self.dip_coupling)
         r = np.concatenate(parts)
         if not with_jacobian:
             return r
@@ -484,6 +505,12 @@ class ECM:
             Jp = np.zeros((len(self._joint_v), self.hand.nv))
             Jp[np.arange(len(self._joint_v)), self._joint_v] = self._prior_gain / self.prior_sigma
             blocks.append(Jp)
+        if self._coupling is not None:
+            _, _, dip_v, pip_v = self._coupling
+            Jc = np.zeros((len(dip_v), self.hand.nv))
+            Jc[np.arange(len(dip_v)), dip_v] = 1.0 / self.dip_coupling
+            Jc[np.arange(len(dip_v)), pip_v] = -self.dip_ratio / self.dip_coupling
+            blocks.append(Jc)
         return r, np.vstack(blocks)
 
     def _update_scale(self, q, E) -> float:

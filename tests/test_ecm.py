@@ -235,3 +235,24 @@ def test_per_joint_prior_weights_its_joint(hand):
     E = e_step(image.points, mu, cov, np.log(ecm.volume_weights))
     r = ecm._residuals(q, E, np.zeros((16, 3, 3)), False, q_prior)
     assert r[-len(hand.joint_names) + k] == pytest.approx(0.01 / 0.02)  # (q - q_prior) / 0.02 rad
+
+
+def test_dip_coupling_prior_rows_and_jacobian(hand):
+    rng = np.random.default_rng(21)
+    ecm = ECM(hand, dip_coupling=0.05)
+    q = hand.random_configuration(rng, margin=np.radians(12), position_range=0.05)
+    image = voxelize(hand, q, 0.006)
+    mu, R = hand.segment_frames(q)
+    cov = np.einsum("sij,sj,skj->sik", R, ecm.lam, R)
+    E = e_step(image.points, mu, cov, np.log(ecm.volume_weights))
+    C_half = np.zeros((16, 3, 3))
+    r, J = ecm._residuals(q, E, C_half, True, None)
+    fingers = ("index", "middle", "ring", "little")
+    expected = [(q[hand.joint_index(f"{f}_dip_flexion")] - 2 / 3 * q[hand.joint_index(f"{f}_pip_flexion")]) / 0.05
+                for f in fingers]
+    np.testing.assert_allclose(r[-4:], expected, atol=1e-12)
+    eps = 1e-7
+    fd = np.column_stack([(ecm._residuals(hand.integrate(q, eps * e), E, C_half, False, None)[-4:]
+                           - ecm._residuals(hand.integrate(q, -eps * e), E, C_half, False, None)[-4:]) / (2 * eps)
+                          for e in np.eye(hand.nv)])
+    np.testing.assert_allclose(J[-4:], fd, atol=1e-5)
