@@ -32,7 +32,7 @@ import numpy as np
 from handkin.constraints import Constraints
 from handkin.io import VoxelImage
 from handkin.model import HandModel
-from handkin.rotations import euler_to_matrix, hat
+from handkin.rotations import euler_to_matrix, geodesic_angle, hat
 
 from .gmm import EStep, box_log_densities, e_step, paper_orientation_step, quadratic_features
 from .projection import IpoptProjection, NewtonProjection
@@ -426,7 +426,7 @@ class ECM:
         m1, R1 = self.hand.segment_frames(q1)
         m0 = q0[:3] + s0 * (m0 - q0[:3])
         m1 = q1[:3] + s1 * (m1 - q1[:3])
-        angle = np.arccos(np.clip((np.einsum("sij,sij->s", R0, R1) - 1.0) / 2.0, -1.0, 1.0))
+        angle = geodesic_angle(R0, R1)
         return float(max(np.linalg.norm(m1 - m0, axis=1).max(), 0.05 * angle.max()))
 
     def _with_wrist(self, means, R, cov, log_w, scale: float = 1.0):

@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from handkin.rotations import geodesic_angle, matrix_to_euler
+
 __all__ = [
     "Accuracy",
     "FrameErrors",
@@ -94,7 +96,6 @@ PAPER_TABLE1: dict[str, dict[str, float]] = {
 
 _PAPER_HEADINGS = {"fold": "Fold-Only", "fold-turn": "Fold-and-Turn", "wave": "Wave"}
 _ROTATION_ATOL = 1e-6
-_GIMBAL_EPS = 1e-9
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -118,49 +119,9 @@ def wrap_degrees(angles: np.ndarray | float) -> np.ndarray:
     return angles - 360.0 * np.ceil((angles - 180.0) / 360.0)
 
 
-def euler_zyx(rotations: np.ndarray) -> np.ndarray:
-    """Z-Y-X Euler angles of rotation matrices, ``R = Rz(theta_z) Ry(theta_y) Rx(theta_x)`` (paper eq. 1).
-
-    Parameters
-    ----------
-    rotations : (..., 3, 3) float
-        Rotation matrices.
-
-    Returns
-    -------
-    (..., 3) float, radians
-        ``(theta_x, theta_y, theta_z)`` with theta_x, theta_z in (-pi, pi] and theta_y in [-pi/2, pi/2]. At
-        gimbal lock (``|theta_y| = pi/2``) theta_z is set to 0 and theta_x carries the remaining rotation.
-    """
-    r = np.asarray(rotations, dtype=np.float64)
-    cos_y = np.hypot(r[..., 0, 0], r[..., 1, 0])
-    theta_y = np.arctan2(-r[..., 2, 0], cos_y)
-    locked = cos_y < _GIMBAL_EPS
-    theta_x = np.where(locked, np.arctan2(-r[..., 1, 2], r[..., 1, 1]), np.arctan2(r[..., 2, 1], r[..., 2, 2]))
-    theta_z = np.where(locked, 0.0, np.arctan2(r[..., 1, 0], r[..., 0, 0]))
-    return np.stack([theta_x, theta_y, theta_z], axis=-1)
-
-
-def geodesic_angle(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
-    """Angle of the rotation between two frames, ``arccos((trace(R_a^T R_b) - 1) / 2)``.
-
-    Computed as ``atan2(|vee(D - D^T)| / 2, (trace(D) - 1) / 2)`` with ``D = R_a^T R_b``, which equals the
-    clipped arccos for rotation matrices but keeps full precision near 0 and pi.
-
-    Parameters
-    ----------
-    r_a, r_b : (..., 3, 3) float
-        Rotation matrices (broadcast against each other).
-
-    Returns
-    -------
-    (...) float, radians, in [0, pi]
-    """
-    d = np.einsum("...ji,...jk->...ik", np.asarray(r_a, dtype=np.float64), np.asarray(r_b, dtype=np.float64))
-    cos = 0.5 * (np.trace(d, axis1=-2, axis2=-1) - 1.0)
-    axis = np.stack([d[..., 2, 1] - d[..., 1, 2], d[..., 0, 2] - d[..., 2, 0], d[..., 1, 0] - d[..., 0, 1]], -1)
-    sin = 0.5 * np.linalg.norm(axis, axis=-1)
-    return np.arctan2(sin, np.clip(cos, -1.0, 1.0))
+#: Z-Y-X Euler angles ``(theta_x, theta_y, theta_z)`` of rotation matrices, ``R = Rz Ry Rx`` (paper eq. 1);
+#: the project's one implementation, :func:`handkin.rotations.matrix_to_euler`.
+euler_zyx = matrix_to_euler
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -17,7 +17,6 @@ __all__ = [
     "geodesic_angle",
     "hat",
     "matrix_to_euler",
-    "project_to_rotation",
     "rotvec_to_matrix",
 ]
 
@@ -54,15 +53,15 @@ def euler_to_matrix(theta: np.ndarray) -> np.ndarray:
 def matrix_to_euler(R: np.ndarray) -> np.ndarray:
     """Euler angles ``(theta_x, theta_y, theta_z)`` of rotation matrices, the inverse of :func:`euler_to_matrix`.
 
-    ``theta_y`` is in [-pi/2, pi/2]; at ``theta_y = +-pi/2`` (gimbal lock) ``theta_x`` is set to 0.
+    theta_x, theta_z in (-pi, pi], theta_y in [-pi/2, pi/2] (from ``atan2``, so full precision near +-pi/2). At
+    gimbal lock (``|theta_y| = pi/2``) theta_z is set to 0 and theta_x carries the remaining rotation.
     """
     R = np.asarray(R, dtype=float)
-    sy = np.clip(-R[..., 2, 0], -1.0, 1.0)
-    theta_y = np.arcsin(sy)
-    cy = np.hypot(R[..., 0, 0], R[..., 1, 0])
-    locked = cy < 1e-12
-    theta_x = np.where(locked, 0.0, np.arctan2(R[..., 2, 1], R[..., 2, 2]))
-    theta_z = np.where(locked, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0]))
+    cos_y = np.hypot(R[..., 0, 0], R[..., 1, 0])
+    theta_y = np.arctan2(-R[..., 2, 0], cos_y)
+    locked = cos_y < 1e-9
+    theta_x = np.where(locked, np.arctan2(-R[..., 1, 2], R[..., 1, 1]), np.arctan2(R[..., 2, 1], R[..., 2, 2]))
+    theta_z = np.where(locked, 0.0, np.arctan2(R[..., 1, 0], R[..., 0, 0]))
     return np.stack([theta_x, theta_y, theta_z], axis=-1)
 
 
@@ -88,19 +87,17 @@ def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + a * K + b * (K @ K)
 
 
-def project_to_rotation(M: np.ndarray) -> np.ndarray:
-    """The nearest rotation matrices (Frobenius norm) to (..., 3, 3) matrices, by SVD."""
-    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
-    d = np.sign(np.linalg.det(U @ Vt))
-    U = U.copy()
-    U[..., :, 2] *= d[..., None]
-    return U @ Vt
-
-
 def geodesic_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
-    """Angle of ``R1^T R2`` (radians), the geodesic distance between rotations, for (..., 3, 3) inputs."""
-    c = (np.einsum("...ij,...ij->...", R1, R2) - 1.0) / 2.0
-    return np.arccos(np.clip(c, -1.0, 1.0))
+    """Angle of ``R1^T R2`` (radians, in [0, pi]), the geodesic distance between rotations, for (..., 3, 3) inputs.
+
+    Computed as ``atan2(|vee(D - D^T)| / 2, (trace(D) - 1) / 2)`` with ``D = R1^T R2``, which equals the clipped
+    ``arccos((trace(D) - 1) / 2)`` for rotation matrices but keeps full precision near 0 and pi.
+    """
+    d = np.einsum("...ji,...jk->...ik", np.asarray(R1, dtype=float), np.asarray(R2, dtype=float))
+    cos = 0.5 * (np.trace(d, axis1=-2, axis2=-1) - 1.0)
+    axis = np.stack([d[..., 2, 1] - d[..., 1, 2], d[..., 0, 2] - d[..., 2, 0], d[..., 1, 0] - d[..., 0, 1]], -1)
+    sin = 0.5 * np.linalg.norm(axis, axis=-1)
+    return np.arctan2(sin, np.clip(cos, -1.0, 1.0))
 
 
 def chain_angles(rel, axes, *, atan2=np.arctan2, asin=np.arcsin, sqrt=np.sqrt) -> list:
