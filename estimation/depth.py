@@ -55,6 +55,7 @@ __all__ = [
     "DEPTH_FLAG_BITS",
     "DepthError",
     "DepthFrameError",
+    "DepthView",
     "HandSegmentation",
     "Intrinsics",
     "IntrinsicsError",
@@ -410,6 +411,11 @@ class HandSegmentation:
         Radius of the largest disc inside the blob around ``palm_centre`` (about half the palm's width).
     forearm_direction : (3,) float or None
         Unit vector from the palm centre toward the forearm, when the forearm is visible.
+    depth : (H, W) float or None, metres
+        The frame's depth (0 = no data), for :class:`DepthView`.
+    finger_direction : (3,) float or None
+        Unit vector from the palm centre toward the digits (the mean direction of the hand's finger-wide parts),
+        when any are seen.
     """
 
     mask: np.ndarray
@@ -417,6 +423,8 @@ class HandSegmentation:
     palm_centre: np.ndarray
     palm_radius: float
     forearm_direction: np.ndarray | None
+    depth: np.ndarray | None = None
+    finger_direction: np.ndarray | None = None
 
 
 def _far_side_of_jumps(z: np.ndarray, jump: float) -> np.ndarray:
@@ -517,7 +525,7 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
             f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + (" in the box" if box is not None else ""),
             reason="no-hand")
     # The nearest blob with fingers (thin parts around a palm-sized place); the nearest one if none has.
-    _, _, best, (pv, pu, palm_radius, _) = min(blobs)
+    _, _, best, (pv, pu, palm_radius, _, thin) = min(blobs, key=lambda b: b[:3])
     blob = labels == best
     window = (slice(max(pv - 4, 0), pv + 5), slice(max(pu - 4, 0), pu + 5))
     palm_z = float(np.median(z[window][blob[window]]))
@@ -534,13 +542,30 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     if np.sum(footprint[hand]) < 0.5 * min_area:
         raise DepthFrameError(f"the hand blob is too small after the wrist cut ({np.sum(footprint[hand]) * 1e4:.1f}"
                               " cm^2)", reason="no-hand")
-    return HandSegmentation(hand, blob, centre, palm_radius, forearm)
+    # Where the digits point: the mean direction, from the palm centre, of the hand's thin (finger-wide) pixels
+    # beyond the palm, each digit counted by its area. The thumb pulls it by about 15 deg toward its side.
+    fingers = None
+    digits = hand & thin
+    offset = xyz[digits] - centre
+    if np.sum(footprint[digits]) >= min_finger_area and len(offset):
+        unit = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)
+        mean = (footprint[digits][:, None] * unit).sum(axis=0)
+        if np.linalg.norm(mean) > 1e-9:
+            fingers = mean / np.linalg.norm(mean)
+    if forearm is None and fingers is not None and cut_forearm:
+        # No forearm wide enough to see (it leaves the view or recedes along the ray): cut what lies beyond the
+        # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
+        keep = hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius)
+        n, labels = cv2.connectedComponents(keep.astype(np.uint8), connectivity=4)
+        if labels[pv, pu] > 0:
+            hand = labels == labels[pv, pu]
+    return HandSegmentation(hand, blob, centre, palm_radius, forearm, z, fingers)
 
 
 def _find_palm(blob, z, f, footprint, palm_radius_range):
-    """(row, col, radius m, finger area m^2) of the palm-like place of a blob: a place as wide as a palm with the
-    most thin (finger-like) area within 12 cm; the nearest or widest place alone fails when an arm joins the hand
-    to the body."""
+    """(row, col, radius m, finger area m^2, thin-parts mask) of the palm-like place of a blob: a place as wide
+    as a palm with the most thin (finger-like) area within 12 cm; the nearest or widest place alone fails when an
+    arm joins the hand to the body."""
     import cv2
 
     px = f / float(np.median(z[blob]))  # pixels per metre at the blob's depth
@@ -567,7 +592,7 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     rows, cols = np.ogrid[:z.shape[0], :z.shape[1]]
     local = np.where(palm_like & ((rows - pv) ** 2 + (cols - pu) ** 2 < (0.03 * px) ** 2), dist, 0.0)
     pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
-    return int(pv), int(pu), float(dist[pv, pu]), fingers
+    return int(pv), int(pu), float(dist[pv, pu]), fingers, thin
 
 
 def _closed(mask: np.ndarray) -> np.ndarray:
@@ -594,6 +619,147 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, finger_halfwidth: float =
     direction = offset[arm].mean(axis=0)
     direction /= np.linalg.norm(direction)
     return hand & (offset @ direction < palm_radius), direction
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the camera's view: free space and silhouette
+# ----------------------------------------------------------------------------------------------------------
+
+
+class DepthView:
+    """What one depth camera says about where the hand is *not*: the model-to-data terms of a depth fit.
+
+    The voxels (:func:`depth_to_voxels`) tell the estimator where the hand is; the mixture is blind to the empty
+    space around them. One view leaves that space open in front of the surface: a finger bent toward the camera,
+    or lying beside the hand's pixels, explains the same voxels as the straight finger it is, and stray points in
+    front of the surface pull it there (measured on the SR305 open palm: ring-finger PIPs of 30-50 deg, the
+    distal segment 2-3 cm in front of the observed finger). The camera has seen through that space, so a
+    model there contradicts the data. This class turns that into penalties on points along the model's axes,
+    the two model-to-data terms of articulated ICP on depth data (Tagliasacchi et al. 2015, "Robust
+    articulated-ICP for real-time hand tracking", SGP; their 2D silhouette term and a free-space form of their
+    depth term):
+
+    * **free space**: a segment whose front (its axis point moved a radius toward the camera) lies more than
+      ``margin`` in front of the observed depth at its pixel costs ``(violation / sigma)^2 / 2``;
+    * **silhouette**: an axis point that projects outside the hand's pixels costs ``(d / sigma)^2 / 2`` for its
+      metric distance ``d`` to the nearest hand pixel (distance transform x depth / focal length).
+
+    A segment *behind* the observed surface is occluded, not wrong, and costs nothing. Both costs turn from
+    quadratic to linear beyond ``robust`` sigmas (Huber), so that one segment far off, at a start pose or over a
+    wrong depth reading, does not outweigh the rest of the fit. The hand's pixels (:meth:`from_segmentation`)
+    are the hand with the forearm near it: the blob's pixels within ``band`` of the hand's depths, without the
+    body behind; they are closed over 5 pixels so that sensor holes inside the hand do not count as free space.
+    Projection and its Jacobian are OpenCV's (:func:`cv2.projectPoints`, with the camera's distortion); the
+    penalties themselves are written here, no library provides them.
+
+    :class:`estimation.ecm.ECM` adds these residuals to its joint-space M-step (``fit(..., view=...)``) and
+    reports their cost as ``FitResult.view_cost``.
+
+    Parameters
+    ----------
+    depth : (H, W) float, metres
+        The frame's depth, 0 = no data.
+    mask : (H, W) bool
+        The hand's pixels (with the forearm).
+    intrinsics : Intrinsics
+    sigma : float, metres
+        Spread of both penalties.
+    margin : float, metres
+        Free-space tolerance (sensor noise, the model's round sections against a real finger's flatter ones).
+    robust : float
+        Huber threshold in sigmas.
+    """
+
+    def __init__(self, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, *, sigma: float = 0.003,
+                 margin: float = 0.004, robust: float = 3.0):
+        import cv2
+
+        depth = np.asarray(depth, dtype=float)
+        mask = np.asarray(mask, dtype=bool)
+        if depth.shape != (intrinsics.height, intrinsics.width) or mask.shape != depth.shape:
+            raise DepthError(f"depth {depth.shape} and mask {mask.shape} must both be the intrinsics' "
+                             f"{(intrinsics.height, intrinsics.width)}")
+        if not (sigma > 0 and margin >= 0 and robust > 0):
+            raise ValueError(f"sigma and robust must be > 0 and margin >= 0, got {sigma!r}, {robust!r}, {margin!r}")
+        self.intrinsics, self.sigma, self.margin, self.robust = intrinsics, float(sigma), float(margin), float(robust)
+        hand = _closed(mask).astype(bool)
+        self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
+        self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
+        self._dt_du = cv2.Sobel(self._dt, cv2.CV_64F, 1, 0, ksize=3) / 8.0
+        self._dt_dv = cv2.Sobel(self._dt, cv2.CV_64F, 0, 1, ksize=3) / 8.0
+        self._K = intrinsics.camera_matrix
+        self._dist = np.zeros(5) if intrinsics.distortion is None else np.array(intrinsics.distortion)
+        self._f = 0.5 * (intrinsics.fx + intrinsics.fy)
+
+    @classmethod
+    def from_segmentation(cls, segmentation: HandSegmentation, intrinsics: Intrinsics, *, band: float = 0.05,
+                          **kwargs) -> DepthView:
+        """The view of a segmented frame (:func:`segment_hand` keeps the frame's depth for this): the hand's
+        pixels and those of its blob within ``band`` metres of the hand's depth range (the forearm near the
+        wrist, not the body the arm leads to)."""
+        z = segmentation.depth
+        if z is None:
+            raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
+        near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
+        mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
+        return cls(z, mask, intrinsics, **kwargs)
+
+    def residuals(self, points: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The penalties' residuals at axis points of the model and their gradients.
+
+        Parameters
+        ----------
+        points : (n, 3) float, metres
+            Points on the model's axes, camera frame.
+        radii : (n,) float, metres
+            The radius of the solid each point is on.
+
+        Returns
+        -------
+        r : (n, 2) float
+            Per point, the free-space and the silhouette residual (0 where there is no violation); the cost is
+            ``r.ravel() @ r.ravel() / 2``.
+        G : (n, 2, 3) float
+            d r / d point, per metre.
+        """
+        import cv2
+
+        points = np.asarray(points, dtype=float)
+        n = len(points)
+        r, G = np.zeros((n, 2)), np.zeros((n, 2, 3))
+        ahead = points[:, 2] > 1e-3
+        if not ahead.any():
+            return r, G
+        P = points[ahead]
+        uv, jac = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self._K, self._dist)
+        uv = uv.reshape(-1, 2)
+        duv_dP = jac[:, 3:6].reshape(-1, 2, 3)  # d pixel / d tvec = d pixel / d point (rvec = 0)
+        h, w = self._dt.shape
+        iu = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(int)
+        iv = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(int)
+        outside = np.hypot(uv[:, 0] - iu, uv[:, 1] - iv) * ((uv[:, 0] < 0) | (uv[:, 0] > w - 1) |
+                                                            (uv[:, 1] < 0) | (uv[:, 1] > h - 1))
+        idx = np.flatnonzero(ahead)
+        # free space: the segment's front, a radius toward the camera along the ray (same pixel)
+        z_front = P[:, 2] * (1.0 - radii[ahead] / np.linalg.norm(P, axis=1))
+        violation = self._front[iv, iu] - self.margin - z_front
+        hit = np.isfinite(violation) & (violation > 0)
+        r[idx[hit], 0] = violation[hit] / self.sigma
+        G[idx[hit], 0, 2] = -1.0 / self.sigma
+        # silhouette: metric distance to the nearest hand pixel
+        metres_per_px = P[:, 2] / self._f
+        d_px = self._dt[iv, iu] + outside
+        off = d_px > 0
+        r[idx[off], 1] = d_px[off] * metres_per_px[off] / self.sigma
+        grad = np.stack([self._dt_du[iv, iu], self._dt_dv[iv, iu]], axis=1)  # d distance / d pixel
+        G[idx[off], 1] = (metres_per_px[off, None] / self.sigma) * np.einsum("na,nab->nb", grad[off], duv_dP[off])
+        # Huber: r -> sqrt(2 c r - c^2) beyond c (cost linear in r), dr scaled by c / r_new
+        c = self.robust
+        big = r > c
+        r_big = np.sqrt(2.0 * c * r[big] - c * c)
+        G[big] *= (c / r_big)[:, None]
+        r[big] = r_big
+        return r, G
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -780,15 +946,16 @@ def palm_roll(hand: HandModel, q) -> float:
 
 
 def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: HandSegmentation | None = None, *,
-                            ecm=None, rolls: int = 12, starts=()) -> np.ndarray:
+                            ecm=None, rolls: int = 12, starts=(), view: DepthView | None = None) -> np.ndarray:
     """A start pose for the first frame of a depth sequence, without ground truth (``--init auto``).
 
     The candidates are the reference pose (fingers straight and spread) with its palm normal along the viewing
     ray, both ways (the camera sees the palm or the back of the hand), turned about the ray in ``rolls`` steps,
-    placed on the voxels' centroid; plus the candidates of :func:`estimation.tracker.auto_initial_pose`'s
-    principal axes when no forearm is seen. When the segmentation found the forearm, the rolls are centred on
-    the direction away from it (the fingers point away from the wrist). Each is fitted by a short ECM; the one
-    of highest log-likelihood is returned.
+    placed on the voxels' centroid. When the segmentation found the forearm, the rolls are five turns of
+    -40..40 deg about the direction away from it (the fingers point away from the wrist); else, when it found
+    finger-wide parts, about their direction (:attr:`HandSegmentation.finger_direction`); else all ``rolls``
+    turns. Each is fitted by a short ECM; the one of highest score (log-likelihood minus the ``view``'s cost)
+    is returned.
 
     Parameters
     ----------
@@ -803,6 +970,9 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
         Number of in-plane turns tried per facing.
     starts : sequence of (nq,) float
         Further candidates (the tracker passes the previous frame's pose moved onto these voxels).
+    view : DepthView, optional
+        The frame's free space and silhouette: fitted with the voxels, and part of the score that ranks the
+        candidates (log-likelihood minus the view's cost).
 
     Returns
     -------
@@ -814,17 +984,20 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
     ecm = ecm or ECM(hand, max_iter=25, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False,
                      dip_coupling=DIP_COUPLING)
     centroid = points.mean(axis=0)
-    view = centroid / np.linalg.norm(centroid)  # from the camera to the hand
+    ray = centroid / np.linalg.norm(centroid)  # from the camera to the hand
     mu0, _ = hand.segment_frames(hand.neutral())
     w = np.zeros(16)
     for s in hand.solids:
         w[s.segment] += np.pi * s.radius**2 * s.length
     model_centroid = (w / w.sum()) @ mu0  # the neutral hand's centroid in the palm frame
-    e1 = np.cross(view, [0.0, 1.0, 0.0])
+    e1 = np.cross(ray, [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(view, e1)
-    if segmentation is not None and segmentation.forearm_direction is not None:
-        away = -segmentation.forearm_direction
+    e2 = np.cross(ray, e1)
+    away = None
+    if segmentation is not None:
+        away = (-segmentation.forearm_direction if segmentation.forearm_direction is not None
+                else segmentation.finger_direction)
+    if away is not None:
         base = math.atan2(away @ e2, away @ e1)
         angles = base + np.radians([-40.0, -20.0, 0.0, 20.0, 40.0])
     else:
@@ -833,18 +1006,20 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
     for facing in (1.0, -1.0):  # palm normal (+z of the palm, the back of the hand) away from / toward the camera
         for angle in angles:
             x = math.cos(angle) * e1 + math.sin(angle) * e2
-            z = facing * (view - (view @ x) * x)
+            z = facing * (ray - (ray @ x) * x)
             z /= np.linalg.norm(z)
             R = np.column_stack([x, np.cross(z, x), z])
             candidates.append(hand.configuration(position=centroid - R @ model_centroid, rotation=R))
-    best = None
+    best, best_score = None, -np.inf
     for q in candidates:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            fit = ecm.fit(points, q)
-        log.debug("init candidate roll %.0f deg: log-likelihood %.1f", palm_roll(hand, q), fit.log_likelihood[-1])
-        if not fit.failed and (best is None or fit.log_likelihood[-1] > best.log_likelihood[-1]):
-            best = fit
+            fit = ecm.fit(points, q, view=view)
+        score = fit.log_likelihood[-1] - fit.view_cost
+        log.debug("init candidate roll %.0f deg: log-likelihood %.1f, view cost %.1f", palm_roll(hand, q),
+                  fit.log_likelihood[-1], fit.view_cost)
+        if not fit.failed and (best is None or score > best_score):
+            best, best_score = fit, score
     if best is None:
         raise RuntimeError("automatic initialisation failed for every orientation candidate")
     return best.q
@@ -852,8 +1027,8 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
 
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
-                         fill_back: float = DEFAULT_FILL_BACK, q0="auto", ecm=None, progress=None
-                         ) -> tuple[PoseTrack, list, list[set[str]]]:
+                         fill_back: float = DEFAULT_FILL_BACK, q0="auto", ecm=None, progress=None,
+                         free_space: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
@@ -875,6 +1050,9 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         Per-frame estimator of the :class:`~estimation.tracker.Tracker` (default ``ECM(hand)``).
     progress : callable, optional
         Called with the index of each tracked (usable) frame.
+    free_space : bool
+        Fit each frame with its :class:`DepthView` (free space in front of the surface, silhouette); False fits
+        the voxels alone.
 
     Returns
     -------
@@ -912,6 +1090,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     for n, k in enumerate(good):
         t0 = time.perf_counter()
         image, seg = pairs[k]
+        view = DepthView.from_segmentation(seg, intrinsics) if free_space else None
         if n == 0 and not isinstance(q0, str):
             start = hand.validate(q0)
         else:
@@ -923,10 +1102,10 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                 mu, _ = hand.segment_frames(moved)
                 moved[:3] += image.points.mean(axis=0) - mu.mean(axis=0)
                 starts = [qs[-1], moved]
-            start = initial_pose_from_depth(hand, image, seg, starts=starts)
+            start = initial_pose_from_depth(hand, image, seg, starts=starts, view=view)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            fit = ecm.fit(image, start, q_prior=start)
+            fit = ecm.fit(image, start, q_prior=start, view=view)
         f = set(fit.flags) - {"far-from-initial"}
         q = fit.q
         if fit.failed:

@@ -26,6 +26,7 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -84,6 +85,9 @@ class FitResult:
     scale : float
         The hand's estimated size relative to the model (1 unless ``estimate_scale``); ``means`` and
         ``covariances`` include it, q does not (joint angles and the wrist's pose are size-free).
+    view_cost : float
+        The model-to-data cost of a ``view`` (:class:`estimation.depth.DepthView`) at q, 0 without one; compare
+        fits by ``log_likelihood[-1] - view_cost``.
     """
 
     q: np.ndarray
@@ -97,6 +101,7 @@ class FitResult:
     flags: set = field(default_factory=set)
     timings: dict = field(default_factory=dict)
     scale: float = 1.0
+    view_cost: float = 0.0
 
     @property
     def failed(self) -> bool:
@@ -307,7 +312,7 @@ class ECM:
 
     # ------------------------------------------------------------------ the loop
 
-    def fit(self, image, q0, *, q_prior=None, scale: float = 1.0) -> FitResult:
+    def fit(self, image, q0, *, q_prior=None, scale: float = 1.0, view=None) -> FitResult:
         """Fit the model to one voxel image, starting from pose ``q0``.
 
         Parameters
@@ -319,11 +324,18 @@ class ECM:
         scale : float
             The hand's size relative to the model (the previous frame's estimate when tracking); re-estimated
             when ``estimate_scale``.
+        view : optional
+            Model-to-data terms of the camera that saw the voxels, e.g. :class:`estimation.depth.DepthView`
+            (free space and silhouette of a depth camera): any object whose ``residuals(points, radii)``
+            returns residuals ``(n, k)`` and their gradients ``(n, k, 3)`` at points on the model's axes. The
+            joint method's M-step minimises them with the mixture's terms.
         """
+        if view is not None and self.method != "joint":
+            raise ValueError("a view needs method='joint' (the paper's M-step has no place for it)")
         with single_thread_blas():
-            return self._fit(image, q0, q_prior, float(scale))
+            return self._fit(image, q0, q_prior, float(scale), view)
 
-    def _fit(self, image, q0, q_prior, scale: float) -> FitResult:
+    def _fit(self, image, q0, q_prior, scale: float, view=None) -> FitResult:
         points = _points_of(image)
         pose_tol = self.pose_tol
         if pose_tol == "voxel":  # a 25th of a voxel (the voxel size of a bare array taken as 6 mm)
@@ -393,7 +405,7 @@ class ECM:
             else:
                 t1 = time.perf_counter()
                 q_before, scale_before = q, scale
-                q = self._joint_m_step(q, E, q_prior, scale)
+                q = self._joint_m_step(q, E, q_prior, scale, view)
                 if self.estimate_scale:
                     scale = self._update_scale(q, E)
                 timings["m_step"] += time.perf_counter() - t1
@@ -416,8 +428,12 @@ class ECM:
         if scale != 1.0:
             means = q[:3] + scale * (means - q[:3])
         cov = np.einsum("sij,sj,skj->sik", R, self.lam * scale**2, R)
+        view_cost = 0.0
+        if view is not None:
+            r_view = self._view_residuals(view, q, means, R, None, scale)
+            view_cost = 0.5 * float(r_view @ r_view)
         return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings,
-                         scale)
+                         scale, view_cost)
 
     def _moved(self, q0, q1, s0: float, s1: float) -> float:
         """Largest displacement of a component's centroid (metres) from (q0, s0) to (q1, s1), rotation included
@@ -462,7 +478,34 @@ class ECM:
 
     # ------------------------------------------------------------------ the joint-space M-step
 
-    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None, scale: float = 1.0):
+    @cached_property
+    def _axis_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(segment (n,), point in the component frame (n, 3), radius (n,)) of points along every solid's axis,
+        at the centres of pieces of at most 15 mm (at least 2 per solid): where a ``view`` looks at the model."""
+        seg, local, radius = [], [], []
+        for s in self.hand.solids:
+            k = max(2, int(np.ceil(s.length / 0.015)))
+            for t in (np.arange(k) + 0.5) / k - 0.5:
+                seg.append(s.segment)
+                local.append(s.centre + t * s.length * s.axis)
+                radius.append(s.radius)
+        return np.array(seg), np.array(local), np.array(radius)
+
+    def _view_residuals(self, view, q, mu, R, Jf, scale: float):
+        """A view's residuals at the axis samples (mu already scaled), and with ``Jf`` their Jacobian (m, nv)."""
+        seg, local, radius = self._axis_samples
+        offset = scale * np.einsum("nij,nj->ni", R[seg], local)
+        r, G = view.residuals(mu[seg] + offset, scale * radius)
+        if Jf is None:
+            return r.reshape(-1)
+        Jv = scale * Jf[seg, :3, :]
+        if scale != 1.0:
+            R_link = R[0] @ self.hand.component_offsets[0][1].T
+            Jv[:, :, :3] += (1.0 - scale) * R_link
+        J_point = Jv - hat(offset) @ Jf[seg, 3:, :]  # (n, 3, nv): d(mu + R c) = Jv dv + w x (R c)
+        return r.reshape(-1), np.einsum("nka,nav->nkv", G, J_point).reshape(-1, self.hand.nv)
+
+    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None, scale: float = 1.0, view=None):
         """Residuals r (and Jacobian J, (n, 27)) with 1/2 |r|^2 = -(expected log-likelihood) + const.
 
         ``scale`` sizes the hand about its wrist: centroids ``p0 + scale (mu - p0)``, variances ``scale^2 Lambda``.
@@ -486,6 +529,13 @@ class ECM:
         if self._coupling is not None:
             dip_q, pip_q, _, _ = self._coupling
             parts.append((q[dip_q] - self.dip_ratio * q[pip_q]) / self.dip_coupling)
+        view_J = None
+        if view is not None:
+            if with_jacobian:
+                r_view, view_J = self._view_residuals(view, q, mu, R, Jf, scale)
+            else:
+                r_view = self._view_residuals(view, q, mu, R, None, scale)
+            parts.append(r_view)
         r = np.concatenate(parts)
         if not with_jacobian:
             return r
@@ -511,6 +561,8 @@ class ECM:
             Jc[np.arange(len(dip_v)), dip_v] = 1.0 / self.dip_coupling
             Jc[np.arange(len(dip_v)), pip_v] = -self.dip_ratio / self.dip_coupling
             blocks.append(Jc)
+        if view_J is not None:
+            blocks.append(view_J)
         return r, np.vstack(blocks)
 
     def _update_scale(self, q, E) -> float:
@@ -539,12 +591,12 @@ class ECM:
         s = (-B + np.sqrt(B * B + 12.0 * N * A)) / (6.0 * N)
         return float(np.clip(s, 0.7, 1.4))
 
-    def _joint_m_step(self, q, E, q_prior, scale: float = 1.0):
+    def _joint_m_step(self, q, E, q_prior, scale: float = 1.0, view=None):
         vals, vecs = np.linalg.eigh(E.scatter)
         C_half = (vecs * np.sqrt(np.clip(vals, 0.0, None))[:, None, :]) @ np.swapaxes(vecs, 1, 2)
         prior = q_prior if self.prior_sigma else None
         lam = 1e-3
-        r, J = self._residuals(q, E, C_half, True, prior, scale)
+        r, J = self._residuals(q, E, C_half, True, prior, scale, view)
         f = 0.5 * r @ r
         lower, upper = self.hand.joint_lower, self.hand.joint_upper
         for _ in range(self.lm_iter):
@@ -563,7 +615,7 @@ class ECM:
                 step = np.zeros(self.hand.nv)
                 step[free] = -np.linalg.solve(A, g[free])
                 q_new = self.hand.clip_to_limits(self.hand.integrate(q, step))
-                r_new = self._residuals(q_new, E, C_half, False, prior, scale)
+                r_new = self._residuals(q_new, E, C_half, False, prior, scale, view)
                 f_new = 0.5 * r_new @ r_new
                 if f_new < f:
                     q, f = q_new, f_new
@@ -573,5 +625,5 @@ class ECM:
                 lam *= 4.0
             if not accepted:
                 break
-            r, J = self._residuals(q, E, C_half, True, prior, scale)
+            r, J = self._residuals(q, E, C_half, True, prior, scale, view)
         return q

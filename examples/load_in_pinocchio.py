@@ -42,9 +42,9 @@ def main() -> None:
     print(f"handkin.HandModel: {len(hand.segment_names)} segments (expected 16), nv = {hand.nv} (expected 27)")
 
     # Pose A: q = 0. The middle finger is straight along the palm's x axis, so its tip lies at the hand length
-    # from the wrist, on the middle metacarpal ray (y = palm radius).
+    # from the wrist, on the middle metacarpal ray (y = palm radius), the MCP's dorsal offset above the palm.
     q = hand.neutral()
-    expected = np.array([dims.hand_length, dims.palm_radius, 0.0])
+    expected = np.array([dims.hand_length, dims.palm_radius, dims.mcp_dorsal_offset])
     L = dims.lengths["middle_distal"]
     print("\npose A: neutral (fingers straight)")
     print(f"  middle fingertip expected  {np.round(expected, 9)} m")
@@ -57,7 +57,7 @@ def main() -> None:
     palm = pin.SE3(pin.utils.rpyToMatrix(0.3, -0.2, 1.0), np.array([0.1, -0.05, 0.2]))
     q = hand.configuration(position=palm.translation, rotation=palm.rotation,
                            joints={"middle_pip_flexion": math.pi / 2})
-    mcp = np.array([dims.carpal_length + dims.lengths["middle_metacarpal"], dims.palm_radius, 0.0])
+    mcp = np.array([dims.carpal_length + dims.lengths["middle_metacarpal"], dims.palm_radius, dims.mcp_dorsal_offset])
     local = mcp + dims.lengths["middle_proximal"] * np.array([1.0, 0, 0]) - (
         dims.lengths["middle_middle"] + dims.lengths["middle_distal"]) * np.array([0, 0, 1.0])
     expected = palm.act(local)

@@ -141,6 +141,18 @@ class HandDimensions:
         return self.hand_breadth / 8.0
 
     @property
+    def mcp_dorsal_offset(self) -> float:
+        """How far the four finger MCP joints lie toward the back of the hand (+z) from the palm cylinders' mid-plane:
+        a sixth of the palm thickness, putting the finger axes a third of the thickness from the back.
+
+        The metacarpal heads lie nearer the back of the hand than the palm, whose side carries the thicker tissue
+        (fat pad, flexor tendons, intrinsic muscles). With the joints on the mid-plane, fits to real depth frames
+        of an open palm bent straight fingers into S shapes (MCP hyperextended, PIP flexed) to put them where the
+        camera saw them: on the SR305 open palm, fingers with PIP and DIP within 15 deg 78% -> 97% of
+        finger-frames, the bent-finger frames still flexed (PIP median 41 -> 35 deg)."""
+        return self.palm_radius / 3.0
+
+    @property
     def carpal_length(self) -> float:
         """Wrist centre to the base of the middle metacarpal, so that the middle ray ends at hand_length."""
         finger = sum(self.lengths[f"middle_{s}"] for s in ("proximal", "middle", "distal"))

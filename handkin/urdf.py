@@ -342,7 +342,7 @@ def build_description(dims: HandDimensions | None = None, *, density: float = TI
     for f in FINGERS:
         virtual = f"{f}_mcp_virtual"
         links.append(_virtual(virtual))
-        mcp = Origin([mcp_x[f], ray_y[f], 0.0], [0.0, 0.0, _deg(_SPREAD_DEG[f])])
+        mcp = Origin([mcp_x[f], ray_y[f], dims.mcp_dorsal_offset], [0.0, 0.0, _deg(_SPREAD_DEG[f])])
         joints.append(Joint(f"{f}_mcp_abduction", "palm", virtual, mcp, np.array([0.0, 0, 1]),
                             *_limits("mcp_abduction")))
         parent = virtual

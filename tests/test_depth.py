@@ -15,6 +15,7 @@ import pytest
 from estimation.depth import (
     DepthError,
     DepthFrameError,
+    DepthView,
     Intrinsics,
     IntrinsicsError,
     backproject,
@@ -192,6 +193,81 @@ def test_empty_depth_image_and_noise_are_flagged(tmp_path, intrinsics_file):
     assert images[0] is not None and images[1] is not None and images[2] is None
     with pytest.raises(DepthError, match="no depth images"):
         list_depth_images(tmp_path / "sub" if (tmp_path / "sub").mkdir() is None else tmp_path)
+
+
+# ------------------------------------------------------------------ the camera's view: free space and silhouette
+
+
+def _disc_view(z: float = 0.5, radius_px: int = 80, **kwargs):
+    v, u = np.mgrid[:INTR.height, :INTR.width]
+    disc = (u - 320) ** 2 + (v - 240) ** 2 < radius_px**2
+    depth = np.where(disc, z, 0.0)
+    return DepthView(depth, disc, INTR, **kwargs), disc
+
+
+def _at_pixel(u: float, v: float, z: float) -> np.ndarray:
+    return np.array([(u - INTR.cx) / INTR.fx * z, (v - INTR.cy) / INTR.fy * z, z])
+
+
+def test_depth_view_penalises_free_space_and_leaving_the_silhouette():
+    view, _ = _disc_view(robust=1e9)  # no Huber: the raw residuals
+    behind = _at_pixel(320, 240, 0.52)  # occluded by the surface at 0.5 m: allowed
+    front = _at_pixel(320, 240, 0.47)  # the camera saw through it to 0.5 m
+    out = _at_pixel(320 + 80 + 20, 240, 0.5)  # 20 pixels beyond the disc's edge
+    r, G = view.residuals(np.array([behind, front, out]), np.full(3, 0.005))
+    np.testing.assert_array_equal(r[0], [0.0, 0.0])
+    z_front = 0.47 * (1 - 0.005 / np.linalg.norm(front))
+    assert r[1, 0] == pytest.approx((0.5 - view.margin - z_front) / view.sigma, rel=1e-6)
+    assert r[1, 1] == 0.0
+    assert r[2, 0] == 0.0
+    assert r[2, 1] == pytest.approx(20 * 0.5 / INTR.fx / view.sigma, rel=0.1)  # distance transform, metres
+    # gradients: moving the front point back and the outside point inward lower the residuals
+    np.testing.assert_allclose(G[1, 0], [0, 0, -1 / view.sigma], atol=1e-9)
+    assert G[2, 1, 0] > 0 and abs(G[2, 1, 1]) < 0.1 * G[2, 1, 0]
+    step = np.array([-0.001, 0.0, 0.0])
+    r2, _ = view.residuals((out + step)[None], np.array([0.005]))
+    assert r2[0, 1] - r[2, 1] == pytest.approx(G[2, 1] @ step, rel=0.15)
+    # Huber: linear growth beyond `robust` sigmas
+    robust, _ = _disc_view(robust=3.0)
+    rr, _ = robust.residuals(front[None], np.array([0.005]))
+    assert rr[0, 0] == pytest.approx(np.sqrt(2 * 3.0 * r[1, 0] - 9.0))
+
+
+def test_depth_view_rejects_mismatched_images():
+    with pytest.raises(DepthError, match="intrinsics"):
+        DepthView(np.zeros((10, 10)), np.zeros((10, 10), bool), INTR)
+    with pytest.raises(ValueError, match="sigma"):
+        _disc_view(sigma=0.0)
+
+
+class _LinearView:
+    """A smooth stand-in for a view: residuals linear in the points, to check the chain rule through the model."""
+
+    def __init__(self, rng):
+        self.A = rng.normal(size=(2, 3)) * 100.0
+
+    def residuals(self, points, radii):
+        r = points @ self.A.T + 10.0 * radii[:, None]
+        return r, np.broadcast_to(self.A, (len(points), 2, 3)).copy()
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.9])
+def test_ecm_view_jacobian_matches_finite_differences(hand, scale):
+    from estimation.ecm import ECM
+
+    rng = np.random.default_rng(3)
+    ecm = ECM(hand)
+    view = _LinearView(rng)
+    q = hand.random_configuration(rng)
+    mu, R, Jf = hand.frames_and_jacobians(q)
+    mu_s = q[:3] + scale * (mu - q[:3])
+    r, J = ecm._view_residuals(view, q, mu_s, R, Jf, scale)
+    for _ in range(5):
+        dv = 1e-6 * rng.normal(size=hand.nv)
+        q2 = hand.integrate(q, dv)
+        mu2, R2 = hand.segment_frames(q2)
+        r2 = ecm._view_residuals(view, q2, q2[:3] + scale * (mu2 - q2[:3]), R2, None, scale)
+        np.testing.assert_allclose(r2 - r, J @ dv, rtol=1e-3, atol=1e-9)
 
 
 # ------------------------------------------------------------------ surface distance

@@ -160,9 +160,10 @@ def test_fingertips(hand, configurations):
     tips = hand.fingertips(hand.neutral())
     assert tips.shape == (5, 3)
     # At q = 0 the middle finger is straight along the palm's x axis and, by construction of the carpal
-    # length, its tip is hand_length from the wrist; it lies on the middle ray, y = palm radius.
+    # length, its tip is hand_length from the wrist; it lies on the middle ray, y = palm radius, with the
+    # finger's axis the MCP's dorsal offset above the palm's mid-plane.
     dims = handkin.HandDimensions.adult()
-    np.testing.assert_allclose(tips[2], [dims.hand_length, dims.palm_radius, 0.0], atol=1e-12)
+    np.testing.assert_allclose(tips[2], [dims.hand_length, dims.palm_radius, dims.mcp_dorsal_offset], atol=1e-12)
     for q in configurations[:10]:
         positions, rotations = hand.segment_frames(q)
         tips = hand.fingertips(q)
