@@ -631,10 +631,9 @@ class DepthView:
 
     The voxels (:func:`depth_to_voxels`) tell the estimator where the hand is; the mixture is blind to the empty
     space around them. One view leaves that space open in front of the surface: a finger bent toward the camera,
-    or lying beside the hand's pixels, explains the same voxels as the straight finger it is, and stray points in
-    front of the surface pull it there (measured on the SR305 open palm: ring-finger PIPs of 30-50 deg, the
-    distal segment 2-3 cm in front of the observed finger). The camera has seen through that space, so a
-    model there contradicts the data. This class turns that into penalties on points along the model's axes,
+    or lying beside the hand's pixels, explains nearly the same voxels as the straight finger it is, and stray
+    points in front of the surface pull it there. The camera has seen through that space, so a model there
+    contradicts the data. This class turns that into penalties on points along the model's axes,
     the two model-to-data terms of articulated ICP on depth data (Tagliasacchi et al. 2015, "Robust
     articulated-ICP for real-time hand tracking", SGP; their 2D silhouette term and a free-space form of their
     depth term):
@@ -653,7 +652,12 @@ class DepthView:
     penalties themselves are written here, no library provides them.
 
     :class:`estimation.ecm.ECM` adds these residuals to its joint-space M-step (``fit(..., view=...)``) and
-    reports their cost as ``FitResult.view_cost``.
+    reports their cost as ``FitResult.view_cost``; :func:`initial_pose_from_depth` ranks its candidates by
+    log-likelihood minus that cost. Measured on the SR305 frames (:func:`track_depth_sequence` with and without
+    ``free_space``): open palm, fingers with PIP and DIP within 15 deg 91% -> 94% of finger-frames and the
+    largest flexion 35 -> 23 deg (the ring finger of the first frame); bent fingers, PIP median 38 -> 36 deg;
+    surface distance unchanged on the open palm (2.1-3.8 mm) and worse on two bent frames (2.7 -> 4.0 and
+    2.5 -> 4.2 mm), where the fit trades voxels for free space. A sigma of 1.5 mm changed none of these.
 
     Parameters
     ----------

@@ -55,8 +55,18 @@ def main() -> int:
             plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=(-70.0, -90.0),
                                    title=f"{name} frame {k}: model over the real voxels")
         plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")
-        pip = np.degrees([[hand.joint_angles(q)[f + "_pip_flexion"] for f in FINGERS] for q in track.q])
-        print(f"median PIP flexion over the sequence: {np.median(pip):.0f} deg")
+        angles = [{n: np.degrees(v) for n, v in hand.joint_angles(q).items()} for q in track.q]
+        pip = np.array([[a[f + "_pip_flexion"] for f in FINGERS] for a in angles])
+        dip = np.array([[a[f + "_dip_flexion"] for f in FINGERS] for a in angles])
+        straight = (np.abs(pip) <= 15) & (np.abs(dip) <= 15)
+        spread = []
+        for q in track.q:
+            _, R = hand.segment_frames(q)
+            index, little = (R[hand.segment_index(f + "_proximal")][:, 0] for f in ("index", "little"))
+            spread.append(np.degrees(np.arccos(np.clip(index @ little, -1.0, 1.0))))
+        print(f"median PIP flexion over the sequence: {np.median(pip):.0f} deg; fingers with PIP and DIP within 15 deg"
+              f" of straight: {straight.sum()} of {straight.size}; index-to-little spread "
+              f"{min(spread):.0f}-{max(spread):.0f} deg")
     print(f"\nfigures in {out}")
     return 0
 

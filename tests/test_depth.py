@@ -5,7 +5,6 @@ it; those tests skip when the folder is absent. Run with ``pytest -s`` to see th
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import cv2
@@ -290,14 +289,6 @@ def test_surface_distance_of_known_points(hand):
 # ------------------------------------------------------------------ real SR305 frames
 
 
-def _subset(folder: Path, names, tmp_path: Path) -> Path:
-    out = tmp_path / folder.name
-    out.mkdir()
-    for name in names:
-        shutil.copy(folder / name, out / name)
-    return out
-
-
 @needs_sr305
 def test_real_segmentation_finds_a_hand_in_every_frame():
     intr = load_intrinsics(SR305 / "readme.txt")
@@ -311,30 +302,61 @@ def test_real_segmentation_finds_a_hand_in_every_frame():
             assert extent[:2].max() < 0.25
 
 
+FINGERS = ("index", "middle", "ring", "little")
+
+
+@pytest.fixture(scope="module")
+def real_tracks(hand):
+    """Both SR305 sequences tracked once, whole (about 45 s), with the bare surface points of every frame."""
+    out = {}
+    for folder in (OPEN, BENT):
+        track, _, flags = track_depth_sequence(folder, SR305 / "readme.txt", hand=hand)
+        surfaces = load_depth_sequence(folder, SR305 / "readme.txt", fill_back=0.0)
+        dists = np.array([1e3 * surface_distance(hand, q, s.points).mean() for q, s in zip(track.q, surfaces,
+                                                                                          strict=True)])
+        flexion = np.degrees([[[hand.joint_angles(q)[f"{f}_{j}_flexion"] for j in ("pip", "dip")] for f in FINGERS]
+                              for q in track.q])  # (frames, 4 fingers, PIP/DIP)
+        out[folder.name] = track, flags, dists, flexion
+    return out
+
+
 @needs_sr305
-def test_real_open_palm_tracking(hand, tmp_path):
-    folder = _subset(OPEN, ["110.png", "130.png", "150.png"], tmp_path)
-    track, images, flags = track_depth_sequence(folder, SR305 / "readme.txt", hand=hand)
+def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
+    track, flags, dists, flexion = real_tracks[OPEN.name]
+    extended = np.all(np.abs(flexion) <= 15.0, axis=2)
+    spread = []
+    for q in track.q:
+        _, R = hand.segment_frames(q)
+        index, little = (R[hand.segment_index(f"{f}_proximal")][:, 0] for f in ("index", "little"))
+        spread.append(np.degrees(np.arccos(np.clip(index @ little, -1, 1))))
+    print("\nopen palm: surface distance mm", dists.round(1), "\n  PIP/DIP deg", flexion.round(0).tolist(),
+          "\n  finger-frames within 15 deg %.0f%%" % (100 * extended.mean()), "index-little spread deg",
+          np.round(spread, 0))
+    assert not any(flags), flags
+    assert dists.max() < 4.5  # measured 2.1-3.8 mm
+    assert extended.mean() >= 0.9  # measured 30 of 32 (the ring finger's PIP 16 and 23 deg in frames 1, 2)
+    assert np.abs(flexion).max() <= 25.0
+    assert min(spread) >= 15.0  # measured 20-35 deg; the model's rest spread is 30, fingers together about 0
+
+
+@needs_sr305
+def test_real_open_palm_roll_turns_smoothly(hand, real_tracks):
+    track = real_tracks[OPEN.name][0]
     rolls = np.array([palm_roll(hand, q) for q in track.q])
     steps = (np.diff(rolls) + 180) % 360 - 180
-    dists = [1e3 * surface_distance(hand, q, im.points).mean() for q, im in zip(track.q, images, strict=True)]
-    print("\nopen palm: roll", rolls.round(1), "steps", steps.round(1), "surface distance mm", np.round(dists, 1))
-    # the hand turns clockwise in the image, 110 -> 150 by about 110 degrees (image-derived), in two steps
-    assert np.all(steps > 10) and np.all(steps < 90)
-    assert max(dists) < 5.0
-    pip = np.degrees([[hand.joint_angles(q)[f"{f}_pip_flexion"] for f in ("index", "middle", "ring", "little")]
-                      for q in track.q])
-    print("open palm PIP deg", pip.round(0).tolist())
-    assert np.median(np.abs(pip)) < 15.0  # measured 7 deg over all 8 frames; single fingers do reach 40-90
+    print("\nopen palm: roll", rolls.round(0), "steps", steps.round(0))
+    # the hand turns clockwise in the image, about 330 deg over the 8 frames (20 raw frames apart): every step
+    # turns the same way, none by more than a quarter turn (measured 2-69 deg)
+    assert np.all(steps > 0) and np.all(steps < 90)
+    assert 270 < steps.sum() < 400
 
 
 @needs_sr305
-def test_real_bent_fingers_pip_flexed(hand, tmp_path):
-    folder = _subset(BENT, ["0.png", "20.png", "40.png"], tmp_path)
-    track, images, _ = track_depth_sequence(folder, SR305 / "readme.txt", hand=hand)
-    pip = np.degrees([[hand.joint_angles(q)[f"{f}_pip_flexion"] for f in ("index", "middle", "ring", "little")]
-                      for q in track.q])
-    dists = [1e3 * surface_distance(hand, q, im.points).mean() for q, im in zip(track.q, images, strict=True)]
-    print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", np.round(dists, 1))
-    assert np.median(pip) > 30.0  # measured 48 deg over all 11 frames (open palm: 7)
-    assert max(dists) < 5.0
+def test_real_bent_fingers_pip_flexed(real_tracks):
+    _, flags, dists, flexion = real_tracks[BENT.name]
+    pip = flexion[:, :, 0]
+    print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", dists.round(1))
+    assert not any(flags), flags
+    assert np.median(pip) > 30.0  # measured 36 deg over all 11 frames (open palm: -6)
+    assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed
+    assert dists.max() < 5.0  # measured 2.4-4.2 mm
