@@ -210,7 +210,9 @@ _JSON_ALIASES = {"ppx": "cx", "ppy": "cy", "coeffs": "distortion"}  # librealsen
 
 def save_intrinsics(path: str | os.PathLike, intrinsics: Intrinsics) -> None:
     """Write intrinsics as the JSON file :func:`load_intrinsics` reads."""
-    Path(path).write_text(json.dumps(intrinsics.to_dict(), indent=2) + "\n", encoding="utf-8")
+    from handkin.io import atomic_write
+
+    atomic_write(path, json.dumps(intrinsics.to_dict(), indent=2) + "\n")
 
 
 def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
@@ -455,7 +457,8 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     3. Palm: the maximum of the distance transform of the blob's pixels not far behind its nearest part
        (the palm is the widest part of hand and forearm); the hand is then the blob's pixels within
        ``palm_band`` = (in front, behind) metres of the palm's depth and within ``reach`` metres of its centre,
-       connected to it.
+       connected to it, together with the valid pixels in that band less than 3 cm behind the palm (digits
+       curled toward the camera, which their own depth jump cuts off from the blob).
     4. Wrist cut (``cut_forearm``): parts wider than a finger outside 1.4 palm radii from the palm centre are
        the forearm; everything beyond one palm radius from the centre in the forearm's direction is removed.
 
@@ -530,8 +533,10 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     window = (slice(max(pv - 4, 0), pv + 5), slice(max(pu - 4, 0), pu + 5))
     palm_z = float(np.median(z[window][blob[window]]))
     centre = xyz[pv, pu] * (palm_z / z[pv, pu])
-    hand = blob & (z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1])
-    hand &= np.linalg.norm(xyz - centre, axis=-1) < reach
+    band = (z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1]) & (np.linalg.norm(xyz - centre, axis=-1) < reach)
+    # Digits curled toward the camera are cut off from the blob by their own depth jump; the valid pixels in front
+    # of the palm (or barely behind it, like the palm's far-side ring around such a digit) join them back.
+    hand = band & (blob | (candidates & (z < palm_z + 0.03)))
     n, labels = cv2.connectedComponents(hand.astype(np.uint8), connectivity=4)
     if labels[pv, pu] > 0:
         hand = labels == labels[pv, pu]
@@ -1032,7 +1037,7 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
                          fill_back: float = DEFAULT_FILL_BACK, q0="auto", ecm=None, progress=None,
-                         free_space: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
+                         free_space: bool = False) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters

@@ -58,7 +58,10 @@ __all__ = [
     "RigFrame",
     "SilhouettePipeline",
     "SyntheticRig",
+    "place_before_camera",
+    "render_depth",
     "run_pipeline",
+    "write_depth_sequence",
 ]
 
 logger = logging.getLogger(__name__)
@@ -260,6 +263,128 @@ def _ray_ellipsoid(o, d, centre, axes, semi) -> tuple[np.ndarray, np.ndarray]:
     pl = ol + t[:, None] * dl
     n = (pl / semi) @ axes.T
     return t, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def render_depth(hand: HandModel, q, intrinsics, *, surface: HandSurface | None = None, noise: float = 0.0,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+    """A single depth camera's image of the rendered hand (:class:`HandSurface`), for ground truth on the depth
+    path (:mod:`estimation.depth`).
+
+    The camera sits at the origin of the world frame looking along +z (OpenCV's convention, the frame the depth
+    module works in); ``q`` places the hand in that frame. Every pixel of the primitives' image bounding box is
+    ray cast against the capsules and the palm ellipsoid (the nearest hit wins); the image holds the hit's z in
+    the intrinsics' depth units, 0 where no primitive is hit. Pinhole only (distortion is ignored).
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    intrinsics : estimation.depth.Intrinsics
+    surface : HandSurface, optional
+        Default ``HandSurface(hand)`` (capsules 5 % thinner than the model's cylinders, an ellipsoid palm).
+    noise : float, metres
+        Standard deviation of Gaussian depth noise per pixel.
+    rng : numpy.random.Generator, optional
+        For the noise.
+
+    Returns
+    -------
+    (H, W) uint16
+    """
+    surf = surface or HandSurface(hand)
+    pl = surf.placed(hand, q)
+    outline = pl["outline"].reshape(-1, 3)
+    if np.any(outline[:, 2] <= 0.01):
+        raise ValueError("the hand must lie in front of the camera (z > 1 cm everywhere)")
+    K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1.0]])
+    uv = (outline[:, :2] / outline[:, 2:3]) * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
+    w, h = intrinsics.width, intrinsics.height
+    u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, 0, [w, h])
+    u1, v1 = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, 0, [w, h])
+    depth = np.zeros((h, w), dtype=np.uint16)
+    if u1 <= u0 or v1 <= v0:
+        return depth
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    d = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones(uu.shape)], axis=-1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.zeros_like(d)
+    t_best = np.full(len(d), np.inf)
+    for a, b, r in zip(pl["cap_a"], pl["cap_b"], pl["cap_r"], strict=True):
+        n = len(d)
+        t, _ = _ray_capsules(o, d, np.broadcast_to(a, (n, 3)), np.broadcast_to(b, (n, 3)), np.full(n, r))
+        t_best = np.fmin(t_best, np.where(t > 0, t, np.inf))
+    t, _ = _ray_ellipsoid(o, d, pl["ell_centre"], pl["ell_axes"], pl["ell_semi"])
+    t_best = np.fmin(t_best, np.where(t > 0, t, np.inf))
+    z = t_best * d[:, 2]
+    hit = np.isfinite(z)
+    if noise > 0:
+        z[hit] += noise * (rng or np.random.default_rng()).normal(size=int(hit.sum()))
+    raw = np.where(hit, np.round(z / intrinsics.depth_scale), 0.0)
+    depth[v0:v1, u0:u1] = np.clip(raw, 0, 65535).astype(np.uint16).reshape(uu.shape)
+    return depth
+
+
+def place_before_camera(hand: HandModel, qs, *, distance: float = 0.5, roll_step: float = 0.0,
+                        palm_toward_camera: bool = True) -> np.ndarray:
+    """Poses of a sequence moved in front of a depth camera at the origin (looking along +z).
+
+    The first frame's palm is put ``distance`` metres ahead with its fingers pointing up in the image and the
+    palm (or, with ``palm_toward_camera=False``, the back of the hand) facing the camera; every frame keeps its
+    motion relative to the first, and turns a further ``roll_step`` degrees about the optical axis per frame
+    (clockwise in the image), like the SR305 open-palm sequence.
+
+    Returns
+    -------
+    (T, nq) float
+    """
+    import pinocchio as pin
+
+    qs = np.atleast_2d(np.asarray(qs, dtype=float))
+    facing = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # palm x up, y right, back away
+    if not palm_toward_camera:
+        facing = facing @ np.diag([1.0, -1.0, -1.0])
+    R0 = pin.Quaternion(qs[0, 3:7]).toRotationMatrix()
+    mu0, _ = hand.segment_frames(qs[0])
+    centre = mu0.mean(axis=0)
+    out = []
+    for k, q in enumerate(qs):
+        a = np.radians(roll_step * k)
+        roll = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        M = roll @ facing @ R0.T  # world -> camera, about the first frame's centroid
+        R = M @ pin.Quaternion(q[3:7]).toRotationMatrix()
+        p = M @ (q[:3] - centre) + np.array([0.0, 0.0, distance])
+        moved = q.copy()
+        moved[:3] = p
+        moved[3:7] = pin.Quaternion(R).coeffs()
+        out.append(moved)
+    return np.array(out)
+
+
+def write_depth_sequence(hand: HandModel, qs, intrinsics, folder, *, noise: float = 0.001, seed: int = 0,
+                         surface: HandSurface | None = None) -> list:
+    """Render each pose of ``qs`` (camera frame, :func:`place_before_camera`) with :func:`render_depth` and write
+    ``0.png``, ``1.png``, ... (16-bit, the intrinsics' depth units) into ``folder``, each atomically.
+
+    Returns
+    -------
+    list of pathlib.Path
+    """
+    from pathlib import Path
+
+    from handkin.io import atomic_write
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    surf = surface or HandSurface(hand)
+    paths = []
+    for k, q in enumerate(np.atleast_2d(qs)):
+        depth = render_depth(hand, q, intrinsics, surface=surf, noise=noise, rng=rng)
+        ok, png = cv2.imencode(".png", depth)
+        if not ok:
+            raise RuntimeError("OpenCV could not encode a 16-bit PNG")
+        paths.append(atomic_write(folder / f"{k}.png", png.tobytes()))
+    return paths
 
 
 # ---------------------------------------------------------------------------------------------- the rig

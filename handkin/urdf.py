@@ -15,8 +15,9 @@ segment, and for the palm four cylinders along the metacarpal rays plus one tran
 heel of the hand (the paper's synthetic hands use "20 cylinders, 4 for the palm"; 15 + 4 is 19, and our 20th
 is that carpal cylinder, which belongs to the palm segment). The solids of one segment do not overlap, so the
 segment's mass, centroid and inertia follow in closed form. The finger MCP joints sit at the ends of the rays,
-:attr:`HandDimensions.mcp_dorsal_offset` toward the back of the hand from the rays' mid-plane. Each inertial's origin and frame are the segment's
-centroid and principal axes: the Gaussian component of the paper is read from the URDF alone.
+:attr:`HandDimensions.mcp_dorsal_offset` toward the back of the hand from the rays' mid-plane. Each inertial's
+origin and frame are the segment's centroid and principal axes: the Gaussian component of the paper is read from
+the URDF alone.
 
 Joint limits (radians in the file) follow the flexion ranges of Lin, Wu and Huang (2000), "Modeling the
 constraints of human hand motion", IEEE Workshop on Human Motion, pp. 121-126 (MCP 0..90 deg, PIP 0..110,

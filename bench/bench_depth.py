@@ -1,0 +1,77 @@
+"""Accuracy of the single-view depth path against ground truth: synthetic depth frames of the paper's sequences.
+
+The real SR305 frames (``examples/track_real_depth.py``) have no ground truth. Here the hand of
+:class:`estimation.rig.HandSurface` (capsules and an ellipsoid palm, not the estimator's cylinders) is rendered by
+one depth camera (:func:`estimation.rig.render_depth`, SR305 intrinsics, 1 mm noise, 0.5 m away, the palm or the
+back of the hand toward the camera, turning in the image plane) and tracked by
+:func:`estimation.depth.track_depth_sequence` from ``--init auto``, with and without the camera's free space and
+silhouette (``free_space``). Every ``--step``-th frame of each sequence is used, as in the SR305 data, whose
+frames are 20 raw frames apart.
+
+Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10]``. Prints figures; asserts
+nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from estimation.depth import Intrinsics, track_depth_sequence
+from estimation.metrics import evaluate, wrap_degrees
+from estimation.rig import place_before_camera, write_depth_sequence
+from handkin import HandModel
+from handkin.sequences import make_sequence
+
+SR305 = Intrinsics(fx=476.007, fy=476.007, cx=313.683, cy=242.755, width=640, height=480, depth_scale=0.000125)
+FINGERS = ("index", "middle", "ring", "little")
+
+
+def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_camera: bool, free_space: bool,
+        noise: float) -> dict:
+    qs = make_sequence(name, hand)[::step]
+    truth = place_before_camera(hand, qs, roll_step=roll_step, palm_toward_camera=palm_toward_camera)
+    with tempfile.TemporaryDirectory() as tmp:
+        write_depth_sequence(hand, truth, SR305, tmp, noise=noise)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            track, _, flags = track_depth_sequence(Path(tmp), SR305, hand=hand, free_space=free_space)
+        seconds = time.perf_counter() - t0
+    true_frames = [hand.segment_frames(q) for q in truth]
+    acc = evaluate(track.positions, track.rotations, np.array([p for p, _ in true_frames]),
+                   np.array([r for _, r in true_frames]))
+    flex = [f"{f}_{j}_flexion" for f in FINGERS for j in ("mcp", "pip", "dip")]
+    idx = [hand.joint_index(n) for n in flex]
+    joint_err = wrap_degrees(np.degrees(track.q[:, idx] - truth[:, idx]))
+    return {"geo": acc.rms_geodesic_deg, "mm": acc.rms_distance_mm, "lost": acc.lost_frames, "frames": len(truth),
+            "flex_rms": float(np.sqrt(np.mean(joint_err**2))), "flex_max": float(np.abs(joint_err).max()),
+            "s_per_frame": seconds / len(truth), "flagged": sum(bool(f) for f in flags)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", nargs="+", default=["fold", "fold-turn", "wave"])
+    parser.add_argument("--step", type=int, default=10, help="use every step-th frame of the 200")
+    parser.add_argument("--roll-step", type=float, default=10.0, help="in-plane turn per used frame, degrees")
+    parser.add_argument("--noise", type=float, default=0.001, help="depth noise, metres")
+    args = parser.parse_args()
+    hand = HandModel()
+    print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'geo deg':>8s} {'mm':>6s} {'lost':>6s} "
+          f"{'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
+    for name in args.sequences:
+        for palm in (True, False):
+            for free_space in (False, True):
+                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise)
+                print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} "
+                      f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
+                      f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {r['s_per_frame']:8.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
