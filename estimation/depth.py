@@ -68,6 +68,7 @@ __all__ = [
     "palm_roll",
     "read_depth_image",
     "save_intrinsics",
+    "search_digits",
     "segment_hand",
     "surface_distance",
     "track_depth_sequence",
@@ -1034,10 +1035,60 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
     return best.q
 
 
+#: Curl levels :func:`search_digits` tries per finger: MCP and PIP flexion, radians (the DIP follows at 2/3).
+DIGIT_CURLS = (0.0, 0.8, 1.4)
+
+
+def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthView | None = None,
+                  curls=DIGIT_CURLS, fingers=("index", "middle", "ring", "little")):
+    """Escape the local optima of single fingers: re-fit with each finger in turn set straight or curled.
+
+    A finger that moved far between two frames (a wave folds a digit by 60 deg in 20 raw frames) is often caught
+    lying on a neighbour, at its abduction limit, where the voxels of its neighbour hold it and its own voxels,
+    curled in front of the palm, are out of reach. The mixture's likelihood itself ranks such poses right (on the
+    synthetic wave the true pose scores about 1,000 higher), so a local search over each finger's curl, MCP
+    abduction reset to 0, finds them. Each alternative is a full ECM fit from the changed pose; the one of
+    highest score (log-likelihood minus the view's cost) is kept, fingers taken one after another.
+
+    Parameters
+    ----------
+    hand : HandModel
+    image : VoxelImage
+    fit : FitResult
+        The frame's fit so far.
+    ecm : ECM
+    view : DepthView, optional
+    curls : sequence of float, radians
+        MCP and PIP flexion of each alternative; the DIP is set to 2/3 of it.
+    fingers : sequence of str
+
+    Returns
+    -------
+    FitResult
+        ``fit`` or a better one.
+    """
+    best = fit
+    best_score = fit.log_likelihood[-1] - fit.view_cost
+    for finger in fingers:
+        base = best.q
+        for curl in curls:
+            q = base.copy()
+            q[hand.joint_index(f"{finger}_mcp_abduction")] = 0.0
+            q[hand.joint_index(f"{finger}_mcp_flexion")] = curl
+            q[hand.joint_index(f"{finger}_pip_flexion")] = curl
+            q[hand.joint_index(f"{finger}_dip_flexion")] = 2.0 * curl / 3.0
+            q = hand.clip_to_limits(q)
+            alt = ecm.fit(image, q, q_prior=q, view=view)
+            score = alt.log_likelihood[-1] - alt.view_cost
+            if not alt.failed and score > best_score:
+                best, best_score = alt, score
+    return best
+
+
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
                          fill_back: float = DEFAULT_FILL_BACK, q0="auto", ecm=None, progress=None,
-                         free_space: bool = False) -> tuple[PoseTrack, list, list[set[str]]]:
+                         free_space: bool = False, digit_search: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
@@ -1061,7 +1112,10 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         Called with the index of each tracked (usable) frame.
     free_space : bool
         Fit each frame with its :class:`DepthView` (free space in front of the surface, silhouette); False fits
-        the voxels alone.
+        the voxels alone (default: on the synthetic ground truth of ``bench/bench_depth.py`` the view made the
+        fits worse, see :class:`DepthView`).
+    digit_search : bool
+        After each frame's fit, try every finger straight and curled (:func:`search_digits`).
 
     Returns
     -------
@@ -1115,6 +1169,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             fit = ecm.fit(image, start, q_prior=start, view=view)
+            if digit_search and not fit.failed:
+                fit = search_digits(hand, image, fit, ecm, view=view)
         f = set(fit.flags) - {"far-from-initial"}
         q = fit.q
         if fit.failed:

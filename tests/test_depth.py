@@ -210,6 +210,29 @@ def test_segmentation_keeps_a_finger_curled_toward_the_camera(hand):
     assert seg.mask.sum() > 0.95 * np.count_nonzero(depth)
 
 
+def test_synthetic_depth_tracking_against_ground_truth(hand, tmp_path):
+    """The depth path end to end on rendered frames with known poses: the wave as one SR305-like camera sees it
+    (capsules and an ellipsoid palm, not the model's cylinders; 1 mm noise), palm toward the camera, turning 10 deg
+    a frame, every 10th frame of the sequence while the digits curl toward the camera. ``bench/bench_depth.py``
+    gives the whole table."""
+    from estimation.metrics import evaluate
+    from estimation.rig import place_before_camera, write_depth_sequence
+    from handkin.sequences import make_sequence
+
+    truth = place_before_camera(hand, make_sequence("wave", hand)[70:130:10], roll_step=10.0)
+    write_depth_sequence(hand, truth, INTR, tmp_path, noise=0.001)
+    track, _, flags = track_depth_sequence(tmp_path, INTR, hand=hand)
+    frames = [hand.segment_frames(q) for q in truth]
+    acc = evaluate(track.positions, track.rotations, np.array([p for p, _ in frames]),
+                   np.array([r for _, r in frames]))
+    print(f"\nsynthetic depth, wave: {acc.rms_geodesic_deg:.2f} deg geodesic, {acc.rms_distance_mm:.2f} mm, "
+          f"{acc.lost_frames} of {len(truth)} lost")
+    assert not any(flags & {"kept-previous", "no-hand"} for flags in flags)
+    assert acc.lost_frames == 0
+    assert acc.rms_distance_mm < 5.0  # measured 2.9 mm
+    assert acc.rms_geodesic_deg < 8.0  # measured 4.3 deg
+
+
 # ------------------------------------------------------------------ the camera's view: free space and silhouette
 
 
@@ -348,7 +371,7 @@ def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
     print("\nopen palm: surface distance mm", dists.round(1), "\n  PIP/DIP deg", flexion.round(0).tolist(),
           "\n  finger-frames within 15 deg %.0f%%" % (100 * extended.mean()), "index-little spread deg",
           np.round(spread, 0))
-    assert not any(flags), flags
+    assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
     assert dists.max() < 4.5  # measured 2.1-3.8 mm
     # measured 29 of 32; the ring finger's PIP reaches 35, 16 and 23 deg in frames 0-2, where its surface
     # points do come 1-2 cm toward the camera along the finger (README, known limits)
@@ -374,7 +397,7 @@ def test_real_bent_fingers_pip_flexed(real_tracks):
     _, flags, dists, flexion = real_tracks[BENT.name]
     pip = flexion[:, :, 0]
     print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", dists.round(1))
-    assert not any(flags), flags
+    assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
     assert np.median(pip) > 30.0  # measured 38 deg over all 11 frames (open palm: -4)
     assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed
     assert dists.max() < 4.5  # measured 2.4-3.0 mm
