@@ -4,12 +4,12 @@ The real SR305 frames (``examples/track_real_depth.py``) have no ground truth. H
 :class:`estimation.rig.HandSurface` (capsules and an ellipsoid palm, not the estimator's cylinders) is rendered by
 one depth camera (:func:`estimation.rig.render_depth`, SR305 intrinsics, 1 mm noise, 0.5 m away, the palm or the
 back of the hand toward the camera, turning in the image plane) and tracked by
-:func:`estimation.depth.track_depth_sequence` from ``--init auto``, with and without the camera's free space and
-silhouette (``free_space``). Every ``--step``-th frame of each sequence is used, as in the SR305 data, whose
-frames are 20 raw frames apart.
+:func:`estimation.depth.track_depth_sequence` from ``--init auto`` (its defaults: digit search on), without and
+with the camera's free space and silhouette (``free_space``). Every ``--step``-th frame of each sequence is used
+(the SR305 data are 20 raw frames apart).
 
-Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10]``. Prints figures; asserts
-nothing.
+Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10] [--views off]``. Prints
+figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -60,13 +60,17 @@ def main() -> None:
     parser.add_argument("--step", type=int, default=10, help="use every step-th frame of the 200")
     parser.add_argument("--roll-step", type=float, default=10.0, help="in-plane turn per used frame, degrees")
     parser.add_argument("--noise", type=float, default=0.001, help="depth noise, metres")
+    parser.add_argument("--views", nargs="+", choices=["off", "on"], default=["off", "on"],
+                        help="track without and/or with the camera's free space and silhouette (DepthView)")
+    parser.add_argument("--facings", nargs="+", choices=["palm", "back"], default=["palm", "back"],
+                        help="which side of the hand faces the camera")
     args = parser.parse_args()
     hand = HandModel()
     print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'geo deg':>8s} {'mm':>6s} {'lost':>6s} "
           f"{'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
     for name in args.sequences:
-        for palm in (True, False):
-            for free_space in (False, True):
+        for palm in (facing == "palm" for facing in args.facings):
+            for free_space in (view == "on" for view in args.views):
                 r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise)
                 print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} "
                       f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
