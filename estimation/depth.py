@@ -22,9 +22,14 @@ that chose the default are in ``tests/test_depth.py`` and the module's report (`
 surface).
 
 5. :func:`initial_pose_from_depth` starts a sequence without any ground truth (``--init auto``), and
-   :func:`track_depth_sequence` tracks a folder of depth images.
+   :func:`track_depth_sequence` tracks a folder of depth images: per frame a re-detection (fresh candidates
+   against the previous pose), the fit, and :func:`search_digits`, which re-fits each finger straight and curled.
 6. :func:`surface_distance` measures how well a pose explains the real points: the distance of each point to
    the model's solids (cylinders), metres.
+7. :class:`DepthView` (optional, ``free_space=True``) adds the camera's free space and silhouette to the fit.
+
+Ground truth for all this comes from rendered frames (:func:`estimation.rig.render_depth`,
+``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``).
 
 Frames that cannot be used (no valid pixel, no hand, hand outside the user's box) raise
 :class:`DepthFrameError`; :func:`load_depth_sequence` and :func:`track_depth_sequence` catch it per frame,
