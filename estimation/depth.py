@@ -664,11 +664,12 @@ class DepthView:
 
     :class:`estimation.ecm.ECM` adds these residuals to its joint-space M-step (``fit(..., view=...)``) and
     reports their cost as ``FitResult.view_cost``; :func:`initial_pose_from_depth` ranks its candidates by
-    log-likelihood minus that cost. Measured on the SR305 frames (:func:`track_depth_sequence` with and without
-    ``free_space``): open palm, fingers with PIP and DIP within 15 deg 91% -> 94% of finger-frames and the
-    largest flexion 35 -> 23 deg (the ring finger of the first frame); bent fingers, PIP median 38 -> 36 deg;
-    surface distance unchanged on the open palm (2.1-3.8 mm) and worse on two bent frames (2.7 -> 4.0 and
-    2.5 -> 4.2 mm), where the fit trades voxels for free space. A sigma of 1.5 mm changed none of these.
+    log-likelihood minus that cost. It is off by default (:func:`track_depth_sequence` ``free_space``): on the
+    rendered ground truth of ``bench/bench_depth.py`` (20 frames per row, RMS geodesic deg / mm, without -> with)
+    it helped the wave (palm toward the camera 4.8 -> 4.3 / 3.5 -> 3.5; back 13.3 -> 12.1 / 5.8 -> 5.5) and hurt
+    the fold (palm 9.8 -> 15.5 / 9.6 -> 11.2) and the fold-turn (palm 7 -> 10 frames lost); on the SR305 open
+    palm it changed the fingers within 15 deg of straight from 29 to 30 of 32. Scoring with it but fitting
+    without changed nothing; a sigma of 1.5 mm neither.
 
     Parameters
     ----------

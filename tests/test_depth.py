@@ -373,11 +373,11 @@ def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
           np.round(spread, 0))
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
     assert dists.max() < 4.5  # measured 2.1-3.8 mm
-    # measured 29 of 32; the ring finger's PIP reaches 35, 16 and 23 deg in frames 0-2, where its surface
+    # measured 29 of 32; the ring finger's PIP reaches 35, 26 and 25 deg in frames 0-2, where its surface
     # points do come 1-2 cm toward the camera along the finger (README, known limits)
     assert extended.sum() >= 28
     assert np.abs(flexion).max() <= 40.0
-    assert min(spread) >= 15.0  # measured 21-36 deg; the model's rest spread is 30, fingers together about 0
+    assert min(spread) >= 15.0  # measured 22-36 deg; the model's rest spread is 30, fingers together about 0
 
 
 @needs_sr305
@@ -398,6 +398,6 @@ def test_real_bent_fingers_pip_flexed(real_tracks):
     pip = flexion[:, :, 0]
     print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", dists.round(1))
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
-    assert np.median(pip) > 30.0  # measured 38 deg over all 11 frames (open palm: -4)
+    assert np.median(pip) > 30.0  # measured 39 deg over all 11 frames (open palm: -4)
     assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed
     assert dists.max() < 4.5  # measured 2.4-3.0 mm
