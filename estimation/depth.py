@@ -668,8 +668,8 @@ class DepthView:
     rendered ground truth of ``bench/bench_depth.py`` (20 frames per row, RMS geodesic deg / mm, without -> with)
     it helped the wave (palm toward the camera 4.8 -> 4.3 / 3.5 -> 3.5; back 13.3 -> 12.1 / 5.8 -> 5.5) and hurt
     the fold (palm 9.8 -> 15.5 / 9.6 -> 11.2) and the fold-turn (palm 7 -> 10 frames lost); on the SR305 open
-    palm it changed the fingers within 15 deg of straight from 29 to 30 of 32. Scoring with it but fitting
-    without changed nothing; a sigma of 1.5 mm neither.
+    palm the fingers within 15 deg of straight went from 29 to 28 of 32 (one little finger curled 110 deg).
+    Scoring with it but fitting without changed nothing; a sigma of 1.5 mm neither.
 
     Parameters
     ----------
