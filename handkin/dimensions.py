@@ -148,8 +148,8 @@ class HandDimensions:
         The metacarpal heads lie nearer the back of the hand than the palm, whose side carries the thicker tissue
         (fat pad, flexor tendons, intrinsic muscles). With the joints on the mid-plane, fits to real depth frames
         of an open palm bent straight fingers into S shapes (MCP hyperextended, PIP flexed) to put them where the
-        camera saw them: on the SR305 open palm, fingers with PIP and DIP within 15 deg 78% -> 97% of
-        finger-frames, the bent-finger frames still flexed (PIP median 41 -> 35 deg)."""
+        camera saw them: on the SR305 open palm, fingers with PIP and DIP within 15 deg of straight 25 -> 29 of 32
+        finger-frames, the bent-finger frames still flexed (PIP median 43 -> 39 deg), surface distances alike."""
         return self.palm_radius / 3.0
 
     @property
