@@ -17,9 +17,11 @@ from .exceptions import (
     DimensionError,
     HandkinError,
     JointLimitError,
+    SequenceError,
     UnknownJointError,
     URDFError,
     VoxelFileError,
+    VoxelizationError,
 )
 from .joints import JointSpec, JointType
 from .model import HandModel, Solid
@@ -51,10 +53,12 @@ __all__ = [
     "JointLimitError",
     "JointSpec",
     "JointType",
+    "SequenceError",
     "Solid",
     "URDFError",
     "UnknownJointError",
     "VoxelFileError",
+    "VoxelizationError",
     "build_description",
     "read_urdf",
     "write_urdf",

@@ -7,9 +7,11 @@ __all__ = [
     "DimensionError",
     "HandkinError",
     "JointLimitError",
+    "SequenceError",
     "UnknownJointError",
     "URDFError",
     "VoxelFileError",
+    "VoxelizationError",
 ]
 
 
@@ -23,6 +25,15 @@ class ConfigurationError(HandkinError, ValueError):
 
 class DimensionError(HandkinError, ValueError):
     """Hand dimensions that are not positive and finite (a scale <= 0, a negative radius...)."""
+
+
+class SequenceError(HandkinError, ValueError):
+    """A request for a pose sequence that does not exist or cannot be made (an unknown name, too few frames)."""
+
+
+class VoxelizationError(HandkinError, ValueError):
+    """Voxelization that cannot be done: a voxel size that is not a positive number, or a hand that no voxel
+    centre falls inside."""
 
 
 class UnknownJointError(HandkinError, KeyError):

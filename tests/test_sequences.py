@@ -102,8 +102,9 @@ def test_sequences_are_deterministic_and_scale_free(hand):
 
 
 def test_bad_arguments(hand):
-    with pytest.raises(ValueError, match="unknown sequence 'spin'"):
+    with pytest.raises(handkin.SequenceError, match="unknown sequence 'spin'"):
         make_sequence("spin", hand)
+    assert issubclass(handkin.SequenceError, ValueError) and issubclass(handkin.SequenceError, handkin.HandkinError)
     for frames in (1, 0, 2.5, -3):
-        with pytest.raises(ValueError, match="frames must be an integer >= 2"):
+        with pytest.raises(handkin.SequenceError, match="frames must be an integer >= 2"):
             make_sequence("wave", hand, frames)

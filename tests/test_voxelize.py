@@ -143,9 +143,9 @@ def test_sub_voxel_translation_keeps_the_volume(hand, poses):
 
 @pytest.mark.parametrize("h", [0.0, -0.006, float("nan"), float("inf")])
 def test_bad_voxel_size(hand, h):
-    with pytest.raises(ValueError, match="voxel_size must be a positive number of metres"):
+    with pytest.raises(handkin.VoxelizationError, match="voxel_size must be a positive number of metres"):
         voxelize(hand, hand.neutral(), h)
-    with pytest.raises(ValueError, match="voxel_size"):
+    with pytest.raises(handkin.VoxelizationError, match="voxel_size"):
         cylinder_voxels(np.zeros(3), np.array([1.0, 0, 0]), 0.01, 0.02, h)
 
 
