@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from estimation.depth import Intrinsics, track_depth_sequence
-from estimation.metrics import evaluate, wrap_degrees
+from estimation.metrics import evaluate_tracks, wrap_degrees
 from estimation.rig import place_before_camera, write_depth_sequence
 from handkin import HandModel
 from handkin.sequences import make_sequence
+from handkin.synth import truth_track
 
 SR305 = Intrinsics(fx=476.007, fy=476.007, cx=313.683, cy=242.755, width=640, height=480, depth_scale=0.000125)
 FINGERS = ("index", "middle", "ring", "little")
@@ -43,9 +44,7 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
             warnings.simplefilter("ignore")
             track, _, flags = track_depth_sequence(Path(tmp), SR305, hand=hand, free_space=free_space)
         seconds = time.perf_counter() - t0
-    true_frames = [hand.segment_frames(q) for q in truth]
-    acc = evaluate(track.positions, track.rotations, np.array([p for p, _ in true_frames]),
-                   np.array([r for _, r in true_frames]))
+    acc = evaluate_tracks(track, truth_track(hand, truth))
     flex = [f"{f}_{j}_flexion" for f in FINGERS for j in ("mcp", "pip", "dip")]
     idx = [hand.joint_index(n) for n in flex]
     joint_err = wrap_degrees(np.degrees(track.q[:, idx] - truth[:, idx]))

@@ -542,10 +542,7 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     band = (z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1]) & (np.linalg.norm(xyz - centre, axis=-1) < reach)
     # Digits curled toward the camera are cut off from the blob by their own depth jump; the valid pixels in front
     # of the palm (or barely behind it, like the palm's far-side ring around such a digit) join them back.
-    hand = band & (blob | (candidates & (z < palm_z + 0.03)))
-    n, labels = cv2.connectedComponents(hand.astype(np.uint8), connectivity=4)
-    if labels[pv, pu] > 0:
-        hand = labels == labels[pv, pu]
+    hand = _component_at(band & (blob | (candidates & (z < palm_z + 0.03))), pv, pu)
 
     forearm = None
     if cut_forearm:
@@ -566,10 +563,7 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     if forearm is None and fingers is not None and cut_forearm:
         # No forearm wide enough to see (it leaves the view or recedes along the ray): cut what lies beyond the
         # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
-        keep = hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius)
-        n, labels = cv2.connectedComponents(keep.astype(np.uint8), connectivity=4)
-        if labels[pv, pu] > 0:
-            hand = labels == labels[pv, pu]
+        hand = _component_at(hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius), pv, pu)
     return HandSegmentation(hand, blob, centre, palm_radius, forearm, z, fingers)
 
 
@@ -604,6 +598,14 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     local = np.where(palm_like & ((rows - pv) ** 2 + (cols - pu) ** 2 < (0.03 * px) ** 2), dist, 0.0)
     pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
     return int(pv), int(pu), float(dist[pv, pu]), fingers, thin
+
+
+def _component_at(mask: np.ndarray, row: int, col: int) -> np.ndarray:
+    """The 4-connected component of ``mask`` holding pixel (row, col); ``mask`` itself when that pixel is off."""
+    import cv2
+
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=4)
+    return labels == labels[row, col] if labels[row, col] > 0 else mask
 
 
 def _closed(mask: np.ndarray) -> np.ndarray:
@@ -1026,16 +1028,15 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
             z /= np.linalg.norm(z)
             R = np.column_stack([x, np.cross(z, x), z])
             candidates.append(hand.configuration(position=centroid - R @ model_centroid, rotation=R))
-    best, best_score = None, -np.inf
+    best = None
     for q in candidates:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             fit = ecm.fit(points, q, view=view)
-        score = fit.log_likelihood[-1] - fit.view_cost
         log.debug("init candidate roll %.0f deg: log-likelihood %.1f, view cost %.1f", palm_roll(hand, q),
                   fit.log_likelihood[-1], fit.view_cost)
-        if not fit.failed and (best is None or score > best_score):
-            best, best_score = fit, score
+        if not fit.failed and (best is None or fit.score > best.score):
+            best = fit
     if best is None:
         raise RuntimeError("automatic initialisation failed for every orientation candidate")
     return best.q
@@ -1074,7 +1075,6 @@ def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthVi
         ``fit`` or a better one.
     """
     best = fit
-    best_score = fit.log_likelihood[-1] - fit.view_cost
     for finger in fingers:
         base = best.q
         for curl in curls:
@@ -1085,9 +1085,8 @@ def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthVi
             q[hand.joint_index(f"{finger}_dip_flexion")] = 2.0 * curl / 3.0
             q = hand.clip_to_limits(q)
             alt = ecm.fit(image, q, q_prior=q, view=view)
-            score = alt.log_likelihood[-1] - alt.view_cost
-            if not alt.failed and score > best_score:
-                best, best_score = alt, score
+            if not alt.failed and alt.score > best.score:
+                best = alt
     return best
 
 

@@ -87,7 +87,7 @@ class FitResult:
         ``covariances`` include it, q does not (joint angles and the wrist's pose are size-free).
     view_cost : float
         The model-to-data cost of a ``view`` (:class:`estimation.depth.DepthView`) at q, 0 without one; compare
-        fits by ``log_likelihood[-1] - view_cost``.
+        fits by :attr:`score`.
     """
 
     q: np.ndarray
@@ -102,6 +102,11 @@ class FitResult:
     timings: dict = field(default_factory=dict)
     scale: float = 1.0
     view_cost: float = 0.0
+
+    @property
+    def score(self) -> float:
+        """The number fits of one voxel image are ranked by: the final log-likelihood minus ``view_cost``."""
+        return float(self.log_likelihood[-1]) - self.view_cost
 
     @property
     def failed(self) -> bool:

@@ -296,7 +296,7 @@ def render_depth(hand: HandModel, q, intrinsics, *, surface: HandSurface | None 
     outline = pl["outline"].reshape(-1, 3)
     if np.any(outline[:, 2] <= 0.01):
         raise ValueError("the hand must lie in front of the camera (z > 1 cm everywhere)")
-    K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1.0]])
+    K = intrinsics.camera_matrix
     uv = (outline[:, :2] / outline[:, 2:3]) * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
     w, h = intrinsics.width, intrinsics.height
     u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, 0, [w, h])

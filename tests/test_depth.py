@@ -215,19 +215,18 @@ def test_synthetic_depth_tracking_against_ground_truth(hand, tmp_path):
     (capsules and an ellipsoid palm, not the model's cylinders; 1 mm noise), palm toward the camera, turning 10 deg
     a frame, every 10th frame of the sequence while the digits curl toward the camera. ``bench/bench_depth.py``
     gives the whole table."""
-    from estimation.metrics import evaluate
+    from estimation.metrics import evaluate_tracks
     from estimation.rig import place_before_camera, write_depth_sequence
     from handkin.sequences import make_sequence
+    from handkin.synth import truth_track
 
     truth = place_before_camera(hand, make_sequence("wave", hand)[70:130:10], roll_step=10.0)
     write_depth_sequence(hand, truth, INTR, tmp_path, noise=0.001)
     track, _, flags = track_depth_sequence(tmp_path, INTR, hand=hand)
-    frames = [hand.segment_frames(q) for q in truth]
-    acc = evaluate(track.positions, track.rotations, np.array([p for p, _ in frames]),
-                   np.array([r for _, r in frames]))
+    acc = evaluate_tracks(track, truth_track(hand, truth))
     print(f"\nsynthetic depth, wave: {acc.rms_geodesic_deg:.2f} deg geodesic, {acc.rms_distance_mm:.2f} mm, "
           f"{acc.lost_frames} of {len(truth)} lost")
-    assert not any(flags & {"kept-previous", "no-hand"} for flags in flags)
+    assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
     assert acc.lost_frames == 0
     assert acc.rms_distance_mm < 5.0  # measured 2.9 mm
     assert acc.rms_geodesic_deg < 8.0  # measured 4.3 deg
