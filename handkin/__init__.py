@@ -17,11 +17,9 @@ from .exceptions import (
     DimensionError,
     HandkinError,
     JointLimitError,
-    SequenceError,
     UnknownJointError,
     URDFError,
     VoxelFileError,
-    VoxelizationError,
 )
 from .joints import JointSpec, JointType
 from .model import HandModel, Solid
@@ -53,12 +51,10 @@ __all__ = [
     "JointLimitError",
     "JointSpec",
     "JointType",
-    "SequenceError",
     "Solid",
     "URDFError",
     "UnknownJointError",
     "VoxelFileError",
-    "VoxelizationError",
     "build_description",
     "read_urdf",
     "write_urdf",

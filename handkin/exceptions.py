@@ -7,11 +7,11 @@ __all__ = [
     "DimensionError",
     "HandkinError",
     "JointLimitError",
-    "SequenceError",
+    "SyntheticDataError",
     "UnknownJointError",
+    "UnknownSequenceError",
     "URDFError",
     "VoxelFileError",
-    "VoxelizationError",
 ]
 
 
@@ -27,13 +27,26 @@ class DimensionError(HandkinError, ValueError):
     """Hand dimensions that are not positive and finite (a scale <= 0, a negative radius...)."""
 
 
-class SequenceError(HandkinError, ValueError):
-    """A request for a pose sequence that does not exist or cannot be made (an unknown name, too few frames)."""
+class SyntheticDataError(HandkinError, ValueError):
+    """A bad argument to a synthetic-data generator (sequences, voxelization, stress variants: frames, fractions,
+    sizes, an image off its lattice)."""
 
 
-class VoxelizationError(HandkinError, ValueError):
-    """Voxelization that cannot be done: a voxel size that is not a positive number, or a hand that no voxel
-    centre falls inside."""
+class UnknownSequenceError(SyntheticDataError):
+    """A sequence or stress-variant name that does not exist.
+
+    Attributes
+    ----------
+    name : str
+        The name asked for.
+    known : tuple of str
+        The names that exist.
+    """
+
+    def __init__(self, kind: str, name: object, known: tuple[str, ...]):
+        self.name = name
+        self.known = tuple(known)
+        super().__init__(f"unknown {kind} {name!r}; expected one of {', '.join(self.known)}")
 
 
 class UnknownJointError(HandkinError, KeyError):

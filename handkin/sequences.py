@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .dimensions import FINGERS
-from .exceptions import SequenceError
+from .exceptions import SyntheticDataError, UnknownSequenceError
 from .model import HandModel
 from .rotations import euler_to_matrix
 
@@ -62,9 +62,9 @@ def make_sequence(name: str, hand: HandModel, frames: int = 200) -> np.ndarray:
     (frames, nq) float, within the URDF limits.
     """
     if name not in SEQUENCES:
-        raise SequenceError(f"unknown sequence {name!r}; expected one of {', '.join(SEQUENCES)}")
+        raise UnknownSequenceError("sequence", name, SEQUENCES)
     if int(frames) != frames or frames < 2:
-        raise SequenceError(f"frames must be an integer >= 2, got {frames!r}")
+        raise SyntheticDataError(f"frames must be an integer >= 2, got {frames!r}")
     t = np.arange(frames) / (frames - 1)
     base_R = euler_to_matrix(_PALM_RPY)
     qs = np.empty((frames, hand.nq))

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .dimensions import HandDimensions
-from .exceptions import HandkinError
+from .exceptions import SyntheticDataError, UnknownSequenceError
 from .io import PoseTrack, SequenceWriter
 from .model import HandModel
 from .sequences import SEQUENCES, make_sequence
@@ -40,25 +40,6 @@ logger = logging.getLogger(__name__)
 SOURCE = "handkin.synth"
 
 
-class SyntheticDataError(HandkinError, ValueError):
-    """A bad argument to a synthetic-data generator (frames, fractions, sizes, an image off its lattice)."""
-
-
-class UnknownSequenceError(SyntheticDataError):
-    """A sequence or stress-variant name that does not exist.
-
-    Attributes
-    ----------
-    name : str
-        The name asked for.
-    known : tuple of str
-        The names that exist.
-    """
-
-    def __init__(self, kind: str, name: object, known: tuple[str, ...]):
-        self.name = name
-        self.known = tuple(known)
-        super().__init__(f"unknown {kind} {name!r}; expected one of {', '.join(self.known)}")
 
 
 def check_frames(frames: object, minimum: int = 2) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .exceptions import VoxelizationError
+from .exceptions import SyntheticDataError
 from .io import VoxelImage
 from .model import HandModel
 
@@ -21,7 +21,7 @@ __all__ = ["cylinder_voxels", "voxelize", "voxelize_solids"]
 def _check_voxel_size(voxel_size: float) -> float:
     voxel_size = float(voxel_size)
     if not np.isfinite(voxel_size) or voxel_size <= 0:
-        raise VoxelizationError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+        raise SyntheticDataError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
     return voxel_size
 
 
@@ -98,6 +98,6 @@ def voxelize(hand: HandModel, q, voxel_size: float = 0.006, *, return_labels: bo
     ]
     keys, labels = voxelize_solids(solids, voxel_size)
     if len(keys) == 0:
-        raise VoxelizationError(f"no voxel centre falls inside the hand at voxel size {voxel_size} m")
+        raise SyntheticDataError(f"no voxel centre falls inside the hand at voxel size {voxel_size} m")
     image = VoxelImage(points=keys * float(voxel_size), voxel_size=float(voxel_size))
     return (image, labels) if return_labels else image

@@ -8,6 +8,7 @@ import pytest
 import handkin
 from handkin.rotations import geodesic_angle
 from handkin.sequences import BEND_RANGE_DEG, SEQUENCES, flexion_joints, make_sequence
+from handkin.synth import SyntheticDataError, UnknownSequenceError
 
 FRAMES = 200
 DIGITS = ("thumb", "index", "middle", "ring", "little")
@@ -102,9 +103,9 @@ def test_sequences_are_deterministic_and_scale_free(hand):
 
 
 def test_bad_arguments(hand):
-    with pytest.raises(handkin.SequenceError, match="unknown sequence 'spin'"):
+    with pytest.raises(UnknownSequenceError, match="unknown sequence 'spin'"):
         make_sequence("spin", hand)
-    assert issubclass(handkin.SequenceError, ValueError) and issubclass(handkin.SequenceError, handkin.HandkinError)
+    assert issubclass(SyntheticDataError, ValueError) and issubclass(SyntheticDataError, handkin.HandkinError)
     for frames in (1, 0, 2.5, -3):
-        with pytest.raises(handkin.SequenceError, match="frames must be an integer >= 2"):
+        with pytest.raises(SyntheticDataError, match="frames must be an integer >= 2"):
             make_sequence("wave", hand, frames)

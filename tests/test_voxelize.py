@@ -9,6 +9,7 @@ import pytest
 
 import handkin
 from handkin.sequences import make_sequence
+from handkin.synth import SyntheticDataError
 from handkin.voxelize import cylinder_voxels, voxelize, voxelize_solids
 
 SEED = 11
@@ -143,9 +144,9 @@ def test_sub_voxel_translation_keeps_the_volume(hand, poses):
 
 @pytest.mark.parametrize("h", [0.0, -0.006, float("nan"), float("inf")])
 def test_bad_voxel_size(hand, h):
-    with pytest.raises(handkin.VoxelizationError, match="voxel_size must be a positive number of metres"):
+    with pytest.raises(SyntheticDataError, match="voxel_size must be a positive number of metres"):
         voxelize(hand, hand.neutral(), h)
-    with pytest.raises(handkin.VoxelizationError, match="voxel_size"):
+    with pytest.raises(SyntheticDataError, match="voxel_size"):
         cylinder_voxels(np.zeros(3), np.array([1.0, 0, 0]), 0.01, 0.02, h)
 
 
