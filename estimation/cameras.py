@@ -76,6 +76,20 @@ def _as_points(points, dim: int = 3, name: str = "points") -> np.ndarray:
     return arr
 
 
+
+def _write_json(path, data: dict) -> None:
+    from handkin.io import atomic_write
+
+    atomic_write(path, json.dumps(data, indent=2))
+
+
+def _read_json(path, what: str) -> dict:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CameraError(f"cannot read {what} JSON {path}: {exc}") from exc
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """A calibrated pinhole camera with OpenCV's lens distortion.
@@ -444,18 +458,13 @@ class Camera:
         )
 
     def save_json(self, path) -> None:
-        """Write the camera as JSON (metres)."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
+        """Write the camera as JSON (metres), atomically."""
+        _write_json(path, self.to_dict())
 
     @classmethod
     def load_json(cls, path) -> Camera:
         """Read a camera written by :meth:`save_json`."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CameraError(f"cannot read camera JSON {path}: {exc}") from exc
-        return cls.from_dict(data)
+        return cls.from_dict(_read_json(path, "camera"))
 
     def save_opencv(self, path, *, scale: float = 1.0) -> None:
         """Write an OpenCV FileStorage file (``.xml``, ``.yml``, ``.json``) in the ``config.xml`` layout.
@@ -642,17 +651,13 @@ class CameraRig:
         return cls(tuple(Camera.from_dict(c) for c in data["cameras"]))
 
     def save_json(self, path) -> None:
-        """Write the rig as one JSON file (metres)."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
+        """Write the rig as one JSON file (metres), atomically."""
+        _write_json(path, self.to_dict())
 
     @classmethod
     def load_json(cls, path) -> CameraRig:
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CameraError(f"cannot read rig JSON {path}: {exc}") from exc
-        return cls.from_dict(data)
+        """Read a rig written by :meth:`save_json`."""
+        return cls.from_dict(_read_json(path, "rig"))
 
     def save_folder(self, folder, *, filename: str = "config.xml", scale: float = 1.0) -> None:
         """Write ``folder/<name>/config.xml`` per camera (names default to ``cam1``, ``cam2``, ...)."""

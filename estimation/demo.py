@@ -27,6 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handkin.io import atomic_write
+
 __all__ = ["OUTLIER_WEIGHT", "run_demo"]
 
 log = logging.getLogger(__name__)
@@ -118,9 +120,9 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         for k, image in enumerate(images):
             writer.write_frame(k, image)
         writer.write_truth(truth)
-    cv2.imwrite(str(out / "capture.png"),
-                _capture_mosaic(result.first_frame.color, result.first_frame.thermal, result.first_masks,
-                                result.first_frame.hand_masks))
+    mosaic = _capture_mosaic(result.first_frame.color, result.first_frame.thermal, result.first_masks,
+                             result.first_frame.hand_masks)
+    atomic_write(out / "capture.png", cv2.imencode(".png", mosaic)[1].tobytes())
 
     with tqdm(total=frames, desc="tracking", **bar_kw) as bar:
         track = Tracker(hand, ECM(hand, outlier_weight=outlier_weight)).track(images, qs[0],
@@ -144,7 +146,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         bar.update(1)
     wall = time.perf_counter() - t_start
     lines.append(f"wall time {wall:.1f} s")
-    (out / "accuracy.txt").write_text("\n".join(lines) + "\n")
+    atomic_write(out / "accuracy.txt", "\n".join(lines) + "\n")
     report = {
         "wave": acc.as_dict(),
         "hull_iou": {"mean": float(np.mean(ious)), "min": float(np.min(ious)), "max": float(np.max(ious)),
@@ -158,7 +160,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         "outlier_weight": outlier_weight,
         "figures": {k: str(v.relative_to(out)) for k, v in figures.items()},
     }
-    (out / "accuracy.json").write_text(json.dumps(report, indent=2))
+    atomic_write(out / "accuracy.json", json.dumps(report, indent=2))
     if not quiet:
         print("\n".join(lines))
     log.info("demo report in %s", out)
