@@ -51,6 +51,7 @@ from estimation.carving import VoxelCarver
 from estimation.silhouettes import HorprasertModel, ThermalSilhouette, clean_mask
 from handkin.io import VoxelImage
 from handkin.model import HandModel
+from handkin.rotations import rotvec_to_matrix
 
 __all__ = [
     "HandSurface",
@@ -343,21 +344,15 @@ def place_before_camera(hand: HandModel, qs, *, distance: float = 0.5, roll_step
     facing = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # palm x up, y right, back away
     if not palm_toward_camera:
         facing = facing @ np.diag([1.0, -1.0, -1.0])
-    R0 = pin.Quaternion(qs[0, 3:7]).toRotationMatrix()
+    R0 = pin.XYZQUATToSE3(qs[0, :7]).rotation
     mu0, _ = hand.segment_frames(qs[0])
     centre = mu0.mean(axis=0)
-    out = []
+    out = qs.copy()
     for k, q in enumerate(qs):
-        a = np.radians(roll_step * k)
-        roll = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        M = roll @ facing @ R0.T  # world -> camera, about the first frame's centroid
-        R = M @ pin.Quaternion(q[3:7]).toRotationMatrix()
-        p = M @ (q[:3] - centre) + np.array([0.0, 0.0, distance])
-        moved = q.copy()
-        moved[:3] = p
-        moved[3:7] = pin.Quaternion(R).coeffs()
-        out.append(moved)
-    return np.array(out)
+        M = rotvec_to_matrix(np.array([0.0, 0.0, math.radians(roll_step * k)])) @ facing @ R0.T
+        place = pin.SE3(M, np.array([0.0, 0.0, distance]) - M @ centre)  # world -> camera, about the centroid
+        out[k, :7] = pin.SE3ToXYZQUAT(place * pin.XYZQUATToSE3(q[:7]))
+    return out
 
 
 def write_depth_sequence(hand: HandModel, qs, intrinsics, folder, *, noise: float = 0.001, seed: int = 0,
