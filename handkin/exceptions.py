@@ -32,8 +32,8 @@ class SyntheticDataError(HandkinError, ValueError):
     sizes, an image off its lattice)."""
 
 
-class UnknownSequenceError(SyntheticDataError):
-    """A sequence or stress-variant name that does not exist.
+class _UnknownName:
+    """Mixin of the errors for a name that does not exist.
 
     Attributes
     ----------
@@ -49,21 +49,15 @@ class UnknownSequenceError(SyntheticDataError):
         super().__init__(f"unknown {kind} {name!r}; expected one of {', '.join(self.known)}")
 
 
-class UnknownJointError(HandkinError, KeyError):
-    """A joint or segment name that the hand does not have.
+class UnknownSequenceError(_UnknownName, SyntheticDataError):
+    """A sequence or stress-variant name that does not exist (``kind`` says which)."""
 
-    Attributes
-    ----------
-    name : str
-        The name asked for.
-    known : tuple of str
-        The names that exist.
-    """
+
+class UnknownJointError(_UnknownName, HandkinError, KeyError):
+    """A joint or segment name that the hand does not have."""
 
     def __init__(self, name: str, known: tuple[str, ...]):
-        self.name = name
-        self.known = tuple(known)
-        super().__init__(f"unknown name {name!r}; expected one of {', '.join(self.known)}")
+        super().__init__("name", name, known)
 
     def __str__(self) -> str:  # KeyError quotes its argument; keep the message readable
         return self.args[0]
