@@ -21,6 +21,9 @@ __all__ = ["main"]
 log = logging.getLogger("handpose")
 
 METHODS = ("joint", "paper")
+BOX_ARGUMENT = {"nargs": 6, "type": float, "metavar": ("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                "help": "depth input: the hand is what lies in this camera-frame box, metres (default: the nearest "
+                        "blob)"}
 
 
 class UsageError(Exception):
@@ -117,20 +120,35 @@ def _save_track(args, hand, track) -> int:
     return int(np.count_nonzero(track.flags & 16))
 
 
+def _box(args):
+    """``--box XMIN YMIN ZMIN XMAX YMAX ZMAX`` as the (2, 3) array of :func:`estimation.depth.segment_hand`."""
+    if args.box is None:
+        return None
+    if args.intrinsics is None:
+        raise UsageError("--box selects the hand in depth images: give --intrinsics FILE with it")
+    box = np.array(args.box, dtype=float).reshape(2, 3)
+    if not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
+        raise UsageError(f"--box takes XMIN YMIN ZMIN XMAX YMAX ZMAX in metres (camera frame) with each min below "
+                         f"its max, got {args.box}")
+    return box
+
+
 def _track_depth(args, hand) -> int:
     from .depth import list_depth_images, load_intrinsics, track_depth_sequence
 
     if args.init not in ("auto", "first-truth"):
         raise UsageError("a depth folder is tracked from --init auto (no truth exists for real depth images)")
+    box = _box(args)
     intrinsics = load_intrinsics(args.intrinsics)  # before the progress bar, so that a bad file is one line
     total = len(list_depth_images(args.dir))
     with _progress(total, "tracking depth", args.quiet) as bar:
-        track, _, _ = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
-                                           progress=lambda k: bar.update(1))
+        track, _, flags = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
+                                               box=box, progress=lambda k: bar.update(1))
     kept = _save_track(args, hand, track)
     if not args.quiet:
+        no_hand = [k for k, f in enumerate(flags) if "no-hand" in f]
         print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
-              + (f"; {kept} frames without a usable hand kept the previous pose" if kept else ""))
+              + (f"; frames {no_hand} had no usable hand and kept the previous pose" if no_hand else ""))
     return 1 if kept == track.frames else 0
 
 
@@ -143,6 +161,7 @@ def cmd_track(args) -> int:
     hand = HandModel()
     if args.intrinsics is not None:
         return _track_depth(args, hand)
+    _box(args)  # --box without --intrinsics is a usage error
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: no such folder")
     if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):
@@ -240,15 +259,33 @@ def cmd_plot(args) -> int:
     from handkin import HandModel
     from handkin.io import load_poses, open_sequence
 
-    from .figures import make_report_figures
+    from .figures import CAMERA_VIEW, make_report_figures
 
     hand = HandModel()
     track = load_poses(args.poses)
     truth = load_poses(args.truth) if args.truth else None
     if truth is not None and truth.frames != track.frames:
         raise UsageError(f"{args.truth} has {truth.frames} frames but {args.poses} has {track.frames}")
-    sequence = open_sequence(args.voxels) if args.voxels else None
-    paths = make_report_figures(hand, track, args.out, truth=truth, sequence=sequence)
+    if args.voxels and args.depth:
+        raise UsageError("give --voxels (a voxel sequence) or --depth (depth images), not both")
+    if (args.depth is None) != (args.intrinsics is None):
+        raise UsageError("--depth DIR and --intrinsics FILE go together")
+    box = _box(args)
+    view, every_frame = None, args.every_frame
+    if args.depth:
+        from .depth import load_depth_sequence, load_intrinsics
+
+        # The bare visible surface (no back-side extrusion): the real points under the model, as in fig. 9.
+        sequence = load_depth_sequence(args.depth, load_intrinsics(args.intrinsics), args.voxel_size, box=box,
+                                       fill_back=0.0)
+        if len(sequence) != track.frames:
+            raise UsageError(f"{args.depth} holds {len(sequence)} depth images but {args.poses} has {track.frames} "
+                             "frames")
+        view, every_frame = CAMERA_VIEW, True
+    else:
+        sequence = open_sequence(args.voxels) if args.voxels else None
+    paths = make_report_figures(hand, track, args.out, truth=truth, sequence=sequence, view=view,
+                                every_frame=every_frame)
     if not args.quiet:
         for name, path in paths.items():
             print(f"{name}: {path}")
@@ -300,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--intrinsics", type=Path,
                    help="DIR is a folder of depth PNGs with these camera intrinsics (JSON, or the SR305 readme)")
     s.add_argument("--voxel-size", type=float, default=0.004, help="voxel size for depth input, metres")
+    s.add_argument("--box", **BOX_ARGUMENT)
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("bench", parents=[common], help="the paper's Table 1 on fold, fold-turn and wave")
@@ -318,6 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("poses", type=Path)
     s.add_argument("--truth", type=Path)
     s.add_argument("--voxels", type=Path, help="sequence folder of the voxels")
+    s.add_argument("--depth", type=Path, help="folder of the depth images the poses were tracked in (with "
+                   "--intrinsics): the model over their points, every frame (fig. 9), seen from the camera")
+    s.add_argument("--intrinsics", type=Path, help="camera intrinsics of --depth (JSON, or the SR305 readme)")
+    s.add_argument("--voxel-size", type=float, default=0.004, help="voxel size for --depth, metres")
+    s.add_argument("--box", **BOX_ARGUMENT)
+    s.add_argument("--every-frame", action="store_true", help="also draw the model over the voxels of every frame")
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(func=cmd_plot)
 

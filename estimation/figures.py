@@ -43,6 +43,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
 __all__ = [
+    "CAMERA_VIEW",
     "make_report_figures",
     "plot_errors",
     "plot_joint_angles",
@@ -61,6 +62,9 @@ _SKIN = (0.85, 0.65, 0.55)
 _VOXEL_FACE = (0.35, 0.55, 0.85, 0.10)
 _VOXEL_EDGE = (0.20, 0.35, 0.60, 0.35)
 _DEFAULT_VIEW = (28.0, -62.0)
+#: (elevation, azimuth) that looks at camera-frame data (x right, y down, z away) from just above the camera, as
+#: the depth camera saw it; for poses and voxels from :mod:`estimation.depth`.
+CAMERA_VIEW = (-70.0, -90.0)
 
 
 # --------------------------------------------------------------------------------------------- plumbing
@@ -548,7 +552,8 @@ def _component_frames(hand: HandModel, track, qs: np.ndarray) -> tuple[np.ndarra
 
 
 def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, truth=None, sequence=None,
-                        frame: int | None = None, dpi: float = 100.0) -> dict[str, Path]:
+                        frame: int | None = None, dpi: float = 100.0, every_frame: bool = False,
+                        view: tuple[float, float] | None = None) -> dict[str, Path]:
     """Write the report's figures of a pose sequence into a folder (``handpose plot``, the demo's report).
 
     Parameters
@@ -566,11 +571,18 @@ def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, t
     frame : int, optional
         The frame of fig. 3; default the middle one.
     dpi : float
+    every_frame : bool
+        Also draw the model over its voxels for every frame (the paper's fig. 9 on real data), as
+        ``frames/frame_0000.png`` ...
+    view : (elevation, azimuth), degrees, optional
+        Of the 3D figures (default the figures' oblique view); :data:`CAMERA_VIEW` for camera-frame poses from
+        depth images.
 
     Returns
     -------
     dict of str -> pathlib.Path
-        ``fig3`` (``fig3.png``), ``fig6_progression``, ``fig7_errors`` (only with truth) and ``joint_angles``.
+        ``fig3`` (``fig3.png``), ``fig6_progression``, ``fig7_errors`` (only with truth) and ``joint_angles``;
+        with ``every_frame`` also ``frame_0000``, ``frame_0001``, ...
 
     Raises
     ------
@@ -589,17 +601,26 @@ def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, t
     if true_qs is not None and len(true_qs) != t_count:
         raise ValueError(f"truth has {len(true_qs)} frames but the track has {t_count}")
     frame = t_count // 2 if frame is None else _frame_indices([frame], t_count, 1)[0]
+    view = _DEFAULT_VIEW if view is None else view
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
 
     paths["fig3"] = out / "fig3.png"
     voxels = None if sequence is None else sequence[frame]
-    plot_model_over_voxels(hand, qs[frame], voxels, path=paths["fig3"], dpi=dpi,
+    plot_model_over_voxels(hand, qs[frame], voxels, path=paths["fig3"], dpi=dpi, view=view,
                            title=f"estimate at frame {frame}" + ("" if voxels is None else " over its voxels"))
     paths["fig6_progression"] = out / "fig6_progression.png"
-    plot_progression(hand, qs, sequence, path=paths["fig6_progression"], dpi=dpi,
+    plot_progression(hand, qs, sequence, path=paths["fig6_progression"], dpi=dpi, view=view,
                      title="pose estimate over the sequence")
+    if every_frame:
+        (out / "frames").mkdir(exist_ok=True)
+        for t in range(t_count):
+            voxels = None if sequence is None else sequence[t]
+            key = f"frame_{t:04d}"
+            paths[key] = out / "frames" / f"{key}.png"
+            plot_model_over_voxels(hand, qs[t], voxels, path=paths[key], dpi=dpi, view=view,
+                                   title=f"frame {t}" + (": no usable voxels" if voxels is None else ""))
     if true_qs is not None:
         est_p, est_r = _component_frames(hand, track, qs)
         true_p, true_r = _component_frames(hand, truth, true_qs)

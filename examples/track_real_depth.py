@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from estimation.depth import load_depth_sequence, load_intrinsics, palm_roll, surface_distance, track_depth_sequence
-from estimation.figures import plot_joint_angles, plot_model_over_voxels
+from estimation.figures import CAMERA_VIEW, plot_joint_angles, plot_model_over_voxels
 from handkin import HandModel
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sr305_hand_depth"
@@ -52,7 +52,7 @@ def main() -> int:
             thumb = f"{a['thumb_mcp_flexion']:4.0f}/{a['thumb_ip_flexion']:4.0f}"
             dist = "   -" if surface is None else f"{1e3 * surface_distance(hand, q, surface.points).mean():4.1f}"
             print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}  {','.join(sorted(flags[k]))}")
-            plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=(-70.0, -90.0),
+            plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=CAMERA_VIEW,
                                    title=f"{name} frame {k}: model over the real voxels")
         plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")
         angles = [{n: np.degrees(v) for n, v in hand.joint_angles(q).items()} for q in track.q]

@@ -139,3 +139,76 @@ def test_track_real_depth_from_the_command_line(tmp_path):
     assert main(["track", str(folder), "--intrinsics", str(DEPTH / "readme.txt"), "--init", "auto",
                  "--out", str(out), "--quiet"]) == 0
     assert load_poses(out).q.shape == (2, 28)
+
+
+@pytest.fixture(scope="module")
+def rendered_depth(tmp_path_factory):
+    """Two rendered depth frames of an open hand 0.5 m before an SR305-like camera, an empty third frame, the
+    intrinsics as JSON and the true poses."""
+    import cv2
+
+    from estimation.depth import Intrinsics, save_intrinsics
+    from estimation.rig import place_before_camera, write_depth_sequence
+
+    hand = HandModel()
+    intrinsics = Intrinsics(fx=476.0, fy=476.0, cx=313.7, cy=242.8, width=640, height=480, depth_scale=0.000125)
+    root = tmp_path_factory.mktemp("rendered_depth")
+    truth = place_before_camera(hand, [hand.neutral(), hand.neutral()], roll_step=10.0)
+    write_depth_sequence(hand, truth, intrinsics, root / "depth")
+    cv2.imwrite(str(root / "depth" / "2.png"), np.zeros((480, 640), np.uint16))
+    save_intrinsics(root / "intrinsics.json", intrinsics)
+    return root / "depth", root / "intrinsics.json", truth
+
+
+def test_track_depth_in_a_box_flags_the_frame_without_a_hand(rendered_depth, tmp_path, capsys):
+    folder, intrinsics, truth = rendered_depth
+    out = tmp_path / "p.npz"
+    box = ["-0.3", "-0.3", "0.3", "0.3", "0.3", "0.7"]  # around the hand, 0.5 m away
+    assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto", "--box", *box,
+                 "--out", str(out)]) == 0
+    assert "frames [2] had no usable hand" in capsys.readouterr().out
+    track = load_poses(out)
+    assert track.q.shape == (3, 28)
+    assert np.linalg.norm(track.q[:2, :3] - truth[:, :3], axis=1).max() < 0.02  # palm within 2 cm
+    assert track.flags[2] & 16 and not track.flags[0] & 16  # the empty frame kept the previous pose
+    far = ["-0.3", "-0.3", "1.0", "0.3", "0.3", "1.5"]  # nothing lies there
+    assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto", "--box", *far,
+                 "--out", str(tmp_path / "far.npz"), "--quiet"]) == 2
+    assert "no frame holds a usable hand" in _one_line_error(capsys)
+    assert not (tmp_path / "far.npz").exists()
+
+
+def test_box_needs_intrinsics_and_ordered_corners(rendered_depth, tmp_path, capsys):
+    folder, intrinsics, _ = rendered_depth
+    voxels = tmp_path / "fold"
+    main(["synth", "fold", "--frames", "2", "--out", str(voxels), "--quiet"])
+    assert main(["track", str(voxels), "--box", "0", "0", "0", "1", "1", "1", "--out", str(tmp_path / "p.npz")]) == 2
+    assert "--intrinsics" in _one_line_error(capsys)
+    assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto",
+                 "--box", "0", "0", "0.7", "1", "1", "0.3", "--out", str(tmp_path / "p.npz")]) == 2
+    assert "each min below its max" in _one_line_error(capsys)
+
+
+def test_plot_depth_draws_the_model_over_every_frame(rendered_depth, tmp_path, capsys):
+    from handkin.io import save_poses
+    from handkin.synth import truth_track
+
+    folder, intrinsics, truth = rendered_depth
+    hand = HandModel()
+    poses = tmp_path / "truth.npz"
+    save_poses(poses, truth_track(hand, np.vstack([truth, truth[-1:]])))  # a pose for each of the 3 images
+    out = tmp_path / "figures"
+    assert main(["plot", str(poses), "--depth", str(folder), "--intrinsics", str(intrinsics), "--out", str(out),
+                 "--quiet"]) == 0
+    assert sorted(p.name for p in (out / "frames").glob("*.png")) == [f"frame_000{k}.png" for k in range(3)]
+    assert {"fig3.png", "fig6_progression.png", "joint_angles.png"} <= {p.name for p in out.glob("*.png")}
+    two = tmp_path / "two.npz"
+    save_poses(two, truth_track(hand, truth))
+    assert main(["plot", str(two), "--depth", str(folder), "--intrinsics", str(intrinsics),
+                 "--out", str(out)]) == 2
+    assert "3 depth images" in _one_line_error(capsys)
+    assert main(["plot", str(poses), "--depth", str(folder), "--out", str(out)]) == 2
+    assert "--intrinsics" in _one_line_error(capsys)
+    assert main(["plot", str(poses), "--depth", str(folder), "--intrinsics", str(intrinsics),
+                 "--voxels", str(folder), "--out", str(out)]) == 2
+    assert "not both" in _one_line_error(capsys)
