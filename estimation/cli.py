@@ -147,8 +147,10 @@ def _track_depth(args, hand) -> int:
     kept = _save_track(args, hand, track)
     if not args.quiet:
         no_hand = [k for k, f in enumerate(flags) if "no-hand" in f]
+        failed = [k for k, f in enumerate(flags) if "kept-previous" in f and "no-hand" not in f]
         print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
-              + (f"; frames {no_hand} had no usable hand and kept the previous pose" if no_hand else ""))
+              + (f"; frames {no_hand} had no usable hand and kept the previous pose" if no_hand else "")
+              + (f"; the fits of frames {failed} failed and kept the previous pose" if failed else ""))
     return 1 if kept == track.frames else 0
 
 
