@@ -16,10 +16,27 @@ turns such frames into the project's voxel images so the estimator of the paper 
 of a filled cylinder, fitted to voxels that fill the volume, as shape-from-silhouette gives). A single view sees
 only the front half of each finger and the front face of the palm; fitted to that shell, every component is
 pulled toward the camera by about a radius and the palm flattens onto the surface. ``depth_to_voxels`` therefore
-extrudes every surface point away from the camera along its viewing ray by ``fill_back`` metres (default
-:data:`DEFAULT_FILL_BACK`, about one finger diameter), so the voxel set approximates the solid. The figures
-that chose the default are in ``tests/test_depth.py`` and the module's report (``fill_back=0`` keeps the bare
-surface).
+extrudes every surface point away from the camera along its viewing ray, so that the voxel set approximates the
+solid. By default (``fill="chord"``) each pixel is extruded by the chord of a round section through it: a part
+of the hand ``2 r`` wide in the image, seen at ``d`` from its outline, is ``2 sqrt(d (2 r - d))`` thick there (a
+finger's full diameter along its middle, nothing at its edges), at most ``fill_back`` (default
+:data:`DEFAULT_FILL_BACK`, the palm's thickness). ``d`` is the distance transform of the hand's pixels, cut at
+depth steps so that a digit in front of the palm has its own outline, and ``r`` its local maximum. A constant
+extrusion (``fill="constant"``) fills a finger's edges as deep as its middle, which drags the components away
+from the camera and, behind a digit curled in front of the palm, invents volume between them. Against the rendered
+ground truth of ``bench/bench_depth.py`` (every 10th frame, RMS geodesic deg / mm, frames lost of 20), constant
+16 mm -> chord:
+
+====================  ===============================  ===============================
+sequence              palm toward the camera           back toward the camera
+====================  ===============================  ===============================
+fold                  9.8 / 9.6, 1 -> 10.3 / 10.5, 1    19.4 / 7.6, 7 -> 16.1 / 6.6, 6
+fold-turn             22.2 / 15.6, 7 -> 19.5 / 14.9, 4   38.6 / 34.1, 11 -> 38.1 / 34.4, 11
+wave                  4.8 / 3.5, 0 -> 5.1 / 1.6, 0      13.3 / 5.8, 11 -> 10.6 / 4.6, 5
+====================  ===============================  ===============================
+
+(a constant 12 mm gave 31 lost frames in all, 8 mm 35, 16 mm 37, the chord 28). ``fill_back=0`` keeps the bare
+surface.
 
 5. :func:`initial_pose_from_depth` starts a sequence without any ground truth (``--init auto``), and
    :func:`track_depth_sequence` tracks a folder of depth images: per frame a re-detection (fresh candidates
@@ -56,6 +73,7 @@ from handkin.model import HandModel
 
 __all__ = [
     "DEFAULT_FILL_BACK",
+    "chord_thickness",
     "DEFAULT_VOXEL_SIZE",
     "DEPTH_FLAG_BITS",
     "DepthError",
@@ -83,8 +101,14 @@ log = logging.getLogger(__name__)
 
 #: Voxel edge used for depth input, metres.
 DEFAULT_VOXEL_SIZE = 0.004
-#: Thickness by which each visible surface point is extruded away from the camera, metres (see module docstring).
-DEFAULT_FILL_BACK = 0.016
+#: Largest thickness by which a visible surface point is extruded away from the camera, metres: about the palm's
+#: thickness (see the module docstring).
+DEFAULT_FILL_BACK = 0.022
+#: Half-width, metres, of the window in which :func:`chord_thickness` takes the local half-width of the hand's
+#: parts: 1.5 finger radii, so that a finger's pixels find the ridge along its middle.
+_RIDGE_WINDOW = 0.0135
+#: Depth step, metres, at which :func:`chord_thickness` separates parts (a digit in front of the palm).
+_PART_STEP = 0.008
 #: Flag bits this module adds to a tracking result's ``flags`` (beside :data:`estimation.tracker.FLAG_BITS`).
 DEPTH_FLAG_BITS = {"no-hand": 32}
 #: Prior of the estimator's uniform outlier component on depth data (wrist left by the cut, flying pixels).
@@ -791,10 +815,57 @@ def _voxelise(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return keys * voxel_size
 
 
+def chord_thickness(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, *,
+                    max_thickness: float = DEFAULT_FILL_BACK) -> np.ndarray:
+    """Per pixel, how thick the hand is behind it if its parts have round sections (the module's chord fill).
+
+    A pixel ``d`` metres inside the outline of a part whose largest inscribed half-width nearby is ``r`` gets
+    ``2 sqrt(d (2 r - d))``, capped at ``max_thickness``: the chord of a circle of radius r at distance d from
+    its edge. ``d`` is the distance transform of ``mask`` (plus half a pixel, the pixel's centre), with the
+    pixels at depth steps over 8 mm removed first so that a digit seen in front of the palm is a part of its
+    own; ``r`` is its maximum within 13.5 mm (1.5 finger radii); pixels become metres at their depth. The
+    distance transform is OpenCV's; the chord rule is written here.
+
+    Parameters
+    ----------
+    depth : (H, W)
+        Raw depth units, as for :func:`backproject`.
+    mask : (H, W) bool
+        The hand's pixels.
+    intrinsics : Intrinsics
+    max_thickness : float, metres
+
+    Returns
+    -------
+    (H, W) float, metres
+        0 outside ``mask`` and where there is no depth.
+    """
+    import cv2
+
+    z = _depth_metres(depth, intrinsics)
+    mask = np.asarray(mask, dtype=bool) & (z > 0)
+    if mask.shape != z.shape:
+        raise DepthError(f"mask {mask.shape} and depth {z.shape} differ in size")
+    step = np.zeros_like(mask)
+    for dy, dx in ((0, 1), (1, 0)):
+        h, w = z.shape[0] - dy, z.shape[1] - dx
+        jump = np.abs(z[:h, :w] - z[dy:, dx:]) > _PART_STEP
+        step[:h, :w] |= jump
+        step[dy:, dx:] |= jump
+    inside = cv2.distanceTransform((mask & ~step).astype(np.uint8), cv2.DIST_L2, 5) + 0.5
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    zs = z[mask]
+    w = max(1, int(np.ceil(_RIDGE_WINDOW * f / (np.median(zs) if zs.size else 1.0))))
+    ridge = cv2.dilate(inside, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * w + 1, 2 * w + 1)))
+    d, r = inside * z / f, ridge * z / f
+    thickness = 2.0 * np.sqrt(np.clip(d * (2.0 * r - d), 0.0, None))
+    return np.where(mask, np.minimum(thickness, max_thickness), 0.0)
+
+
 def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float = DEFAULT_VOXEL_SIZE, *,
-                    box=None, fill_back: float = DEFAULT_FILL_BACK, segmentation: HandSegmentation | None = None
-                    ) -> VoxelImage:
-    """The hand of a depth image as a voxel image: its visible surface, extruded by ``fill_back`` behind.
+                    box=None, fill_back: float = DEFAULT_FILL_BACK, segmentation: HandSegmentation | None = None,
+                    fill: str = "chord") -> VoxelImage:
+    """The hand of a depth image as a voxel image: its visible surface, extruded behind (module docstring).
 
     Parameters
     ----------
@@ -806,11 +877,14 @@ def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float
     box : (2, 3) float, metres, optional
         Camera-frame box that holds the hand (see :func:`segment_hand`); default the nearest blob.
     fill_back : float, metres
-        Each hand pixel's point is extruded away from the camera along its ray from its depth z to
-        z + ``fill_back`` (sampled at half a voxel), approximating the unseen back half of fingers and palm
-        (see the module docstring). 0 keeps the visible surface only.
+        Each hand pixel's point is extruded away from the camera along its ray from its depth z to z + its
+        thickness (sampled at half a voxel), approximating the unseen back half of fingers and palm (see the
+        module docstring): at most ``fill_back`` (``fill="chord"``) or exactly ``fill_back`` (``"constant"``).
+        0 keeps the visible surface only.
     segmentation : HandSegmentation, optional
         Use this instead of calling :func:`segment_hand`.
+    fill : {"chord", "constant"}
+        The thickness behind each pixel: :func:`chord_thickness` (default) or ``fill_back`` everywhere.
 
     Returns
     -------
@@ -828,14 +902,24 @@ def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float
         raise DepthError(f"voxel_size must be positive finite metres, got {voxel_size!r}")
     if not (math.isfinite(fill_back) and fill_back >= 0):
         raise DepthError(f"fill_back must be >= 0 metres, got {fill_back!r}")
+    if fill not in ("chord", "constant"):
+        raise DepthError(f"fill must be 'chord' or 'constant', got {fill!r}")
     seg = segmentation if segmentation is not None else segment_hand(depth, intrinsics, box=box)
     surface = backproject(depth, intrinsics, mask=seg.mask)
     if len(surface) == 0:
         raise DepthFrameError("no hand pixel", reason="no-hand")
     if fill_back > 0:
-        steps = np.arange(0.0, fill_back + 1e-12, 0.5 * voxel_size)
-        scale = 1.0 + steps[:, None, None] / surface[None, :, 2:3]  # along the ray: p * (z + s) / z
-        surface = (surface[None] * scale).reshape(-1, 3)
+        if fill == "chord":
+            thick = chord_thickness(depth, seg.mask, intrinsics, max_thickness=fill_back)
+            thickness = thick[np.nonzero(seg.mask & (_depth_metres(depth, intrinsics) > 0))]  # backproject's order
+        else:
+            thickness = np.full(len(surface), fill_back)
+        spacing = 0.5 * voxel_size
+        counts = np.floor(thickness / spacing + 1e-9).astype(int) + 1  # samples at 0, spacing, ... <= thickness
+        which = np.repeat(np.arange(len(surface)), counts)
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        behind = (np.arange(len(which)) - first) * spacing
+        surface = surface[which] * (1.0 + behind / surface[which, 2])[:, None]  # along the ray: p (z + s) / z
     return VoxelImage(_voxelise(surface, voxel_size), voxel_size)
 
 
@@ -863,7 +947,7 @@ def list_depth_images(folder: str | os.PathLike) -> list[Path]:
 
 def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,
                         voxel_size: float = DEFAULT_VOXEL_SIZE, *, box=None, fill_back: float = DEFAULT_FILL_BACK,
-                        with_segmentation: bool = False) -> list:
+                        fill: str = "chord", with_segmentation: bool = False) -> list:
     """Voxel images of a folder of depth images, one per file in numeric order; ``None`` for unusable frames.
 
     A frame that raises :class:`DepthFrameError` (no valid pixel, no hand, hand outside the box) is logged as a
@@ -874,7 +958,7 @@ def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str 
     folder : path-like
     intrinsics : Intrinsics or path-like
         Or a file for :func:`load_intrinsics`.
-    voxel_size, box, fill_back :
+    voxel_size, box, fill_back, fill :
         As for :func:`depth_to_voxels`.
     with_segmentation : bool
         Return ``(image, segmentation)`` pairs (``(None, None)`` for unusable frames).
@@ -897,7 +981,7 @@ def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str 
         depth = read_depth_image(path)
         try:
             seg = segment_hand(depth, intrinsics, box=box)
-            image = depth_to_voxels(depth, intrinsics, voxel_size, fill_back=fill_back, segmentation=seg)
+            image = depth_to_voxels(depth, intrinsics, voxel_size, fill_back=fill_back, segmentation=seg, fill=fill)
         except DepthFrameError as exc:
             log.warning("%s: frame skipped (%s): %s", path, exc.reason, exc)
             image = seg = None
@@ -1092,7 +1176,7 @@ def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthVi
 
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
-                         fill_back: float = DEFAULT_FILL_BACK, q0="auto", ecm=None, progress=None,
+                         fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
                          free_space: bool = False, digit_search: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
@@ -1109,6 +1193,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         Default the default right hand.
     fill_back : float, metres
         Back-side extrusion, see :func:`depth_to_voxels`.
+    fill : {"chord", "constant"}
+        How thick the extrusion is behind each pixel, see :func:`depth_to_voxels`.
     q0 : "auto" or (nq,) float
         First frame's start: "auto" = :func:`initial_pose_from_depth`.
     ecm : ECM, optional
@@ -1143,7 +1229,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     hand = hand or HandModel()
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
-    pairs = load_depth_sequence(folder, intrinsics, voxel_size, box=box, fill_back=fill_back,
+    pairs = load_depth_sequence(folder, intrinsics, voxel_size, box=box, fill_back=fill_back, fill=fill,
                                 with_segmentation=True)
     images = [image for image, _ in pairs]
     good = [k for k, image in enumerate(images) if image is not None]
