@@ -570,7 +570,7 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
 
     forearm = None
     if cut_forearm:
-        hand, forearm = _cut_forearm(hand, xyz, z, f, centre, palm_radius)
+        hand, forearm = _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach)
     if np.sum(footprint[hand]) < 0.5 * min_area:
         raise DepthFrameError(f"the hand blob is too small after the wrist cut ({np.sum(footprint[hand]) * 1e4:.1f}"
                               " cm^2)", reason="no-hand")
@@ -638,8 +638,12 @@ def _closed(mask: np.ndarray) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
 
 
-def _cut_forearm(hand, xyz, z, f, centre, palm_radius, finger_halfwidth: float = 0.014):
-    """Remove the forearm: the part wider than a finger beyond 1.4 palm radii, cut one radius from the centre."""
+def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach: float, finger_halfwidth: float = 0.014):
+    """Remove the forearm: the part wider than a finger beyond 1.4 palm radii, cut one radius from the centre.
+
+    Four fingers held together (or curled side by side) are as wide as a forearm; what tells them apart is
+    length. The wide part is the forearm only if, in the whole ``blob``, it runs on beyond ``reach`` from the palm
+    centre (toward the elbow, the body) or out of the image; the digits end within it."""
     import cv2
 
     dist = cv2.distanceTransform(_closed(hand), cv2.DIST_L2, 5) * (z / f)
@@ -653,6 +657,13 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, finger_halfwidth: float =
     arm = labels == i
     if np.sum((z[arm] / f) ** 2) < 5e-4:  # under 5 cm^2: a thick thumb or noise, not a forearm
         return hand, None
+    wide = blob & (cv2.distanceTransform(_closed(blob), cv2.DIST_L2, 5) * (z / f) > finger_halfwidth)
+    _, wide_labels = cv2.connectedComponents(wide.astype(np.uint8), connectivity=8)
+    part = np.isin(wide_labels, np.unique(wide_labels[arm & wide]))
+    part &= wide_labels > 0
+    border = part[0].any() or part[-1].any() or part[:, 0].any() or part[:, -1].any()
+    if not border and r[part].max(initial=0.0) < reach:
+        return hand, None  # the digits side by side, not an arm
     direction = offset[arm].mean(axis=0)
     direction /= np.linalg.norm(direction)
     return hand & (offset @ direction < palm_radius), direction

@@ -244,6 +244,19 @@ def test_segmentation_keeps_a_finger_curled_toward_the_camera(hand):
     assert seg.mask.sum() > 0.95 * np.count_nonzero(depth)
 
 
+def test_segmentation_keeps_fingers_side_by_side(hand):
+    """Four half-curled fingers side by side are as wide as a forearm, but end within reach of the palm: they are
+    not cut off as one (the fold-turn frame that showed it: 38% of the hand's pixels, all four fingers, were)."""
+    from estimation.rig import place_before_camera, render_depth
+    from handkin.sequences import make_sequence
+
+    q = place_before_camera(hand, make_sequence("fold-turn", hand)[::4][:14], roll_step=4.0)[13]
+    depth = render_depth(hand, q, INTR)
+    seg = segment_hand(depth, INTR)
+    assert seg.forearm_direction is None
+    assert seg.mask.sum() > 0.99 * np.count_nonzero(depth)
+
+
 def test_synthetic_depth_tracking_against_ground_truth(hand, tmp_path):
     """The depth path end to end on rendered frames with known poses: the wave as one SR305-like camera sees it
     (capsules and an ellipsoid palm, not the model's cylinders; 1 mm noise), palm toward the camera, turning 10 deg
