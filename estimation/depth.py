@@ -43,7 +43,7 @@ surface.
    against the previous pose), the fit, and :func:`search_digits`, which re-fits each finger straight and curled.
 6. :func:`surface_distance` measures how well a pose explains the real points: the distance of each point to
    the model's solids (cylinders), metres.
-7. :class:`DepthView` (optional, ``free_space=True``) adds the camera's free space and silhouette to the fit.
+7. :class:`DepthView` adds the camera's free space and silhouette to the fit (``free_space=True``, the default).
 
 Ground truth for all this comes from rendered frames (:func:`estimation.rig.render_depth`,
 ``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``).
@@ -701,12 +701,21 @@ class DepthView:
 
     :class:`estimation.ecm.ECM` adds these residuals to its joint-space M-step (``fit(..., view=...)``) and
     reports their cost as ``FitResult.view_cost``; :func:`initial_pose_from_depth` ranks its candidates by
-    log-likelihood minus that cost. It is off by default (:func:`track_depth_sequence` ``free_space``): on the
-    rendered ground truth of ``bench/bench_depth.py`` (20 frames per row, RMS geodesic deg / mm, without -> with)
-    it helped the wave (palm toward the camera 4.8 -> 4.3 / 3.5 -> 3.5; back 13.3 -> 12.1 / 5.8 -> 5.5) and hurt
-    the fold (palm 9.8 -> 15.5 / 9.6 -> 11.2) and the fold-turn (palm 7 -> 10 frames lost); on the SR305 open
-    palm the fingers within 15 deg of straight went from 29 to 28 of 32 (one little finger curled 110 deg).
-    Scoring with it but fitting without changed nothing; a sigma of 1.5 mm neither.
+    log-likelihood minus that cost. :func:`track_depth_sequence` uses it by default (``free_space``). On the
+    rendered ground truth of ``bench/bench_depth.py`` (20 frames per row, RMS geodesic deg / mm, frames lost,
+    without -> with):
+
+    ==========  ==================================  ==================================
+    sequence    palm toward the camera              back toward the camera
+    ==========  ==================================  ==================================
+    fold        6.2 / 2.2, 0 -> 6.2 / 2.2, 0        16.1 / 6.6, 6 -> 14.7 / 6.1, 7
+    fold-turn   6.9 / 3.6, 2 -> 6.6 / 3.6, 0        21.0 / 16.7, 10 -> 11.8 / 6.1, 8
+    wave        5.1 / 1.6, 0 -> 4.6 / 1.6, 0        10.6 / 4.6, 5 -> 10.1 / 4.4, 5
+    ==========  ==================================  ==================================
+
+    On the SR305 open palm the fingers within 15 deg of straight stay at 29 of 32. (It had been off: before the
+    segmentation stopped cutting fingers held side by side off as a "forearm", the view's silhouette excluded
+    those fingers and pushed the model away from them, and the fold got worse with it, 9.8 -> 15.5 deg.)
 
     Parameters
     ----------
@@ -1188,7 +1197,7 @@ def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthVi
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
                          fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
-                         free_space: bool = False, digit_search: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
+                         free_space: bool = True, digit_search: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
@@ -1213,9 +1222,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     progress : callable, optional
         Called with the index of each tracked (usable) frame.
     free_space : bool
-        Fit each frame with its :class:`DepthView` (free space in front of the surface, silhouette); False fits
-        the voxels alone (default: on the synthetic ground truth of ``bench/bench_depth.py`` the view made the
-        fits worse, see :class:`DepthView`).
+        Fit each frame with its :class:`DepthView` (free space in front of the surface, silhouette; the default,
+        see its figures); False fits the voxels alone.
     digit_search : bool
         After each frame's fit, try every finger straight and curled (:func:`search_digits`).
 
