@@ -19,24 +19,25 @@ pulled toward the camera by about a radius and the palm flattens onto the surfac
 extrudes every surface point away from the camera along its viewing ray, so that the voxel set approximates the
 solid. By default (``fill="chord"``) each pixel is extruded by the chord of a round section through it: a part
 of the hand ``2 r`` wide in the image, seen at ``d`` from its outline, is ``2 sqrt(d (2 r - d))`` thick there (a
-finger's full diameter along its middle, nothing at its edges), at most ``fill_back`` (default
+finger's full diameter along its middle, less toward its outline), at most ``fill_back`` (default
 :data:`DEFAULT_FILL_BACK`, the palm's thickness). ``d`` is the distance transform of the hand's pixels, cut at
 depth steps so that a digit in front of the palm has its own outline, and ``r`` its local maximum. A constant
 extrusion (``fill="constant"``) fills a finger's edges as deep as its middle, which drags the components away
 from the camera and, behind a digit curled in front of the palm, invents volume between them. Against the rendered
-ground truth of ``bench/bench_depth.py`` (every 10th frame, RMS geodesic deg / mm, frames lost of 20), constant
-16 mm -> chord:
+ground truth of ``bench/bench_depth.py --views off`` (every 10th frame, RMS geodesic deg / mm, frames lost of 20),
+constant 16 mm -> chord:
 
 ====================  ===============================  ===============================
 sequence              palm toward the camera           back toward the camera
 ====================  ===============================  ===============================
-fold                  9.8 / 9.6, 1 -> 10.3 / 10.5, 1    19.4 / 7.6, 7 -> 16.1 / 6.6, 6
-fold-turn             22.2 / 15.6, 7 -> 19.5 / 14.9, 4   38.6 / 34.1, 11 -> 38.1 / 34.4, 11
+fold                  4.6 / 3.2, 0 -> 6.2 / 2.2, 0      19.4 / 7.6, 7 -> 16.1 / 6.6, 6
+fold-turn             8.9 / 5.1, 4 -> 6.9 / 3.6, 2      19.4 / 14.5, 10 -> 21.0 / 16.7, 10
 wave                  4.8 / 3.5, 0 -> 5.1 / 1.6, 0      13.3 / 5.8, 11 -> 10.6 / 4.6, 5
 ====================  ===============================  ===============================
 
-(a constant 12 mm gave 31 lost frames in all, 8 mm 35, 16 mm 37, the chord 28). ``fill_back=0`` keeps the bare
-surface.
+(32 -> 23 frames lost in all. Before the segmentation fix of fingers held side by side, a constant 12 mm had lost
+31 frames, 8 mm 35, 16 mm 37 and the chord 28; the cap hardly matters, 15 mm 28, 18 mm 27.) ``fill_back=0`` keeps
+the bare surface.
 
 5. :func:`initial_pose_from_depth` starts a sequence without any ground truth (``--init auto``), and
    :func:`track_depth_sequence` tracks a folder of depth images: per frame a re-detection (fresh candidates
