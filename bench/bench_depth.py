@@ -34,7 +34,7 @@ FINGERS = ("index", "middle", "ring", "little")
 
 
 def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_camera: bool, free_space: bool,
-        noise: float) -> dict:
+        noise: float, redetect: str = "always") -> dict:
     qs = make_sequence(name, hand)[::step]
     truth = place_before_camera(hand, qs, roll_step=roll_step, palm_toward_camera=palm_toward_camera)
     with tempfile.TemporaryDirectory() as tmp:
@@ -42,7 +42,8 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            track, _, flags = track_depth_sequence(Path(tmp), SR305, hand=hand, free_space=free_space)
+            track, _, flags = track_depth_sequence(Path(tmp), SR305, hand=hand, free_space=free_space,
+                                                    redetect=redetect)
         seconds = time.perf_counter() - t0
     acc = evaluate_tracks(track, truth_track(hand, truth))
     flex = [f"{f}_{j}_flexion" for f in FINGERS for j in ("mcp", "pip", "dip")]
@@ -63,15 +64,17 @@ def main() -> None:
                         help="track without and/or with the camera's free space and silhouette (DepthView)")
     parser.add_argument("--facings", nargs="+", choices=["palm", "back"], default=["palm", "back"],
                         help="which side of the hand faces the camera")
+    parser.add_argument("--redetect", nargs="+", choices=["always", "on-failure"], default=["always"],
+                        help="track_depth_sequence's re-detection (on-failure: for consecutive frames)")
     args = parser.parse_args()
     hand = HandModel()
-    print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'geo deg':>8s} {'mm':>6s} {'lost':>6s} "
+    print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'geo deg':>8s} {'mm':>6s} {'lost':>6s} "
           f"{'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
     for name in args.sequences:
         for palm in (facing == "palm" for facing in args.facings):
-            for free_space in (view == "on" for view in args.views):
-                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise)
-                print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} "
+            for free_space, redetect in ((v == "on", policy) for v in args.views for policy in args.redetect):
+                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise, redetect)
+                print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} {redetect:10s} "
                       f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
                       f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {r['s_per_frame']:8.2f}", flush=True)
 

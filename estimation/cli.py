@@ -143,7 +143,7 @@ def _track_depth(args, hand) -> int:
     total = len(list_depth_images(args.dir))
     with _progress(total, "tracking depth", args.quiet) as bar:
         track, _, flags = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
-                                               box=box, progress=lambda k: bar.update(1))
+                                               box=box, redetect=args.redetect, progress=lambda k: bar.update(1))
     kept = _save_track(args, hand, track)
     if not args.quiet:
         no_hand = [k for k, f in enumerate(flags) if "no-hand" in f]
@@ -340,6 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DIR is a folder of depth PNGs with these camera intrinsics (JSON, or the SR305 readme)")
     s.add_argument("--voxel-size", type=float, default=0.004, help="voxel size for depth input, metres")
     s.add_argument("--box", **BOX_ARGUMENT)
+    s.add_argument("--redetect", choices=("always", "on-failure"), default="always",
+                   help="depth input: re-detect the hand in every frame (default; frames far apart) or only when the "
+                        "fit from the previous frame fails (video, about 4x faster)")
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("bench", parents=[common], help="the paper's Table 1 on fold, fold-turn and wave")

@@ -119,6 +119,10 @@ OUTLIER_WEIGHT = 0.05
 #: limit. Measured on the SR305 open palm: fingers with PIP and DIP within 15 deg of straight 16% -> 72%
 #: (0.3 rad: 22%, 0.1: 47%), bent sequence PIP median 52 -> 44 deg.
 DIP_COUPLING = 0.05
+#: :func:`track_depth_sequence` ``redetect="on-failure"``: a fit from the previous pose whose visible points lie
+#: further than this from the model's surface on average (metres) is re-detected. Good fits measure 1.4-3.6 mm
+#: (rendered frames and the SR305 set).
+REDETECT_DISTANCE = 0.004
 
 _DEPTH_SUFFIXES = (".png",)
 
@@ -1054,6 +1058,15 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     return np.where(outside > 0, outside, inside)
 
 
+def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
+                   max_points: int = 1500) -> float:
+    """Mean :func:`surface_distance` of the visible hand points (at most ``max_points``, evenly taken), metres."""
+    v, u = np.nonzero(segmentation.mask & (segmentation.depth > 0))
+    step = max(1, len(u) // max_points)
+    u, v = u[::step], v[::step]
+    return float(surface_distance(hand, q, _lift(u, v, segmentation.depth[v, u], intrinsics)).mean())
+
+
 def palm_roll(hand: HandModel, q) -> float:
     """In-image-plane angle of the palm's finger direction, degrees in (-180, 180]: the palm link's x axis
     projected on the camera's x-y plane, measured from +x (image right) toward +y (image down)."""
@@ -1198,7 +1211,8 @@ def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthVi
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
                          fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
-                         free_space: bool = True, digit_search: bool = True) -> tuple[PoseTrack, list, list[set[str]]]:
+                         free_space: bool = True, digit_search: bool = True, redetect: str = "always",
+                         redetect_distance: float = REDETECT_DISTANCE) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
@@ -1227,6 +1241,17 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         see its figures); False fits the voxels alone.
     digit_search : bool
         After each frame's fit, try every finger straight and curled (:func:`search_digits`).
+    redetect : {"always", "on-failure"}
+        "always" (default): every frame after the first starts from the best of fresh candidates
+        (:func:`initial_pose_from_depth`) and the previous pose, which frames far apart need (the SR305 set is
+        20 raw frames apart, the hand moving up to 9 cm a frame). "on-failure", for video: a frame is fitted from
+        the previous pose alone and kept if the fit is good (its visible points on average within
+        ``redetect_distance`` of the model's surface); only the others are re-detected and digit-searched. On
+        consecutive rendered frames with the palm toward the camera (``bench/bench_depth.py --step 2 --roll-step 2
+        --redetect on-failure always``) it is four times faster and as accurate (fold-turn 6.7 against 7.6 deg);
+        on the SR305 set, whose frames are far apart, the roll lags by 25-31 deg in two frames.
+    redetect_distance : float, metres
+        The "on-failure" test.
 
     Returns
     -------
@@ -1257,6 +1282,10 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         raise DepthError(f"{folder}: no frame holds a usable hand ({len(images)} depth images)")
     if isinstance(q0, str) and q0 != "auto":
         raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
+    if redetect not in ("always", "on-failure"):
+        raise ValueError(f"redetect must be 'always' or 'on-failure', got {redetect!r}")
+    if not (math.isfinite(redetect_distance) and redetect_distance > 0):
+        raise ValueError(f"redetect_distance must be positive finite metres, got {redetect_distance!r}")
     from .ecm import ECM, ConvergenceWarning
 
     ecm = ecm or ECM(hand, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False, dip_coupling=DIP_COUPLING)
@@ -1265,7 +1294,19 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         t0 = time.perf_counter()
         image, seg = pairs[k]
         view = DepthView.from_segmentation(seg, intrinsics) if free_space else None
-        if n == 0 and not isinstance(q0, str):
+        tracked = None
+        if qs and redetect == "on-failure":
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                tracked = ecm.fit(image, qs[-1], q_prior=qs[-1], view=view)
+            distance = _surface_error(hand, tracked.q, seg, intrinsics)
+            if tracked.failed or distance > redetect_distance:
+                log.info("frame %d: the fit from the previous pose is %.1f mm off the surface; re-detecting", k,
+                         1e3 * distance)
+                tracked = None
+        if tracked is not None:
+            start = qs[-1]
+        elif n == 0 and not isinstance(q0, str):
             start = hand.validate(q0)
         else:
             # Re-detection: the previous pose, and moved onto these voxels, compete with fresh candidates; the
@@ -1277,11 +1318,14 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                 moved[:3] += image.points.mean(axis=0) - mu.mean(axis=0)
                 starts = [qs[-1], moved]
             start = initial_pose_from_depth(hand, image, seg, starts=starts, view=view)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            fit = ecm.fit(image, start, q_prior=start, view=view)
-            if digit_search and not fit.failed:
-                fit = search_digits(hand, image, fit, ecm, view=view)
+        if tracked is not None:
+            fit = tracked
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                fit = ecm.fit(image, start, q_prior=start, view=view)
+                if digit_search and not fit.failed:
+                    fit = search_digits(hand, image, fit, ecm, view=view)
         f = set(fit.flags) - {"far-from-initial"}
         q = fit.q
         if fit.failed:

@@ -164,13 +164,14 @@ def test_track_depth_in_a_box_flags_the_frame_without_a_hand(rendered_depth, tmp
     folder, intrinsics, truth = rendered_depth
     out = tmp_path / "p.npz"
     box = ["-0.3", "-0.3", "0.3", "0.3", "0.3", "0.7"]  # around the hand, 0.5 m away
-    assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto", "--box", *box,
-                 "--out", str(out)]) == 0
-    assert "frames [2] had no usable hand" in capsys.readouterr().out
-    track = load_poses(out)
-    assert track.q.shape == (3, 28)
-    assert np.linalg.norm(track.q[:2, :3] - truth[:, :3], axis=1).max() < 0.02  # palm within 2 cm
-    assert track.flags[2] & 16 and not track.flags[0] & 16  # the empty frame kept the previous pose
+    for redetect in ("always", "on-failure"):
+        assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto", "--box", *box,
+                     "--redetect", redetect, "--out", str(out)]) == 0
+        assert "frames [2] had no usable hand" in capsys.readouterr().out
+        track = load_poses(out)
+        assert track.q.shape == (3, 28)
+        assert np.linalg.norm(track.q[:2, :3] - truth[:, :3], axis=1).max() < 0.02  # palm within 2 cm
+        assert track.flags[2] & 16 and not track.flags[0] & 16  # the empty frame kept the previous pose
     far = ["-0.3", "-0.3", "1.0", "0.3", "0.3", "1.5"]  # nothing lies there
     assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto", "--box", *far,
                  "--out", str(tmp_path / "far.npz"), "--quiet"]) == 2

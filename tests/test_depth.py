@@ -279,6 +279,32 @@ def test_synthetic_depth_tracking_against_ground_truth(hand, tmp_path):
     assert acc.rms_geodesic_deg < 8.0  # measured 4.4 deg
 
 
+def test_video_tracking_redetects_only_on_failure(hand, tmp_path, caplog):
+    """``redetect="on-failure"`` on consecutive frames (every 2nd of the fold-turn while the fingers curl, turning
+    2 deg a frame): fits from the previous pose are kept, and the track is as good as re-detecting every frame."""
+    import logging
+
+    from estimation.metrics import evaluate_tracks
+    from estimation.rig import place_before_camera, write_depth_sequence
+    from handkin.sequences import make_sequence
+    from handkin.synth import truth_track
+
+    truth = place_before_camera(hand, make_sequence("fold-turn", hand)[20:60:2], roll_step=2.0)
+    write_depth_sequence(hand, truth, INTR, tmp_path, noise=0.001)
+    with caplog.at_level(logging.INFO, logger="estimation.depth"):
+        track, _, flags = track_depth_sequence(tmp_path, INTR, hand=hand, redetect="on-failure")
+    redetected = sum("re-detecting" in r.getMessage() for r in caplog.records)
+    acc = evaluate_tracks(track, truth_track(hand, truth))
+    print(f"\nvideo tracking, fold-turn: {acc.rms_geodesic_deg:.2f} deg geodesic, {acc.rms_distance_mm:.2f} mm, "
+          f"{acc.lost_frames} of {len(truth)} lost, {redetected} re-detected")
+    assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
+    assert redetected < len(truth) // 2
+    assert acc.lost_frames <= 1
+    assert acc.rms_geodesic_deg < 10.0
+    with pytest.raises(ValueError, match="redetect must be"):
+        track_depth_sequence(tmp_path, INTR, hand=hand, redetect="sometimes")
+
+
 # ------------------------------------------------------------------ the camera's view: free space and silhouette
 
 
