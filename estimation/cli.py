@@ -164,6 +164,8 @@ def cmd_track(args) -> int:
     if args.intrinsics is not None:
         return _track_depth(args, hand)
     _box(args)  # --box without --intrinsics is a usage error
+    if args.redetect != "always":
+        raise UsageError("--redetect is for depth images: give --intrinsics FILE with it")
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: no such folder")
     if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):

@@ -868,9 +868,10 @@ def chord_thickness(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
     import cv2
 
     z = _depth_metres(depth, intrinsics)
-    mask = np.asarray(mask, dtype=bool) & (z > 0)
+    mask = np.asarray(mask, dtype=bool)
     if mask.shape != z.shape:
         raise DepthError(f"mask {mask.shape} and depth {z.shape} differ in size")
+    mask = mask & (z > 0)
     step = np.zeros_like(mask)
     for dy, dx in ((0, 1), (1, 0)):
         h, w = z.shape[0] - dy, z.shape[1] - dx

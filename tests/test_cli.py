@@ -185,6 +185,8 @@ def test_box_needs_intrinsics_and_ordered_corners(rendered_depth, tmp_path, caps
     main(["synth", "fold", "--frames", "2", "--out", str(voxels), "--quiet"])
     assert main(["track", str(voxels), "--box", "0", "0", "0", "1", "1", "1", "--out", str(tmp_path / "p.npz")]) == 2
     assert "--intrinsics" in _one_line_error(capsys)
+    assert main(["track", str(voxels), "--redetect", "on-failure", "--out", str(tmp_path / "p.npz")]) == 2
+    assert "--intrinsics" in _one_line_error(capsys)
     assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--init", "auto",
                  "--box", "0", "0", "0.7", "1", "1", "0.3", "--out", str(tmp_path / "p.npz")]) == 2
     assert "each min below its max" in _one_line_error(capsys)

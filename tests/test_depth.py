@@ -189,6 +189,8 @@ def test_chord_fill_puts_a_fingers_voxels_around_its_axis():
     assert off["chord"] < 0.0008 and off["constant"] > 0.0015
     with pytest.raises(DepthError, match="fill must be"):
         depth_to_voxels(depth, INTR, segmentation=seg, fill="solid")
+    with pytest.raises(DepthError, match="differ in size"):
+        chord_thickness(depth, mask[:-1], INTR)
 
 
 def test_nearest_blob_and_box():
