@@ -74,7 +74,6 @@ from handkin.model import HandModel
 
 __all__ = [
     "DEFAULT_FILL_BACK",
-    "chord_thickness",
     "DEFAULT_VOXEL_SIZE",
     "DEPTH_FLAG_BITS",
     "DepthError",
@@ -84,6 +83,7 @@ __all__ = [
     "Intrinsics",
     "IntrinsicsError",
     "backproject",
+    "chord_thickness",
     "depth_to_voxels",
     "initial_pose_from_depth",
     "list_depth_images",
@@ -1295,33 +1295,29 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         t0 = time.perf_counter()
         image, seg = pairs[k]
         view = DepthView.from_segmentation(seg, intrinsics) if free_space else None
-        tracked = None
-        if qs and redetect == "on-failure":
+        fit = None
+        if qs and redetect == "on-failure":  # video: the fit from the previous pose, kept unless it fails
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
-                tracked = ecm.fit(image, qs[-1], q_prior=qs[-1], view=view)
-            distance = _surface_error(hand, tracked.q, seg, intrinsics)
-            if tracked.failed or distance > redetect_distance:
+                fit = ecm.fit(image, qs[-1], q_prior=qs[-1], view=view)
+            distance = _surface_error(hand, fit.q, seg, intrinsics)
+            if fit.failed or distance > redetect_distance:
                 log.info("frame %d: the fit from the previous pose is %.1f mm off the surface; re-detecting", k,
                          1e3 * distance)
-                tracked = None
-        if tracked is not None:
-            start = qs[-1]
-        elif n == 0 and not isinstance(q0, str):
-            start = hand.validate(q0)
-        else:
-            # Re-detection: the previous pose, and moved onto these voxels, compete with fresh candidates; the
-            # frames of a real capture can be far apart (the SR305 set moves the hand up to 9 cm a frame).
-            starts = []
-            if qs:
-                moved = qs[-1].copy()
-                mu, _ = hand.segment_frames(moved)
-                moved[:3] += image.points.mean(axis=0) - mu.mean(axis=0)
-                starts = [qs[-1], moved]
-            start = initial_pose_from_depth(hand, image, seg, starts=starts, view=view)
-        if tracked is not None:
-            fit = tracked
-        else:
+                fit = None
+        if fit is None:
+            if n == 0 and not isinstance(q0, str):
+                start = hand.validate(q0)
+            else:
+                # Re-detection: the previous pose, and moved onto these voxels, compete with fresh candidates; the
+                # frames of a real capture can be far apart (the SR305 set moves the hand up to 9 cm a frame).
+                starts = []
+                if qs:
+                    moved = qs[-1].copy()
+                    mu, _ = hand.segment_frames(moved)
+                    moved[:3] += image.points.mean(axis=0) - mu.mean(axis=0)
+                    starts = [qs[-1], moved]
+                start = initial_pose_from_depth(hand, image, seg, starts=starts, view=view)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 fit = ecm.fit(image, start, q_prior=start, view=view)
