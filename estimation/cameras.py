@@ -76,7 +76,6 @@ def _as_points(points, dim: int = 3, name: str = "points") -> np.ndarray:
     return arr
 
 
-
 def _write_json(path, data: dict) -> None:
     from handkin.io import atomic_write
 
@@ -89,6 +88,7 @@ def _read_json(path, what: str) -> dict:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise CameraError(f"cannot read {what} JSON {path}: {exc}") from exc
+
 
 @dataclass(frozen=True, eq=False)
 class Camera:

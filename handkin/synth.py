@@ -40,8 +40,6 @@ logger = logging.getLogger(__name__)
 SOURCE = "handkin.synth"
 
 
-
-
 def check_frames(frames: object, minimum: int = 2) -> int:
     """``frames`` as an int, or :class:`SyntheticDataError` unless it is an integer >= ``minimum``."""
     if isinstance(frames, (bool, np.bool_)) or not isinstance(frames, (int, np.integer)) or frames < minimum:
