@@ -33,7 +33,8 @@ FINGERS = ("index", "middle", "ring", "little")
 
 
 def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_camera: bool, free_space: bool,
-        noise: float, redetect: str = "always", model: HandModel | None = None) -> dict:
+        noise: float, redetect: str = "always", model: HandModel | None = None,
+        point_weight: float | None = None) -> dict:
     """One row: ``hand`` is rendered, ``model`` (default the same hand) tracks it."""
     model = model or hand
     qs = make_sequence(name, hand)[::step]
@@ -43,8 +44,9 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
+            extra = {} if point_weight is None else {"point_weight": point_weight}
             track, _, flags = track_depth_sequence(Path(tmp), SR305_INTRINSICS, hand=model, free_space=free_space,
-                                                    redetect=redetect)
+                                                    redetect=redetect, **extra)
         seconds = time.perf_counter() - t0
     acc = evaluate_tracks(track, truth_track(hand, truth))
     flex = [f"{f}_{j}_flexion" for f in FINGERS for j in ("mcp", "pip", "dip")]
@@ -73,16 +75,21 @@ def main() -> None:
                         help="track_depth_sequence's re-detection (on-failure: for consecutive frames)")
     parser.add_argument("--hand-scale", type=float, default=1.0, help="size of the rendered hand (adult = 1)")
     parser.add_argument("--model-scale", type=float, help="size of the tracking model (default: the hand's)")
+    parser.add_argument("--point-weight", type=float, nargs="+", default=[None],
+                        help="weight(s) of the view's data-to-model term (default: track_depth_sequence's)")
     args = parser.parse_args()
     hand = _adult(args.hand_scale)
     model = hand if args.model_scale is None else _adult(args.model_scale)
-    print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'geo deg':>8s} {'mm':>6s} {'lost':>6s} "
-          f"{'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
+    print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'points':>6s} {'geo deg':>8s} {'mm':>6s} "
+          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
     for name in args.sequences:
         for palm in (facing == "palm" for facing in args.facings):
-            for free_space, redetect in ((v == "on", policy) for v in args.views for policy in args.redetect):
-                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise, redetect, model)
+            for free_space, redetect, weight in ((v == "on", policy, w) for v in args.views for policy in args.redetect
+                                                 for w in (args.point_weight if v == "on" else [None])):
+                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise, redetect, model, weight)
+                shown = "-" if not free_space else ("dflt" if weight is None else f"{weight:g}")
                 print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} {redetect:10s} "
+                      f"{shown:>6s} "
                       f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
                       f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {r['s_per_frame']:8.2f}", flush=True)
 

@@ -99,6 +99,7 @@ __all__ = [
     "save_intrinsics",
     "search_digits",
     "segment_hand",
+    "nearest_surface",
     "surface_distance",
     "track_depth_sequence",
 ]
@@ -129,6 +130,17 @@ DIP_COUPLING = 0.05
 #: further than this from the model's surface on average (metres) is re-detected. Good fits measure 1.4-3.6 mm
 #: (rendered frames and the SR305 set).
 REDETECT_DISTANCE = 0.004
+#: Weight of :class:`DepthView`'s data-to-model term (each visible point on the model's surface), against its
+#: free-space and silhouette terms at the same sigma. Off by default: it is no clear gain. On the rendered ground
+#: truth (``python bench/bench_depth.py --views on --point-weight 0 0.3 1``, RMS geodesic deg, frames lost of 20)
+#: it helps the palm-facing fold (6.4 -> 5.4 / 4.6 at 0.3 / 1) and wave (4.8 -> 4.1 / 3.1), but the palm-facing
+#: fold-turn loses 2-3 frames (6.4, 0 lost -> 8.1, 3 / 8.1, 2), the back-facing rows lose 17 -> 22 / 22 frames
+#: of 60, and a frame takes twice as long at 1. On the SR305 open palm it brings the points 0.1-0.4 mm nearer
+#: the model's surface but still 31 of 32 finger-frames within 15 deg (the ring of frame 2: 26/18 deg at 0.3,
+#: 22/15 at 1, 18/13 at 2).
+POINT_WEIGHT = 0.0
+#: How many of the hand's visible points :meth:`DepthView.from_segmentation` keeps for that term.
+VIEW_POINTS = 1500
 
 _DEPTH_SUFFIXES = (".png",)
 
@@ -707,7 +719,12 @@ class DepthView:
     * **free space**: a segment whose front (its axis point moved a radius toward the camera) lies more than
       ``margin`` in front of the observed depth at its pixel costs ``(violation / sigma)^2 / 2``;
     * **silhouette**: an axis point that projects outside the hand's pixels costs ``(d / sigma)^2 / 2`` for its
-      metric distance ``d`` to the nearest hand pixel (distance transform x depth / focal length).
+      metric distance ``d`` to the nearest hand pixel (distance transform x depth / focal length);
+    * **surface points** (data-to-model, with ``points``): each visible point of the hand costs
+      ``point_weight (d / sigma)^2 / 2`` for its distance ``d`` to the model's surface along the normal at its
+      nearest surface point (:meth:`point_residuals`, point-to-plane ICP). The voxels stand in for this term,
+      but their back side is a guess (the chord fill); this one holds the model to what the camera saw.
+      The estimator matches the points to the model in its E-step and holds the matches through the M-step.
 
     A segment *behind* the observed surface is occluded, not wrong, and costs nothing. Both costs turn from
     quadratic to linear beyond ``robust`` sigmas (Huber), so that one segment far off, at a start pose or over a
@@ -753,10 +770,16 @@ class DepthView:
         Free-space tolerance (sensor noise, the model's round sections against a real finger's flatter ones).
     robust : float
         Huber threshold in sigmas.
+    points : (N, 3) float, metres, optional
+        The hand's visible surface points (camera frame) for the data-to-model term, see :meth:`point_residuals`;
+        :meth:`from_segmentation` gives those of the hand's pixels, without the forearm.
+    point_weight : float
+        That term's weight, relative to the others at the same ``sigma``; 0 turns it off.
     """
 
     def __init__(self, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, *, sigma: float = 0.003,
-                 margin: float = 0.004, robust: float = 3.0):
+                 margin: float = 0.004, robust: float = 3.0, points: np.ndarray | None = None,
+                 point_weight: float = POINT_WEIGHT):
         import cv2
 
         depth = np.asarray(depth, dtype=float)
@@ -767,6 +790,16 @@ class DepthView:
         if not (sigma > 0 and margin >= 0 and robust > 0):
             raise ValueError(f"sigma and robust must be > 0 and margin >= 0, got {sigma!r}, {robust!r}, {margin!r}")
         self.intrinsics, self.sigma, self.margin, self.robust = intrinsics, float(sigma), float(margin), float(robust)
+        if not (math.isfinite(point_weight) and point_weight >= 0):
+            raise ValueError(f"point_weight must be finite and >= 0, got {point_weight!r}")
+        self.point_weight = float(point_weight)
+        self.points = None  # None: no data-to-model term
+        if points is not None:
+            points = np.asarray(points, dtype=float)
+            if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+                raise DepthError(f"the view's points must be finite (N, 3) metres, got shape {points.shape}")
+            if self.point_weight > 0 and len(points):
+                self.points = points
         hand = _closed(mask).astype(bool)
         self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
         self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
@@ -778,15 +811,21 @@ class DepthView:
 
     @classmethod
     def from_segmentation(cls, segmentation: HandSegmentation, intrinsics: Intrinsics, *, band: float = 0.05,
-                          **kwargs) -> DepthView:
+                          max_points: int = VIEW_POINTS, **kwargs) -> DepthView:
         """The view of a segmented frame (:func:`segment_hand` keeps the frame's depth for this): the hand's
         pixels and those of its blob within ``band`` metres of the hand's depth range (the forearm near the
-        wrist, not the body the arm leads to)."""
+        wrist, not the body the arm leads to); for the data-to-model term, at most ``max_points`` of the hand's
+        own surface points (the forearm's left out: the model has none), evenly taken in pixel order."""
         z = segmentation.depth
         if z is None:
             raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
         near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
         mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
+        if "points" not in kwargs:
+            v, u = np.nonzero(segmentation.mask & (z > 0))
+            step = max(1, -(-len(u) // max(int(max_points), 1)))
+            u, v = u[::step], v[::step]
+            kwargs["points"] = _lift(u, v, z[v, u], intrinsics)
         return cls(z, mask, intrinsics, **kwargs)
 
     def residuals(self, points: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -843,6 +882,48 @@ class DepthView:
         big = r > c
         r_big = np.sqrt(2.0 * c * r[big] - c * c)
         G[big] *= (c / r_big)[:, None]
+        r[big] = r_big
+        return r, G
+
+    def correspondences(self, hand: HandModel, means: np.ndarray, rotations: np.ndarray,
+                        scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Match each of the view's :attr:`points` to the model's surface (:func:`nearest_surface`) at the given
+        component frames: (segment (N,), the matched point and the surface normal there in that segment's
+        component frame, unscaled, (N, 3) each); None without points. The estimator calls this in its E-step
+        and holds the matches through the M-step, as ICP does."""
+        if self.points is None:
+            return None
+        seg, closest, normal, _ = nearest_surface(hand, means, rotations, self.points, scale=scale)
+        R = rotations[seg]
+        local = np.einsum("nji,nj->ni", R, closest - means[seg]) / scale
+        return seg, local, np.einsum("nji,nj->ni", R, normal)
+
+    def point_residuals(self, closest: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The data-to-model term: each visible point should lie on the model's surface.
+
+        The term of articulated ICP on depth data that the voxels stand in for (Tagliasacchi et al. 2015,
+        point-to-plane form): per point, its distance along the surface normal to its matched surface point,
+        ``sqrt(point_weight) * normal . (point - closest) / sigma``, Huber beyond ``robust``. Points in front of
+        the model and inside it cost alike; a stray point (a neighbour's pixels, a depth edge) costs linearly.
+
+        Parameters
+        ----------
+        closest, normal : (N, 3) float
+            The matched surface points and normals, camera frame, in the order of :attr:`points`.
+
+        Returns
+        -------
+        r : (N,) float
+        G : (N, 3) float
+            d r / d closest, per metre (the normal held fixed, Gauss-Newton).
+        """
+        gain = math.sqrt(self.point_weight) / self.sigma
+        r = gain * np.einsum("ni,ni->n", normal, self.points - closest)
+        G = -gain * normal
+        c = self.robust
+        big = np.abs(r) > c
+        r_big = np.sign(r[big]) * np.sqrt(2.0 * c * np.abs(r[big]) - c * c)
+        G[big] *= (c / np.abs(r_big))[:, None]
         r[big] = r_big
         return r, G
 
@@ -1040,13 +1121,76 @@ def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str 
 # ----------------------------------------------------------------------------------------------------------
 
 
+def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, points, *,
+                    scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The nearest point of the hand model's surface to each point: which solid, where, its normal, how far.
+
+    The solids are the model's 20 cylinders (:attr:`HandModel.solids`, flat caps) placed by the component frames
+    ``means`` / ``rotations`` (:meth:`HandModel.segment_frames`), sized by ``scale`` about each component's centre
+    as :class:`~estimation.ecm.ECM` does. A point outside every cylinder is matched to the nearest one (the exact
+    distance to their union); a point inside is matched to the cylinder it is deepest in and gets its depth below
+    that one's surface, negative (exact when a single cylinder holds it). Written here: it is the cylinders'
+    closed-form geometry, which no library used by the project offers.
+
+    Parameters
+    ----------
+    hand : HandModel
+    means : (16, 3) float, rotations : (16, 3, 3) float
+        Component frames, camera frame.
+    points : (N, 3) float, metres
+    scale : float
+
+    Returns
+    -------
+    segment : (N,) int
+        The segment of the matched solid.
+    closest : (N, 3) float
+        The nearest surface point.
+    normal : (N, 3) float
+        The surface's outward unit normal there.
+    signed : (N,) float, metres
+        Distance to the surface, negative inside.
+    """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
+    solids = hand.solids
+    seg = np.array([s.segment for s in solids])
+    radius = scale * np.array([s.radius for s in solids])
+    half = 0.5 * scale * np.array([s.length for s in solids])
+    centre = means[seg] + scale * np.einsum("sij,sj->si", rotations[seg], np.array([s.centre for s in solids]))
+    axis = np.einsum("sij,sj->si", rotations[seg], np.array([s.axis for s in solids]))
+    d = points[:, None, :] - centre[None]  # (N, solids, 3)
+    t = np.einsum("nsi,si->ns", d, axis)
+    radial = d - t[..., None] * axis[None]
+    rho = np.linalg.norm(radial, axis=2)
+    dr, dt = rho - radius, np.abs(t) - half
+    inside = (dr <= 0) & (dt <= 0)
+    signed = np.where(inside, np.maximum(dr, dt), np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0)))
+    j = np.argmin(np.where(inside, signed - 1.0, signed), axis=1)  # inside any solid: the one it is deepest in
+    n = np.arange(len(points))
+    t, radial, rho, dr, dt, inside, signed = (a[n, j] for a in (t, radial, rho, dr, dt, inside, signed))
+    centre, axis, radius, half = centre[j], axis[j], radius[j], half[j]
+    u = radial / np.maximum(rho, 1e-12)[:, None]  # radial unit vector
+    on_side = inside & (dr >= dt)  # inside, nearer the round side than a cap
+    on_cap = inside & ~on_side
+    closest = centre + np.clip(t, -half, half)[:, None] * axis + np.minimum(rho, radius)[:, None] * u
+    closest = np.where(on_side[:, None], centre + t[:, None] * axis + radius[:, None] * u, closest)
+    cap = np.sign(t)[:, None] * axis
+    closest = np.where(on_cap[:, None], centre + half[:, None] * cap + radial, closest)
+    away = points - closest
+    normal = away / np.maximum(np.linalg.norm(away, axis=1), 1e-12)[:, None]
+    normal = np.where(on_side[:, None], u, np.where(on_cap[:, None], cap, normal))
+    return seg[j], closest, normal, signed
+
+
 def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     """Distance from each point to the surface of the hand model's solids at pose q.
 
     The solids are the model's 20 cylinders (:attr:`HandModel.solids`, flat caps) placed by
     :meth:`HandModel.segment_frames`. A point outside every cylinder gets its distance to the nearest one (the
     exact distance to their union); a point inside gets its depth below the surface of the cylinder it is
-    deepest in (exact when a single cylinder holds it).
+    deepest in (exact when a single cylinder holds it). See :func:`nearest_surface`.
 
     Parameters
     ----------
@@ -1058,23 +1202,8 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     -------
     (N,) float, metres
     """
-    points = np.asarray(points, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
     mu, R = hand.segment_frames(q)
-    outside = np.full(len(points), np.inf)
-    inside = np.zeros(len(points))
-    for s in hand.solids:
-        c = mu[s.segment] + R[s.segment] @ s.centre
-        a = R[s.segment] @ s.axis
-        d = points - c
-        t = d @ a
-        rho = np.linalg.norm(d - t[:, None] * a, axis=1)
-        dr, dt = rho - s.radius, np.abs(t) - 0.5 * s.length
-        out = np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0))
-        outside = np.minimum(outside, np.where((dr <= 0) & (dt <= 0), 0.0, out))
-        inside = np.maximum(inside, np.where((dr <= 0) & (dt <= 0), np.minimum(-dr, -dt), 0.0))
-    return np.where(outside > 0, outside, inside)
+    return np.abs(nearest_surface(hand, mu, R, points)[3])
 
 
 def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
@@ -1268,7 +1397,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
                          fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
                          free_space: bool = True, digit_search: bool = True, redetect: str = "always",
-                         redetect_distance: float = REDETECT_DISTANCE) -> tuple[PoseTrack, list, list[set[str]]]:
+                         redetect_distance: float = REDETECT_DISTANCE,
+                         point_weight: float = POINT_WEIGHT) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
@@ -1309,6 +1439,9 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         by 13 and 27 deg in two frames.
     redetect_distance : float, metres
         The "on-failure" test.
+    point_weight : float
+        Weight of the view's data-to-model term (:meth:`DepthView.point_residuals`); 0 leaves the view its
+        free space and silhouette only.
 
     Returns
     -------
@@ -1350,7 +1483,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     for n, k in enumerate(good):
         t0 = time.perf_counter()
         image, seg = pairs[k]
-        view = DepthView.from_segmentation(seg, intrinsics) if free_space else None
+        view = DepthView.from_segmentation(seg, intrinsics, point_weight=point_weight) if free_space else None
         fit = None
         if qs and redetect == "on-failure":  # video: the fit from the previous pose, kept unless it fails
             with warnings.catch_warnings():

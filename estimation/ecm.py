@@ -374,6 +374,10 @@ class ECM:
                 means, R = self.hand.segment_frames(q)
                 if scale != 1.0:
                     means = q[:3] + scale * (means - q[:3])
+            # The view's surface points are matched to the model here, with the voxels, and held through the M-step.
+            matches = (view.correspondences(self.hand, means, R, scale)
+                       if view is not None and self.method == "joint" and getattr(view, "points", None) is not None
+                       else None)
             lam = self.lam * scale**2
             cov = np.einsum("sij,sj,skj->sik", R, lam, R)
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
@@ -410,7 +414,7 @@ class ECM:
             else:
                 t1 = time.perf_counter()
                 q_before, scale_before = q, scale
-                q = self._joint_m_step(q, E, q_prior, scale, view)
+                q = self._joint_m_step(q, E, q_prior, scale, view, matches)
                 if self.estimate_scale:
                     scale = self._update_scale(q, E)
                 timings["m_step"] += time.perf_counter() - t1
@@ -496,21 +500,37 @@ class ECM:
                 radius.append(s.radius)
         return np.array(seg), np.array(local), np.array(radius)
 
-    def _view_residuals(self, view, q, mu, R, Jf, scale: float):
-        """A view's residuals at the axis samples (mu already scaled), and with ``Jf`` their Jacobian (m, nv)."""
+    def _view_residuals(self, view, q, mu, R, Jf, scale: float, matches=None):
+        """A view's residuals (mu already scaled), and with ``Jf`` their Jacobian (m, nv): its model-to-data terms
+        at the axis samples, then, when it holds surface points, its data-to-model term at the surface points
+        ``matches`` gives (:meth:`DepthView.correspondences`; matched afresh at this pose without it)."""
         seg, local, radius = self._axis_samples
         offset = scale * np.einsum("nij,nj->ni", R[seg], local)
         r, G = view.residuals(mu[seg] + offset, scale * radius)
+        r = r.reshape(-1)
+        if getattr(view, "points", None) is not None:
+            p_seg, p_local, p_normal = matches if matches is not None else view.correspondences(self.hand, mu, R,
+                                                                                                 scale)
+            p_offset = scale * np.einsum("nij,nj->ni", R[p_seg], p_local)
+            r_p, G_p = view.point_residuals(mu[p_seg] + p_offset, np.einsum("nij,nj->ni", R[p_seg], p_normal))
+            r = np.concatenate([r, r_p])
         if Jf is None:
-            return r.reshape(-1)
+            return r
+        J = np.einsum("nka,nav->nkv", G, self._point_jacobian(seg, offset, R, Jf, scale)).reshape(-1, self.hand.nv)
+        if getattr(view, "points", None) is not None:
+            J = np.vstack([J, np.einsum("na,nav->nv", G_p, self._point_jacobian(p_seg, p_offset, R, Jf, scale))])
+        return r, J
+
+    def _point_jacobian(self, seg, offset, R, Jf, scale: float):
+        """(n, 3, nv): d/dv of model points ``mu[seg] + offset`` fixed in their segments (offset = scale R c)."""
         Jv = scale * Jf[seg, :3, :]
         if scale != 1.0:
             R_link = R[0] @ self.hand.component_offsets[0][1].T
             Jv[:, :, :3] += (1.0 - scale) * R_link
-        J_point = Jv - hat(offset) @ Jf[seg, 3:, :]  # (n, 3, nv): d(mu + R c) = Jv dv + w x (R c)
-        return r.reshape(-1), np.einsum("nka,nav->nkv", G, J_point).reshape(-1, self.hand.nv)
+        return Jv - hat(offset) @ Jf[seg, 3:, :]  # d(mu + R c) = Jv dv + w x (R c)
 
-    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None, scale: float = 1.0, view=None):
+    def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None, scale: float = 1.0, view=None,
+                   matches=None):
         """Residuals r (and Jacobian J, (n, 27)) with 1/2 |r|^2 = -(expected log-likelihood) + const.
 
         ``scale`` sizes the hand about its wrist: centroids ``p0 + scale (mu - p0)``, variances ``scale^2 Lambda``.
@@ -537,9 +557,9 @@ class ECM:
         view_J = None
         if view is not None:
             if with_jacobian:
-                r_view, view_J = self._view_residuals(view, q, mu, R, Jf, scale)
+                r_view, view_J = self._view_residuals(view, q, mu, R, Jf, scale, matches)
             else:
-                r_view = self._view_residuals(view, q, mu, R, None, scale)
+                r_view = self._view_residuals(view, q, mu, R, None, scale, matches)
             parts.append(r_view)
         r = np.concatenate(parts)
         if not with_jacobian:
@@ -596,12 +616,12 @@ class ECM:
         s = (-B + np.sqrt(B * B + 12.0 * N * A)) / (6.0 * N)
         return float(np.clip(s, 0.7, 1.4))
 
-    def _joint_m_step(self, q, E, q_prior, scale: float = 1.0, view=None):
+    def _joint_m_step(self, q, E, q_prior, scale: float = 1.0, view=None, matches=None):
         vals, vecs = np.linalg.eigh(E.scatter)
         C_half = (vecs * np.sqrt(np.clip(vals, 0.0, None))[:, None, :]) @ np.swapaxes(vecs, 1, 2)
         prior = q_prior if self.prior_sigma else None
         lam = 1e-3
-        r, J = self._residuals(q, E, C_half, True, prior, scale, view)
+        r, J = self._residuals(q, E, C_half, True, prior, scale, view, matches)
         f = 0.5 * r @ r
         lower, upper = self.hand.joint_lower, self.hand.joint_upper
         for _ in range(self.lm_iter):
@@ -620,7 +640,7 @@ class ECM:
                 step = np.zeros(self.hand.nv)
                 step[free] = -np.linalg.solve(A, g[free])
                 q_new = self.hand.clip_to_limits(self.hand.integrate(q, step))
-                r_new = self._residuals(q_new, E, C_half, False, prior, scale, view)
+                r_new = self._residuals(q_new, E, C_half, False, prior, scale, view, matches)
                 f_new = 0.5 * r_new @ r_new
                 if f_new < f:
                     q, f = q_new, f_new
@@ -630,5 +650,5 @@ class ECM:
                 lam *= 4.0
             if not accepted:
                 break
-            r, J = self._residuals(q, E, C_half, True, prior, scale, view)
+            r, J = self._residuals(q, E, C_half, True, prior, scale, view, matches)
         return q

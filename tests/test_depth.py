@@ -25,6 +25,7 @@ from estimation.depth import (
     list_depth_images,
     load_depth_sequence,
     load_intrinsics,
+    nearest_surface,
     palm_roll,
     save_intrinsics,
     segment_hand,
@@ -407,6 +408,70 @@ def test_ecm_view_jacobian_matches_finite_differences(hand, scale):
         np.testing.assert_allclose(r2 - r, J @ dv, rtol=1e-3, atol=1e-9)
 
 
+class _LinearPointView(_LinearView):
+    """The linear stand-in with surface points: DepthView's own data-to-model term on them."""
+
+    correspondences = DepthView.correspondences
+    point_residuals = DepthView.point_residuals
+
+    def __init__(self, rng, hand, q):
+        super().__init__(rng)
+        mu, R = hand.segment_frames(q)
+        self.points = mu[rng.integers(0, 16, 300)] + rng.normal(0.0, 0.012, (300, 3))
+        self.point_weight, self.sigma, self.robust = 2.0, 0.003, 3.0
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.9])
+def test_ecm_point_term_jacobian_matches_finite_differences(hand, scale):
+    """The data-to-model rows: matches held (as through an M-step), the Jacobian is exact to first order."""
+    from estimation.ecm import ECM
+
+    rng = np.random.default_rng(4)
+    ecm = ECM(hand)
+    q = hand.random_configuration(rng)
+    view = _LinearPointView(rng, hand, q)
+    mu, R, Jf = hand.frames_and_jacobians(q)
+    mu_s = q[:3] + scale * (mu - q[:3])
+    matches = view.correspondences(hand, mu_s, R, scale)
+    r, J = ecm._view_residuals(view, q, mu_s, R, Jf, scale, matches)
+    n = len(view.points)
+    assert r.shape == (J.shape[0],) and np.abs(r[-n:]).max() > 1.0  # the point rows are there, and not all zero
+    # held matches at the same pose give the fresh matches' residuals
+    np.testing.assert_allclose(ecm._view_residuals(view, q, mu_s, R, None, scale), r, atol=1e-9)
+    for _ in range(5):
+        dv = 1e-6 * rng.normal(size=hand.nv)
+        q2 = hand.integrate(q, dv)
+        mu2, R2 = hand.segment_frames(q2)
+        r2 = ecm._view_residuals(view, q2, q2[:3] + scale * (mu2 - q2[:3]), R2, None, scale, matches)
+        np.testing.assert_allclose(r2 - r, J @ dv, rtol=2e-3, atol=1e-7)
+
+
+def test_depth_view_point_term():
+    points = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.51], [0.0, 0.0, 0.6]])
+    view, disc = _disc_view(points=points, point_weight=4.0, robust=1e9)
+    closest = np.array([[0.0, 0.0, 0.505], [0.0, 0.0, 0.502], [0.0, 0.0, 0.502]])
+    normal = np.tile([0.0, 0.0, -1.0], (3, 1))  # the model's front faces the camera
+    r, G = view.point_residuals(closest, normal)
+    # sqrt(4) * n . (p - c) / sigma: 5 mm in front of the surface, 8 mm inside it, 98 mm inside
+    np.testing.assert_allclose(r, 2.0 * np.array([0.005, -0.008, -0.098]) / view.sigma)
+    np.testing.assert_allclose(G, np.tile([0.0, 0.0, 2.0 / view.sigma], (3, 1)))
+    robust, _ = _disc_view(points=points, point_weight=4.0, robust=3.0)
+    rr, GG = robust.point_residuals(closest, normal)
+    assert rr[0] == pytest.approx(np.sqrt(2 * 3.0 * r[0] - 9.0))  # Huber beyond 3 sigma, sign kept
+    assert rr[2] == pytest.approx(-np.sqrt(2 * 3.0 * abs(r[2]) - 9.0))
+    assert abs(GG[2, 2]) < abs(G[2, 2])
+    # off: no points kept; bad input: typed errors
+    assert _disc_view(points=points, point_weight=0.0)[0].points is None
+    with pytest.raises(ValueError, match="point_weight"):
+        _disc_view(points=points, point_weight=-1.0)
+    with pytest.raises(ValueError, match="point_weight"):
+        _disc_view(points=points, point_weight=float("nan"))
+    with pytest.raises(DepthError, match="points"):
+        _disc_view(points=np.zeros((4, 2)))
+    with pytest.raises(DepthError, match="points"):
+        _disc_view(points=np.full((4, 3), np.nan))
+
+
 # ------------------------------------------------------------------ surface distance
 
 
@@ -422,6 +487,33 @@ def test_surface_distance_of_known_points(hand):
     points = np.array([c + (solid.radius + 0.01) * normal, c + 0.5 * solid.radius * normal, c])
     d = surface_distance(hand, q, points)
     np.testing.assert_allclose(d, [0.01, 0.5 * solid.radius, solid.radius], atol=1e-9)
+
+
+def test_nearest_surface_points_normals_and_signs(hand):
+    rng = np.random.default_rng(5)
+    q = hand.random_configuration(rng)
+    mu, R = hand.segment_frames(q)
+    points = mu[rng.integers(0, 16, 2000)] + rng.normal(0.0, 0.015, (2000, 3))
+    seg, closest, normal, signed = nearest_surface(hand, mu, R, points)
+    np.testing.assert_allclose(points - closest, signed[:, None] * normal, atol=1e-12)  # p = c + d n
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.abs(signed), surface_distance(hand, q, points), atol=1e-12)
+    assert (signed < 0).any() and (signed > 0).any()
+    # a point beyond the middle fingertip, on the distal's axis: matched to the flat cap, normal along the axis
+    solid = next(x for x in hand.solids if hand.segment_names[x.segment] == "middle_distal")
+    c = mu[solid.segment] + R[solid.segment] @ solid.centre
+    a = R[solid.segment] @ solid.axis
+    tip_side = a if (c + a * solid.length - mu[0]) @ a > (c - a * solid.length - mu[0]) @ a else -a
+    p = c + tip_side * (0.5 * solid.length + 0.004)
+    s1, c1, n1, d1 = nearest_surface(hand, mu, R, p[None])
+    assert hand.segment_names[s1[0]] == "middle_distal" and d1[0] == pytest.approx(0.004)
+    np.testing.assert_allclose(n1[0], tip_side, atol=1e-9)
+    # sized about each component's centre, as the estimator sizes the model
+    _, _, _, d2 = nearest_surface(hand, mu, R, p[None], scale=1.1)
+    c2 = mu[solid.segment] + 1.1 * R[solid.segment] @ solid.centre
+    assert d2[0] == pytest.approx((p - c2) @ tip_side - 1.1 * 0.5 * solid.length, abs=1e-9)
+    with pytest.raises(ValueError, match="points"):
+        nearest_surface(hand, mu, R, np.zeros(3))
 
 
 # ------------------------------------------------------------------ real SR305 frames
