@@ -821,7 +821,7 @@ class DepthView:
             raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
         near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
         mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
-        if "points" not in kwargs:
+        if "points" not in kwargs and kwargs.get("point_weight", POINT_WEIGHT) > 0:
             v, u = np.nonzero(segmentation.mask & (z > 0))
             step = max(1, -(-len(u) // max(int(max_points), 1)))
             u, v = u[::step], v[::step]
