@@ -145,16 +145,20 @@ def _box(args):
 
 
 def _track_depth(args, hand) -> int:
-    from .depth import list_depth_images, load_intrinsics, track_depth_sequence
+    from .depth import POINT_WEIGHT, list_depth_images, load_intrinsics, track_depth_sequence
 
     if args.init not in ("auto", "first-truth"):
         raise UsageError("a depth folder is tracked from --init auto (no truth exists for real depth images)")
+    weight = POINT_WEIGHT if args.point_weight is None else args.point_weight
+    if not (np.isfinite(weight) and weight >= 0):
+        raise UsageError(f"--point-weight must be a number >= 0 (0 = off), got {weight}")
     box = _box(args)
     intrinsics = load_intrinsics(args.intrinsics)  # before the progress bar, so that a bad file is one line
     total = len(list_depth_images(args.dir))
     with _progress(total, "tracking depth", args.quiet) as bar:
         track, _, flags = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
-                                               box=box, redetect=args.redetect, progress=lambda k: bar.update(1))
+                                               box=box, redetect=args.redetect, point_weight=weight,
+                                               progress=lambda k: bar.update(1))
     kept = _save_track(args, hand, track)
     if not args.quiet:
         no_hand = [k for k, f in enumerate(flags) if "no-hand" in f]
@@ -176,6 +180,8 @@ def cmd_track(args) -> int:
     _box(args)  # --box without --intrinsics is a usage error
     if args.redetect != "always":
         raise UsageError("--redetect is for depth images: give --intrinsics FILE with it")
+    if args.point_weight is not None:
+        raise UsageError("--point-weight is for depth images: give --intrinsics FILE with it")
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: no such folder")
     if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):
@@ -354,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--redetect", choices=("always", "on-failure"), default="always",
                    help="depth input: re-detect the hand in every frame (default; frames far apart) or only when the "
                         "fit from the previous frame fails (video, about 8x faster)")
+    s.add_argument("--point-weight", type=float, default=None,
+                   help="depth input: weight of the term holding every visible point on the model's surface "
+                        "(default 0, off; 1 helps a palm facing the camera, see the README)")
     s.add_argument("--side", choices=("right", "left"), default="right", help="which hand (default right)")
     s.add_argument("--scale", type=float, default=1.0,
                    help="size of the hand against the adult model's (default 1; voxel input refines it per frame)")

@@ -131,13 +131,13 @@ DIP_COUPLING = 0.05
 #: (rendered frames and the SR305 set).
 REDETECT_DISTANCE = 0.004
 #: Weight of :class:`DepthView`'s data-to-model term (each visible point on the model's surface), against its
-#: free-space and silhouette terms at the same sigma. Off by default: it is no clear gain. On the rendered ground
-#: truth (``python bench/bench_depth.py --views on --point-weight 0 0.3 1``, RMS geodesic deg, frames lost of 20)
-#: it helps the palm-facing fold (6.4 -> 5.4 / 4.6 at 0.3 / 1) and wave (4.8 -> 4.1 / 3.1), but the palm-facing
-#: fold-turn loses 2-3 frames (6.4, 0 lost -> 8.1, 3 / 8.1, 2), the back-facing rows lose 17 -> 22 / 22 frames
-#: of 60, and a frame takes twice as long at 1. On the SR305 open palm it brings the points 0.1-0.4 mm nearer
-#: the model's surface but still 31 of 32 finger-frames within 15 deg (the ring of frame 2: 26/18 deg at 0.3,
-#: 22/15 at 1, 18/13 at 2).
+#: free-space and silhouette terms at the same sigma. Off by default: it helps a palm facing the camera and hurts
+#: a back facing it. On the rendered ground truth (``python bench/bench_depth.py --views on --point-weight 0 1
+#: 2``, RMS geodesic deg / mm, frames lost of 20), palm toward the camera: fold 6.4 / 2.2 -> 4.6 / 1.5 at 1 (4.1
+#: / 1.4 at 2), fold-turn 6.4 / 3.5 -> 5.9 / 3.0 (6.0 / 3.0), wave 4.8 / 1.5 -> 3.1 / 1.1 (2.8 / 1.0), none
+#: lost; back toward the camera, where curled fingers are hidden, 17 -> 23 (23) of 60 frames lost. A frame
+#: takes 1.6-1.9 times as long. On the SR305 frames at 1: the points 0.1-0.4 mm nearer the model's surface,
+#: still 31 of 32 open-palm finger-frames within 15 deg (the ring of frame 2 at 22/16), bent PIP median 29 deg.
 POINT_WEIGHT = 0.0
 #: How many of the hand's visible points :meth:`DepthView.from_segmentation` keeps for that term.
 VIEW_POINTS = 1500
@@ -722,9 +722,10 @@ class DepthView:
       metric distance ``d`` to the nearest hand pixel (distance transform x depth / focal length);
     * **surface points** (data-to-model, with ``points``): each visible point of the hand costs
       ``point_weight (d / sigma)^2 / 2`` for its distance ``d`` to the model's surface along the normal at its
-      nearest surface point (:meth:`point_residuals`, point-to-plane ICP). The voxels stand in for this term,
-      but their back side is a guess (the chord fill); this one holds the model to what the camera saw.
-      The estimator matches the points to the model in its E-step and holds the matches through the M-step.
+      nearest surface point (:meth:`point_residuals`, point-to-plane ICP), on the surfaces that face the camera
+      (:meth:`correspondences`). The voxels stand in for this term, but their back side is a guess (the chord
+      fill); this one holds the model to what the camera saw. The estimator matches the points to the model in
+      its E-step and holds the matches through the M-step. Off by default (:data:`POINT_WEIGHT`, its figures).
 
     A segment *behind* the observed surface is occluded, not wrong, and costs nothing. Both costs turn from
     quadratic to linear beyond ``robust`` sigmas (Huber), so that one segment far off, at a start pose or over a
@@ -890,10 +891,18 @@ class DepthView:
         """Match each of the view's :attr:`points` to the model's surface (:func:`nearest_surface`) at the given
         component frames: (segment (N,), the matched point and the surface normal there in that segment's
         component frame, unscaled, (N, 3) each); None without points. The estimator calls this in its E-step
-        and holds the matches through the M-step, as ICP does."""
+        and holds the matches through the M-step, as ICP does.
+
+        The camera sees only surfaces that face it. A point whose nearest surface faces away (a point deep inside
+        the model, matched to its back) gets a zero normal, so no residual: pulling the model's back onto it
+        would move the model toward the camera, the wrong way. The free-space term pushes the model back instead.
+        On the rendered fold-turn, palm toward the camera, at weight 1 (``bench/bench_depth.py``): 8.1 deg and 2
+        of 20 frames lost with such matches kept (the thumb in the folded frames), 5.9 deg and none without."""
         if self.points is None:
             return None
         seg, closest, normal, _ = nearest_surface(hand, means, rotations, self.points, scale=scale)
+        away = np.einsum("ni,ni->n", normal, closest) > 0  # the surface faces away from the camera (at the origin)
+        normal = np.where(away[:, None], 0.0, normal)
         R = rotations[seg]
         local = np.einsum("nji,nj->ni", R, closest - means[seg]) / scale
         return seg, local, np.einsum("nji,nj->ni", R, normal)

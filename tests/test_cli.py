@@ -249,6 +249,17 @@ def test_track_depth_of_a_left_hand(tmp_path):
     assert len(list((figures / "frames").glob("*.png"))) == 2
 
 
+def test_track_point_weight_errors(rendered_depth, tmp_path, capsys):
+    folder, intrinsics, _ = rendered_depth
+    for weight in ("-1", "nan"):
+        assert main(["track", str(folder), "--intrinsics", str(intrinsics), "--point-weight", weight,
+                     "--out", str(tmp_path / "x.npz")]) == 2
+        assert "--point-weight must be a number >= 0" in _one_line_error(capsys)
+    assert main(["track", str(folder), "--point-weight", "1", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "--point-weight is for depth images" in _one_line_error(capsys)
+    assert not (tmp_path / "x.npz").exists()
+
+
 def test_track_scale_must_be_positive(rendered_depth, tmp_path, capsys):
     folder, intrinsics, _ = rendered_depth
     for scale in ("0", "-1", "nan"):

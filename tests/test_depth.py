@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from estimation.depth import (
+    DIP_COUPLING,
+    OUTLIER_WEIGHT,
     SR305_INTRINSICS,
     DepthError,
     DepthFrameError,
@@ -307,6 +309,34 @@ def test_initialisation_screens_candidates_without_losing_the_pose(hand):
             initial_pose_from_depth(hand, image, seg, **bad)
 
 
+def test_point_term_brings_a_rendered_fit_nearer_the_truth(hand):
+    """Fitted from a pose 1 cm and 0.2 rad off the truth (a rendered wave frame, palm toward the camera), the fit
+    with the view's data-to-model term lands nearer the truth than the one without it."""
+    from estimation.ecm import ECM
+    from estimation.rig import place_before_camera, render_depth
+    from handkin.sequences import make_sequence
+
+    truth = place_before_camera(hand, make_sequence("wave", hand)[100:101], roll_step=0.0)[0]
+    raw = render_depth(hand, truth, INTR, noise=0.001, rng=np.random.default_rng(1))
+    seg = segment_hand(raw, INTR)
+    image = depth_to_voxels(raw, INTR, segmentation=seg)
+    rng = np.random.default_rng(2)
+    v = np.zeros(hand.nv)
+    v[:3] = [0.01, 0.0, 0.0]
+    v[6:] = rng.normal(0.0, 0.2, hand.nv - 6)
+    start = hand.clip_to_limits(hand.integrate(truth, v))
+    mu_true, _ = hand.segment_frames(truth)
+    ecm = ECM(hand, outlier_weight=OUTLIER_WEIGHT, estimate_scale=False, dip_coupling=DIP_COUPLING)
+    off = {}
+    for weight in (0.0, 1.0):
+        view = DepthView.from_segmentation(seg, INTR, point_weight=weight)
+        assert (view.points is None) == (weight == 0.0)
+        fit = ecm.fit(image, start, view=view)
+        off[weight] = 1e3 * np.sqrt(np.mean(np.sum((fit.means - mu_true) ** 2, axis=1)))
+    print(f"\nRMS segment distance to the truth: {off[0.0]:.2f} mm without the point term, {off[1.0]:.2f} with it")
+    assert off[1.0] < off[0.0]
+
+
 def test_video_tracking_redetects_only_on_failure(hand, tmp_path, caplog):
     """``redetect="on-failure"`` on consecutive frames (every 2nd of the fold-turn while the fingers curl, turning
     2 deg a frame): fits from the previous pose are kept, and the track is as good as re-detecting every frame."""
@@ -444,6 +474,25 @@ def test_ecm_point_term_jacobian_matches_finite_differences(hand, scale):
         mu2, R2 = hand.segment_frames(q2)
         r2 = ecm._view_residuals(view, q2, q2[:3] + scale * (mu2 - q2[:3]), R2, None, scale, matches)
         np.testing.assert_allclose(r2 - r, J @ dv, rtol=2e-3, atol=1e-7)
+
+
+def test_depth_view_matches_points_to_surfaces_facing_the_camera(hand):
+    """A point can only have been seen on a surface facing the camera: one matched to the model's back side is
+    left out (zero normal, no residual); one matched to the front side is kept."""
+    q = hand.configuration(position=(0.0, 0.0, 0.5))  # the back of the hand (+z) away from the camera
+    mu, R = hand.segment_frames(q)
+    solid = next(s for s in hand.solids if hand.segment_names[s.segment] == "middle_middle")
+    c = mu[solid.segment] + R[solid.segment] @ solid.centre
+    back, front = c + 0.8 * solid.radius * R[0][:, 2], c - 0.8 * solid.radius * R[0][:, 2]
+    assert back[2] > front[2]  # the back lies further from the camera
+    view, _ = _disc_view(points=np.array([back, front]), point_weight=1.0, robust=1e9)
+    seg, local, normal = view.correspondences(hand, mu, R)
+    assert [hand.segment_names[k] for k in seg] == ["middle_middle"] * 2
+    np.testing.assert_array_equal(normal[0], 0.0)
+    np.testing.assert_allclose(R[seg[1]] @ normal[1], -R[0][:, 2], atol=1e-9)  # the front faces the camera
+    closest = mu[seg] + np.einsum("nij,nj->ni", R[seg], local)
+    r, _ = view.point_residuals(closest, np.einsum("nij,nj->ni", R[seg], normal))
+    assert r[0] == 0.0 and r[1] == pytest.approx(-0.2 * solid.radius / view.sigma)
 
 
 def test_depth_view_point_term():
