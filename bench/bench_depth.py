@@ -34,7 +34,7 @@ FINGERS = ("index", "middle", "ring", "little")
 
 def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_camera: bool, free_space: bool,
         noise: float, redetect: str = "always", model: HandModel | None = None,
-        point_weight: float | None = None) -> dict:
+        point_weight: float | None = None, surface_refine: float | None = None) -> dict:
     """One row: ``hand`` is rendered, ``model`` (default the same hand) tracks it."""
     model = model or hand
     qs = make_sequence(name, hand)[::step]
@@ -45,6 +45,8 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             extra = {} if point_weight is None else {"point_weight": point_weight}
+            if surface_refine is not None:
+                extra["surface_refine"] = surface_refine
             track, _, flags = track_depth_sequence(Path(tmp), SR305_INTRINSICS, hand=model, free_space=free_space,
                                                     redetect=redetect, **extra)
         seconds = time.perf_counter() - t0
@@ -76,7 +78,11 @@ def main() -> None:
     parser.add_argument("--hand-scale", type=float, default=1.0, help="size of the rendered hand (adult = 1)")
     parser.add_argument("--model-scale", type=float, help="size of the tracking model (default: the hand's)")
     parser.add_argument("--point-weight", type=float, nargs="+", default=[None],
-                        help="weight(s) of the view's data-to-model term (default: track_depth_sequence's)")
+                        help="weight(s) of the view's data-to-model term in every fit "
+                             "(default: track_depth_sequence's)")
+    parser.add_argument("--surface-refine", type=float,
+                        help="weight of that term in the last fit of palm-facing frames "
+                             "(default: track_depth_sequence's)")
     args = parser.parse_args()
     hand = _adult(args.hand_scale)
     model = hand if args.model_scale is None else _adult(args.model_scale)
@@ -86,7 +92,8 @@ def main() -> None:
         for palm in (facing == "palm" for facing in args.facings):
             for free_space, redetect, weight in ((v == "on", policy, w) for v in args.views for policy in args.redetect
                                                  for w in (args.point_weight if v == "on" else [None])):
-                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise, redetect, model, weight)
+                r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise, redetect, model, weight,
+                        args.surface_refine)
                 shown = "-" if not free_space else ("dflt" if weight is None else f"{weight:g}")
                 print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} {redetect:10s} "
                       f"{shown:>6s} "

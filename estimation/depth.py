@@ -94,6 +94,7 @@ __all__ = [
     "list_depth_images",
     "load_depth_sequence",
     "load_intrinsics",
+    "palm_faces_camera",
     "palm_roll",
     "read_depth_image",
     "save_intrinsics",
@@ -131,14 +132,24 @@ DIP_COUPLING = 0.05
 #: (rendered frames and the SR305 set).
 REDETECT_DISTANCE = 0.004
 #: Weight of :class:`DepthView`'s data-to-model term (each visible point on the model's surface), against its
-#: free-space and silhouette terms at the same sigma. Off by default: it helps a palm facing the camera and hurts
-#: a back facing it. On the rendered ground truth (``python bench/bench_depth.py --views on --point-weight 0 1
-#: 2``, RMS geodesic deg / mm, frames lost of 20), palm toward the camera: fold 6.4 / 2.2 -> 4.6 / 1.5 at 1 (4.1
+#: free-space and silhouette terms at the same sigma, in every fit of a frame. Off by default: it helps a palm
+#: facing the camera and hurts a back facing it; :data:`SURFACE_REFINE` takes most of the gain. On the rendered
+#: ground truth (``python bench/bench_depth.py --views on --surface-refine 0 --point-weight 0 1 2``, RMS geodesic
+#: deg / mm, frames lost of 20), palm toward the camera: fold 6.4 / 2.2 -> 4.6 / 1.5 at 1 (4.1
 #: / 1.4 at 2), fold-turn 6.4 / 3.5 -> 5.9 / 3.0 (6.0 / 3.0), wave 4.8 / 1.5 -> 3.1 / 1.1 (2.8 / 1.0), none
 #: lost; back toward the camera, where curled fingers are hidden, 17 -> 23 (23) of 60 frames lost. A frame
 #: takes 1.6-1.9 times as long. On the SR305 frames at 1: the points 0.1-0.4 mm nearer the model's surface,
 #: still 31 of 32 open-palm finger-frames within 15 deg (the ring of frame 2 at 22/16), bent PIP median 29 deg.
 POINT_WEIGHT = 0.0
+#: :func:`track_depth_sequence` ``surface_refine``: the term's weight in one last fit of each frame whose palm
+#: faces the camera (the side whose shape the model's cylinders follow; the rendered hand's domed back and the
+#: curled fingers hidden behind it are where the term hurts). Measured (``python bench/bench_depth.py --views
+#: on --surface-refine 0`` and without the option, RMS geodesic deg / mm, frames lost of 20), palm toward the
+#: camera, without -> with: fold 6.4 / 2.2 -> 5.3 / 1.5, fold-turn 6.4 / 3.5 -> 6.2 / 3.1, wave 4.8 / 1.5 -> 3.9 /
+#: 1.0, none lost, 2.2-2.4 against 1.8-2.2 s a frame (two benches side by side); the back rows are unchanged.
+#: Refining every frame whatever its facing lost 23 back-facing frames of 60 against 17. SR305 open palm: the
+#: ring of frame 2 at 23/16 deg instead of 27/19, the points 0.1-0.3 mm nearer the model.
+SURFACE_REFINE = 1.0
 #: How many of the hand's visible points :meth:`DepthView.from_segmentation` keeps for that term.
 VIEW_POINTS = 1500
 
@@ -1224,6 +1235,13 @@ def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsic
     return float(surface_distance(hand, q, _lift(u, v, segmentation.depth[v, u], intrinsics)).mean())
 
 
+def palm_faces_camera(hand: HandModel, q) -> bool:
+    """True when the palm of pose q (camera frame) faces the camera: the back of the hand (the palm link's +z)
+    points away from the camera, along the ray to the palm."""
+    o, R = hand.link_placements(q)["palm"]
+    return bool(R[:, 2] @ o > 0.0)
+
+
 def palm_roll(hand: HandModel, q) -> float:
     """In-image-plane angle of the palm's finger direction, degrees in (-180, 180]: the palm link's x axis
     projected on the camera's x-y plane, measured from +x (image right) toward +y (image down)."""
@@ -1407,7 +1425,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                          fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
                          free_space: bool = True, digit_search: bool = True, redetect: str = "always",
                          redetect_distance: float = REDETECT_DISTANCE,
-                         point_weight: float = POINT_WEIGHT) -> tuple[PoseTrack, list, list[set[str]]]:
+                         point_weight: float = POINT_WEIGHT,
+                         surface_refine: float = SURFACE_REFINE) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
@@ -1449,8 +1468,12 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     redetect_distance : float, metres
         The "on-failure" test.
     point_weight : float
-        Weight of the view's data-to-model term (:meth:`DepthView.point_residuals`); 0 leaves the view its
-        free space and silhouette only.
+        Weight of the view's data-to-model term (:meth:`DepthView.point_residuals`) in every fit; 0 leaves the
+        view its free space and silhouette only.
+    surface_refine : float
+        Weight of that term in one last fit of each re-detected frame whose palm faces the camera
+        (:func:`palm_faces_camera`), from the frame's pose; 0 = no such fit. See :data:`SURFACE_REFINE`. (With
+        ``redetect="on-failure"``, the frames kept from the previous pose are not refined: that path stays fast.)
 
     Returns
     -------
@@ -1483,6 +1506,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
     if redetect not in ("always", "on-failure"):
         raise ValueError(f"redetect must be 'always' or 'on-failure', got {redetect!r}")
+    if not (math.isfinite(surface_refine) and surface_refine >= 0):
+        raise ValueError(f"surface_refine must be finite and >= 0, got {surface_refine!r}")
     if not (math.isfinite(redetect_distance) and redetect_distance > 0):
         raise ValueError(f"redetect_distance must be positive finite metres, got {redetect_distance!r}")
     from .ecm import ECM, ConvergenceWarning
@@ -1521,6 +1546,11 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                 fit = ecm.fit(image, start, q_prior=start, view=view)
                 if digit_search and not fit.failed:
                     fit = search_digits(hand, image, fit, ecm, view=view)
+                if view is not None and surface_refine > 0 and not fit.failed and palm_faces_camera(hand, fit.q):
+                    fine = DepthView.from_segmentation(seg, intrinsics, point_weight=surface_refine)
+                    refined = ecm.fit(image, fit.q, q_prior=fit.q, view=fine)
+                    if not refined.failed:
+                        fit = refined
         f = set(fit.flags) - {"far-from-initial"}
         q = fit.q
         if fit.failed:

@@ -28,6 +28,7 @@ from estimation.depth import (
     load_depth_sequence,
     load_intrinsics,
     nearest_surface,
+    palm_faces_camera,
     palm_roll,
     save_intrinsics,
     segment_hand,
@@ -361,6 +362,15 @@ def test_video_tracking_redetects_only_on_failure(hand, tmp_path, caplog):
     assert acc.rms_geodesic_deg < 10.0
     with pytest.raises(ValueError, match="redetect must be"):
         track_depth_sequence(tmp_path, INTR, hand=hand, redetect="sometimes")
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="surface_refine"):
+            track_depth_sequence(tmp_path, INTR, hand=hand, surface_refine=bad)
+
+
+def test_palm_faces_camera(hand):
+    toward = hand.configuration(position=(0.0, 0.0, 0.5))  # the back of the hand (+z) away from the camera
+    flipped = hand.configuration(position=(0.0, 0.0, 0.5), rotation=np.diag([1.0, -1.0, -1.0]))
+    assert palm_faces_camera(hand, toward) and not palm_faces_camera(hand, flipped)
 
 
 # ------------------------------------------------------------------ the camera's view: free space and silhouette
@@ -612,12 +622,13 @@ def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
           "\n  finger-frames within 15 deg %.0f%%" % (100 * extended.mean()), "index-little spread deg",
           np.round(spread, 0))
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
-    assert dists.max() < 4.5  # measured 2.3-3.7 mm
-    # measured 31 of 32: the ring finger's PIP/DIP come out 27/19 deg in frame 2 (README, known limits); 29 of 32
-    # with the MCP joints half as far toward the back of the hand (HandDimensions.mcp_dorsal_offset)
+    assert dists.max() < 4.5  # measured 2.1-3.5 mm (2.3-3.7 before the surface refinement, SURFACE_REFINE)
+    # measured 31 of 32: the ring finger's PIP/DIP come out 23/16 deg in frame 2 (README, known limits; 27/19
+    # without the surface refinement); 29 of 32 with the MCP joints half as far toward the back of the hand
+    # (HandDimensions.mcp_dorsal_offset)
     assert extended.sum() >= 30
-    assert np.abs(flexion).max() <= 35.0  # measured 27
-    assert min(spread) >= 15.0  # measured 20-33 deg; the model's rest spread is 30, fingers together about 0
+    assert np.abs(flexion).max() <= 35.0  # measured 23
+    assert min(spread) >= 15.0  # measured 21-33 deg; the model's rest spread is 30, fingers together about 0
 
 
 @needs_sr305
@@ -627,7 +638,7 @@ def test_real_open_palm_roll_turns_smoothly(hand, real_tracks):
     steps = (np.diff(rolls) + 180) % 360 - 180
     print("\nopen palm: roll", rolls.round(0), "steps", steps.round(0))
     # the hand turns clockwise in the image, about 330 deg over the 8 frames (20 raw frames apart): every step
-    # turns the same way, none by more than a quarter turn (measured 7-70 deg)
+    # turns the same way, none by more than a quarter turn (measured 6-71 deg)
     assert np.all(steps > 0) and np.all(steps < 90)
     assert 270 < steps.sum() < 400
 
@@ -638,9 +649,9 @@ def test_real_bent_fingers_pip_flexed(real_tracks):
     pip = flexion[:, :, 0]
     print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", dists.round(1))
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
-    # flexed: well outside the 15 deg the open palm is held to (measured median 29 deg over all 11 frames, open
+    # flexed: well outside the 15 deg the open palm is held to (measured median 28.5 deg over all 11 frames, open
     # palm -8; 30.8 with the MCP joints half as far toward the back of the hand, 39 before the chord fill and the
     # camera's view, which the rendered ground truth both favours)
     assert np.median(pip) > 25.0
     assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed
-    assert dists.max() < 4.5  # measured 2.6-3.3 mm
+    assert dists.max() < 4.5  # measured 2.5-3.0 mm
