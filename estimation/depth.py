@@ -802,16 +802,7 @@ class DepthView:
         if not (sigma > 0 and margin >= 0 and robust > 0):
             raise ValueError(f"sigma and robust must be > 0 and margin >= 0, got {sigma!r}, {robust!r}, {margin!r}")
         self.intrinsics, self.sigma, self.margin, self.robust = intrinsics, float(sigma), float(margin), float(robust)
-        if not (math.isfinite(point_weight) and point_weight >= 0):
-            raise ValueError(f"point_weight must be finite and >= 0, got {point_weight!r}")
-        self.point_weight = float(point_weight)
-        self.points = None  # None: no data-to-model term
-        if points is not None:
-            points = np.asarray(points, dtype=float)
-            if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
-                raise DepthError(f"the view's points must be finite (N, 3) metres, got shape {points.shape}")
-            if self.point_weight > 0 and len(points):
-                self.points = points
+        self._set_points(points, point_weight)
         hand = _closed(mask).astype(bool)
         self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
         self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
@@ -834,11 +825,27 @@ class DepthView:
         near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
         mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
         if "points" not in kwargs and kwargs.get("point_weight", POINT_WEIGHT) > 0:
-            v, u = np.nonzero(segmentation.mask & (z > 0))
-            step = max(1, -(-len(u) // max(int(max_points), 1)))
-            u, v = u[::step], v[::step]
-            kwargs["points"] = _lift(u, v, z[v, u], intrinsics)
+            kwargs["points"] = _visible_points(segmentation, intrinsics, max_points)
         return cls(z, mask, intrinsics, **kwargs)
+
+    def _set_points(self, points, point_weight: float) -> None:
+        if not (math.isfinite(point_weight) and point_weight >= 0):
+            raise ValueError(f"point_weight must be finite and >= 0, got {point_weight!r}")
+        self.point_weight = float(point_weight)
+        self.points = None  # None: no data-to-model term
+        if points is not None:
+            points = np.asarray(points, dtype=float)
+            if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+                raise DepthError(f"the view's points must be finite (N, 3) metres, got shape {points.shape}")
+            if self.point_weight > 0 and len(points):
+                self.points = points
+
+    def with_points(self, points: np.ndarray | None, point_weight: float) -> DepthView:
+        """A copy of this view with its data-to-model term set to these points and weight; the free space and
+        silhouette (the distance transform) are shared, not computed again."""
+        view = copy.copy(self)
+        view._set_points(points, point_weight)
+        return view
 
     def residuals(self, points: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The penalties' residuals at axis points of the model and their gradients.
@@ -1235,6 +1242,17 @@ def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsic
     return float(surface_distance(hand, q, _lift(u, v, segmentation.depth[v, u], intrinsics)).mean())
 
 
+def _visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
+                    max_points: int = VIEW_POINTS) -> np.ndarray:
+    """At most ``max_points`` of the hand's surface points (its pixels with depth, without the forearm), evenly
+    taken in pixel order, camera frame, metres: the points of :class:`DepthView`'s data-to-model term."""
+    z = segmentation.depth
+    v, u = np.nonzero(segmentation.mask & (z > 0))
+    step = max(1, -(-len(u) // max(int(max_points), 1)))
+    u, v = u[::step], v[::step]
+    return _lift(u, v, z[v, u], intrinsics)
+
+
 def palm_faces_camera(hand: HandModel, q) -> bool:
     """True when the palm of pose q (camera frame) faces the camera: the back of the hand (the palm link's +z)
     points away from the camera, along the ray to the palm."""
@@ -1547,7 +1565,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                 if digit_search and not fit.failed:
                     fit = search_digits(hand, image, fit, ecm, view=view)
                 if view is not None and surface_refine > 0 and not fit.failed and palm_faces_camera(hand, fit.q):
-                    fine = DepthView.from_segmentation(seg, intrinsics, point_weight=surface_refine)
+                    fine = view.with_points(_visible_points(seg, intrinsics), surface_refine)
                     refined = ecm.fit(image, fit.q, q_prior=fit.q, view=fine)
                     if not refined.failed:
                         fit = refined

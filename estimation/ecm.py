@@ -374,10 +374,6 @@ class ECM:
                 means, R = self.hand.segment_frames(q)
                 if scale != 1.0:
                     means = q[:3] + scale * (means - q[:3])
-            # The view's surface points are matched to the model here, with the voxels, and held through the M-step.
-            matches = (view.correspondences(self.hand, means, R, scale)
-                       if view is not None and self.method == "joint" and getattr(view, "points", None) is not None
-                       else None)
             lam = self.lam * scale**2
             cov = np.einsum("sij,sj,skj->sik", R, lam, R)
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
@@ -414,6 +410,10 @@ class ECM:
             else:
                 t1 = time.perf_counter()
                 q_before, scale_before = q, scale
+                # The view's surface points are matched to the model at this E-step's pose and held through the
+                # M-step, as ICP does.
+                matches = (view.correspondences(self.hand, means[:16], R[:16], scale)
+                           if view is not None and getattr(view, "points", None) is not None else None)
                 q = self._joint_m_step(q, E, q_prior, scale, view, matches)
                 if self.estimate_scale:
                     scale = self._update_scale(q, E)
@@ -508,7 +508,8 @@ class ECM:
         offset = scale * np.einsum("nij,nj->ni", R[seg], local)
         r, G = view.residuals(mu[seg] + offset, scale * radius)
         r = r.reshape(-1)
-        if getattr(view, "points", None) is not None:
+        with_points = getattr(view, "points", None) is not None
+        if with_points:
             p_seg, p_local, p_normal = matches if matches is not None else view.correspondences(self.hand, mu, R,
                                                                                                  scale)
             p_offset = scale * np.einsum("nij,nj->ni", R[p_seg], p_local)
@@ -517,7 +518,7 @@ class ECM:
         if Jf is None:
             return r
         J = np.einsum("nka,nav->nkv", G, self._point_jacobian(seg, offset, R, Jf, scale)).reshape(-1, self.hand.nv)
-        if getattr(view, "points", None) is not None:
+        if with_points:
             J = np.vstack([J, np.einsum("na,nav->nv", G_p, self._point_jacobian(p_seg, p_offset, R, Jf, scale))])
         return r, J
 

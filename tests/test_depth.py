@@ -519,6 +519,13 @@ def test_depth_view_point_term():
     assert rr[0] == pytest.approx(np.sqrt(2 * 3.0 * r[0] - 9.0))  # Huber beyond 3 sigma, sign kept
     assert rr[2] == pytest.approx(-np.sqrt(2 * 3.0 * abs(r[2]) - 9.0))
     assert abs(GG[2, 2]) < abs(G[2, 2])
+    # a copy with other points shares the free space and silhouette; the original keeps its own
+    other = view.with_points(points[:2], 1.0)
+    assert other._dt is view._dt and len(other.points) == 2 and other.point_weight == 1.0
+    assert len(view.points) == 3 and view.point_weight == 4.0
+    assert view.with_points(points, 0.0).points is None
+    with pytest.raises(ValueError, match="point_weight"):
+        view.with_points(points, -1.0)
     # off: no points kept; bad input: typed errors
     assert _disc_view(points=points, point_weight=0.0)[0].points is None
     with pytest.raises(ValueError, match="point_weight"):
