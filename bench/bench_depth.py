@@ -25,7 +25,7 @@ import numpy as np
 from estimation.depth import SR305_INTRINSICS, track_depth_sequence
 from estimation.metrics import evaluate_tracks, wrap_degrees
 from estimation.rig import place_before_camera, write_depth_sequence
-from handkin import HandDimensions, HandModel
+from handkin import HandModel
 from handkin.sequences import make_sequence
 from handkin.synth import truth_track
 
@@ -59,10 +59,6 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
             "s_per_frame": seconds / len(truth), "flagged": sum(bool(f) for f in flags)}
 
 
-def _adult(scale: float) -> HandModel:
-    return HandModel() if scale == 1.0 else HandModel.from_dimensions(HandDimensions.adult(scale=scale))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sequences", nargs="+", default=["fold", "fold-turn", "wave"])
@@ -84,8 +80,8 @@ def main() -> None:
                         help="weight of that term in the last fit of palm-facing frames "
                              "(default: track_depth_sequence's)")
     args = parser.parse_args()
-    hand = _adult(args.hand_scale)
-    model = hand if args.model_scale is None else _adult(args.model_scale)
+    hand = HandModel.adult(scale=args.hand_scale)
+    model = hand if args.model_scale is None else HandModel.adult(scale=args.model_scale)
     print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'points':>6s} {'geo deg':>8s} {'mm':>6s} "
           f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
     for name in args.sequences:

@@ -122,13 +122,11 @@ def _save_track(args, hand, track) -> int:
 
 def _hand(args):
     """The hand model of ``--side`` and ``--scale`` (``handpose urdf``'s options): the adult hand by default."""
-    from handkin import HandDimensions, HandModel
+    from handkin import HandModel
 
     if not (np.isfinite(args.scale) and args.scale > 0):
         raise UsageError(f"--scale must be a positive number (1 = the adult hand), got {args.scale}")
-    if args.side == "right" and args.scale == 1.0:
-        return HandModel()  # the checked-in URDF
-    return HandModel.from_dimensions(HandDimensions.adult(side=args.side, scale=args.scale))
+    return HandModel.adult(side=args.side, scale=args.scale)
 
 
 def _box(args):

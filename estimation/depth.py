@@ -991,13 +991,17 @@ def chord_thickness(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
     (H, W) float, metres
         0 outside ``mask`` and where there is no depth.
     """
-    import cv2
-
     z = _depth_metres(depth, intrinsics)
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != z.shape:
         raise DepthError(f"mask {mask.shape} and depth {z.shape} differ in size")
-    mask = mask & (z > 0)
+    return _chord_thickness(z, mask & (z > 0), intrinsics, max_thickness)
+
+
+def _chord_thickness(z: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, max_thickness: float) -> np.ndarray:
+    """:func:`chord_thickness` of metric depth ``z`` (checked) and the hand's pixels that have depth."""
+    import cv2
+
     step = np.zeros_like(mask)
     for dy, dx in ((0, 1), (1, 0)):
         h, w = z.shape[0] - dy, z.shape[1] - dx
@@ -1057,13 +1061,18 @@ def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float
     if fill not in ("chord", "constant"):
         raise DepthError(f"fill must be 'chord' or 'constant', got {fill!r}")
     seg = segmentation if segmentation is not None else segment_hand(depth, intrinsics, box=box)
-    surface = backproject(depth, intrinsics, mask=seg.mask)
+    z = _depth_metres(depth, intrinsics)  # once: the surface and its thickness
+    mask = np.asarray(seg.mask, dtype=bool)
+    if mask.shape != z.shape:
+        raise DepthError(f"the segmentation's mask {mask.shape} and depth {z.shape} differ in size")
+    mask = mask & (z > 0)
+    v, u = np.nonzero(mask)
+    surface = _lift(u, v, z[v, u], intrinsics)  # backproject's points, in its order
     if len(surface) == 0:
         raise DepthFrameError("no hand pixel", reason="no-hand")
     if fill_back > 0:
         if fill == "chord":
-            thick = chord_thickness(depth, seg.mask, intrinsics, max_thickness=fill_back)
-            thickness = thick[np.nonzero(seg.mask & (_depth_metres(depth, intrinsics) > 0))]  # backproject's order
+            thickness = _chord_thickness(z, mask, intrinsics, fill_back)[v, u]
         else:
             thickness = np.full(len(surface), fill_back)
         spacing = 0.5 * voxel_size
@@ -1235,11 +1244,8 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
 
 def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
                    max_points: int = 1500) -> float:
-    """Mean :func:`surface_distance` of the visible hand points (at most ``max_points``, evenly taken), metres."""
-    v, u = np.nonzero(segmentation.mask & (segmentation.depth > 0))
-    step = max(1, len(u) // max_points)
-    u, v = u[::step], v[::step]
-    return float(surface_distance(hand, q, _lift(u, v, segmentation.depth[v, u], intrinsics)).mean())
+    """Mean :func:`surface_distance` of the visible hand points (:func:`_visible_points`), metres."""
+    return float(surface_distance(hand, q, _visible_points(segmentation, intrinsics, max_points)).mean())
 
 
 def _visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,

@@ -178,6 +178,17 @@ class HandModel:
         """A model of a hand of the given dimensions (scale, side), built in memory."""
         return cls(description=build_description(dims))
 
+    @classmethod
+    def adult(cls, *, side: str = "right", scale: float = 1.0) -> HandModel:
+        """The default adult hand (:meth:`HandDimensions.adult`) of the given side and size.
+
+        The right hand at scale 1 is read from the checked-in URDF (``urdf/hand.urdf``), any other is built in
+        memory. Raises :class:`~handkin.exceptions.DimensionError` for a side other than "right" / "left" or a
+        scale that is not a positive finite number.
+        """
+        dims = HandDimensions.adult(side=side, scale=scale)  # checks side and scale
+        return cls() if side == "right" and scale == 1.0 else cls.from_dimensions(dims)
+
     @property
     def nq(self) -> int:
         """Length of q: 7 (palm position and quaternion) + 21 joint angles = 28."""

@@ -25,7 +25,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from .dimensions import FINGERS, HandDimensions
+from .dimensions import FINGERS
 from .io import VoxelImage
 from .model import HandModel, Solid
 from .rotations import euler_to_matrix
@@ -457,7 +457,7 @@ def make_stress_sequence(variant: str, hand: HandModel | None = None, frames: in
         qs = pip_dip_sequence(hand, frames)
     elif variant in SCALE_FACTORS:
         scale = model_scale * SCALE_FACTORS[variant]
-        truth_hand = HandModel.from_dimensions(HandDimensions.adult(side=_side(hand), scale=scale))
+        truth_hand = HandModel.adult(side=_side(hand), scale=scale)
         qs = make_sequence(base, truth_hand, frames)
     else:
         qs = make_sequence(base, hand, frames)

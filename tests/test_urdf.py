@@ -169,6 +169,19 @@ def test_left_hand_is_the_mirror_of_the_right():
     assert right.fingertips(right.neutral())[0, 1] > 0 > left.fingertips(left.neutral())[0, 1]
 
 
+def test_adult_hand_model_of_a_side_and_size():
+    default = handkin.HandModel.adult()
+    assert default.description == read_urdf(handkin.URDF_PATH)  # the checked-in file
+    left = handkin.HandModel.adult(side="left", scale=0.9)
+    built = handkin.HandModel.from_dimensions(HandDimensions.adult(side="left", scale=0.9))
+    assert left.description == built.description and left.description.name == "handkin_left_hand"
+    q = default.neutral()
+    np.testing.assert_allclose(left.fingertips(q)[:, 0], 0.9 * default.fingertips(q)[:, 0], atol=1e-12)
+    for bad in ({"side": "both"}, {"scale": 0.0}, {"scale": float("nan")}):
+        with pytest.raises(handkin.DimensionError):
+            handkin.HandModel.adult(**bad)
+
+
 def test_scaled_hand_scales_every_position():
     scale = 1.1
     base = handkin.HandModel()
