@@ -1486,9 +1486,11 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         the previous pose alone and kept if the fit is good (its visible points on average within
         ``redetect_distance`` of the model's surface); only the others are re-detected and digit-searched. On
         consecutive rendered frames with the palm toward the camera (``bench/bench_depth.py --step 2 --roll-step 2
-        --redetect on-failure always``, 100 frames) it is about eight times faster and as accurate (fold-turn 6.6
-        against 7.2 deg, 0.26 against 2.2 s a frame); on the SR305 set, whose frames are far apart, the roll lags
-        by 13 and 27 deg in two frames.
+        --redetect on-failure always``, 100 frames) it is about eight times faster, 0.22-0.28 against 2.0 s a
+        frame, and nearly as accurate (fold-turn 6.5 / 3.5 against 6.8 / 3.1 deg / mm, wave 5.4 / 1.5 against 4.9 /
+        1.0, fold 6.3 / 2.2 against 6.0 / 1.5, none lost): "always" gives every palm-facing frame the last fit
+        against the surface points (``surface_refine``), "on-failure" only the frames it re-detects. On the SR305
+        set, whose frames are far apart, the roll lags by 12 and 25 deg in two frames.
     redetect_distance : float, metres
         The "on-failure" test.
     point_weight : float
