@@ -163,11 +163,11 @@ class ECM:
         second moments (:func:`estimation.gmm.box_log_densities`), which hand the voxels near a joint to the
         segment whose solid holds them. "auto": box for the joint method, Gaussian (the paper's) for the paper's.
     box_beta : float
-        Edge sharpness of the soft boxes (2 is Gaussian-like). 4 measured best on the paper's sequences: fold /
-        fold-turn / wave 2.09 / 2.03 / 2.86 deg and 0.65 / 0.62 / 0.65 mm, against 3.68 / 3.61 / 2.76 deg and
+        Edge sharpness of the soft boxes (2 is Gaussian-like). 4 measured best on the paper's sequences as a whole:
+        fold / fold-turn / wave 2.09 / 2.03 / 2.86 deg and 0.65 / 0.62 / 0.65 mm, against 3.68 / 3.61 / 2.76 deg and
         1.6-1.7 mm at 2 and 2.16 / 2.22 / 2.95 deg at 6. (This docstring's figures: the paper's sequences and the
-        stress rows of ``handpose bench --stress``, 200 frames, 6 mm voxels, the default tracker with only the
-        option changed, RMS geodesic deg / distance mm; measured with the finger MCP joints where they are now,
+        stress rows of ``handpose bench --stress``, 200 frames, 6 mm voxels, the default tracker with only the option
+        changed, RMS geodesic deg / distance mm; measured with the finger MCP joints where they are now,
         :attr:`handkin.HandDimensions.mcp_dorsal_offset`.)
     wrist_weight : float or "auto"
         Prior of a wrist component (a soft box behind the palm that takes the forearm's voxels and is not fitted);
