@@ -122,11 +122,12 @@ def _save_track(args, hand, track) -> int:
 
 def _hand(args):
     """The hand model of ``--side`` and ``--scale`` (``handpose urdf``'s options): the adult hand by default."""
-    from handkin import HandModel
+    from handkin import DimensionError, HandModel
 
-    if not (np.isfinite(args.scale) and args.scale > 0):
-        raise UsageError(f"--scale must be a positive number (1 = the adult hand), got {args.scale}")
-    return HandModel.adult(side=args.side, scale=args.scale)
+    try:
+        return HandModel.adult(side=args.side, scale=args.scale)  # argparse has checked the side
+    except DimensionError:
+        raise UsageError(f"--scale must be a positive number (1 = the adult hand), got {args.scale}") from None
 
 
 def _box(args):

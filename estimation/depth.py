@@ -94,13 +94,13 @@ __all__ = [
     "list_depth_images",
     "load_depth_sequence",
     "load_intrinsics",
+    "nearest_surface",
     "palm_faces_camera",
     "palm_roll",
     "read_depth_image",
     "save_intrinsics",
     "search_digits",
     "segment_hand",
-    "nearest_surface",
     "surface_distance",
     "track_depth_sequence",
 ]
@@ -896,13 +896,7 @@ class DepthView:
         r[idx[off], 1] = d_px[off] * metres_per_px[off] / self.sigma
         grad = np.stack([self._dt_du[iv, iu], self._dt_dv[iv, iu]], axis=1)  # d distance / d pixel
         G[idx[off], 1] = (metres_per_px[off, None] / self.sigma) * np.einsum("na,nab->nb", grad[off], duv_dP[off])
-        # Huber: r -> sqrt(2 c r - c^2) beyond c (cost linear in r), dr scaled by c / r_new
-        c = self.robust
-        big = r > c
-        r_big = np.sqrt(2.0 * c * r[big] - c * c)
-        G[big] *= (c / r_big)[:, None]
-        r[big] = r_big
-        return r, G
+        return _huber(r, G, self.robust)
 
     def correspondences(self, hand: HandModel, means: np.ndarray, rotations: np.ndarray,
                         scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -946,13 +940,17 @@ class DepthView:
         """
         gain = math.sqrt(self.point_weight) / self.sigma
         r = gain * np.einsum("ni,ni->n", normal, self.points - closest)
-        G = -gain * normal
-        c = self.robust
-        big = np.abs(r) > c
-        r_big = np.sign(r[big]) * np.sqrt(2.0 * c * np.abs(r[big]) - c * c)
-        G[big] *= (c / np.abs(r_big))[:, None]
-        r[big] = r_big
-        return r, G
+        return _huber(r, -gain * normal, self.robust)
+
+
+def _huber(r: np.ndarray, G: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber residuals in place: r -> sign(r) sqrt(2 c |r| - c^2) beyond c (cost linear in |r|), and the gradient
+    rows ``G[...]`` (last axis 3) of those residuals scaled by c / |r_new|."""
+    big = np.abs(r) > c
+    r_big = np.sign(r[big]) * np.sqrt(2.0 * c * np.abs(r[big]) - c * c)
+    G[big] *= (c / np.abs(r_big))[:, None]
+    r[big] = r_big
+    return r, G
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1243,7 +1241,7 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
 
 
 def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
-                   max_points: int = 1500) -> float:
+                   max_points: int = VIEW_POINTS) -> float:
     """Mean :func:`surface_distance` of the visible hand points (:func:`_visible_points`), metres."""
     return float(surface_distance(hand, q, _visible_points(segmentation, intrinsics, max_points)).mean())
 
@@ -1573,7 +1571,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                 if digit_search and not fit.failed:
                     fit = search_digits(hand, image, fit, ecm, view=view)
                 if view is not None and surface_refine > 0 and not fit.failed and palm_faces_camera(hand, fit.q):
-                    fine = view.with_points(_visible_points(seg, intrinsics), surface_refine)
+                    points = view.points if view.points is not None else _visible_points(seg, intrinsics)
+                    fine = view.with_points(points, surface_refine)
                     refined = ecm.fit(image, fit.q, q_prior=fit.q, view=fine)
                     if not refined.failed:
                         fit = refined

@@ -539,11 +539,16 @@ class ECM:
 
     def _point_jacobian(self, seg, offset, R, Jf, scale: float):
         """(n, 3, nv): d/dv of model points ``mu[seg] + offset`` fixed in their segments (offset = scale R c)."""
-        Jv = scale * Jf[seg, :3, :]
-        if scale != 1.0:
-            R_link = R[0] @ self.hand.component_offsets[0][1].T
-            Jv[:, :, :3] += (1.0 - scale) * R_link
-        return Jv - hat(offset) @ Jf[seg, 3:, :]  # d(mu + R c) = Jv dv + w x (R c)
+        return self._centroid_jacobian(R, Jf, scale)[seg] - hat(offset) @ Jf[seg, 3:, :]  # d(mu + R c) = dmu + w x Rc
+
+    def _centroid_jacobian(self, R, Jf, scale: float):
+        """(16, 3, nv): d/dv of the scaled centroids ``p0 + scale (mu - p0)``; ``dp0 = R_palm dv[0:3]`` (the palm's
+        local linear velocity)."""
+        if scale == 1.0:
+            return Jf[:, :3, :]
+        Jv = scale * Jf[:, :3, :]
+        Jv[:, :, :3] += (1.0 - scale) * (R[0] @ self.hand.component_offsets[0][1].T)
+        return Jv
 
     def _residuals(self, q, E, C_half, with_jacobian: bool, q_prior=None, scale: float = 1.0, view=None,
                    matches=None):
@@ -580,11 +585,7 @@ class ECM:
         r = np.concatenate(parts)
         if not with_jacobian:
             return r
-        Jv, Jw = Jf[:, :3, :], Jf[:, 3:, :]
-        if scale != 1.0:  # d(p0 + s (mu - p0)) = s dmu + (1 - s) dp0, dp0 = R_palm dv[0:3] (local linear velocity)
-            R_link = R[0] @ self.hand.component_offsets[0][1].T
-            Jv = scale * Jv
-            Jv[:, :, :3] += (1.0 - scale) * R_link
+        Jv, Jw = self._centroid_jacobian(R, Jf, scale), Jf[:, 3:, :]
         # d(R^T d) = R^T (-Jv + [d]x Jw) dv
         J_pos = (n[:, None, None] * inv_sqrt_lam[:, :, None]) * np.einsum(
             "sji,sjv->siv", R, -Jv + hat(d) @ Jw)

@@ -222,10 +222,9 @@ def test_track_depth_of_a_left_hand(tmp_path):
     smaller than the adult model, is tracked with its own model, and plotted with it."""
     from estimation.depth import SR305_INTRINSICS, load_depth_sequence, save_intrinsics, surface_distance
     from estimation.rig import place_before_camera, write_depth_sequence
-    from handkin import HandDimensions
     from handkin.sequences import make_sequence
 
-    left = HandModel.from_dimensions(HandDimensions.adult(side="left", scale=0.9))
+    left = HandModel.adult(side="left", scale=0.9)
     truth = place_before_camera(left, make_sequence("wave", left)[0:40:20], roll_step=10.0)
     write_depth_sequence(left, truth, SR305_INTRINSICS, tmp_path / "depth")
     save_intrinsics(tmp_path / "intrinsics.json", SR305_INTRINSICS)
@@ -235,7 +234,7 @@ def test_track_depth_of_a_left_hand(tmp_path):
         out = tmp_path / f"{side}.npz"
         assert main(["track", str(tmp_path / "depth"), "--intrinsics", str(tmp_path / "intrinsics.json"),
                      "--init", "auto", "--side", side, "--scale", "0.9", "--out", str(out), "--quiet"]) == 0
-        model = left if side == "left" else HandModel.from_dimensions(HandDimensions.adult(scale=0.9))
+        model = left if side == "left" else HandModel.adult(scale=0.9)
         off[side] = max(1e3 * surface_distance(model, q, s.points).mean()
                         for q, s in zip(load_poses(out).q, surfaces, strict=True))
     print(f"\nleft hand, worst mean surface distance, mm: left model {off['left']:.1f}, right {off['right']:.1f}")
