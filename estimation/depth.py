@@ -100,6 +100,7 @@ __all__ = [
     "load_depth_sequence",
     "load_intrinsics",
     "model_silhouette",
+    "model_surface_bends",
     "nearest_surface",
     "palm_faces_camera",
     "palm_roll",
@@ -108,6 +109,7 @@ __all__ = [
     "search_digits",
     "segment_hand",
     "silhouette_agreement",
+    "surface_bends",
     "surface_distance",
     "track_depth_sequence",
 ]
@@ -1250,6 +1252,97 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     """
     mu, R = hand.segment_frames(q)
     return np.abs(nearest_surface(hand, mu, R, points)[3])
+
+
+#: :func:`surface_bends`: a point within this of a finger's solids is that finger's (metres), and the ends left out
+#: of the two lines: the fingertip's rounded end and the first points, where the palm's pad meets the finger.
+_BEND_TOLERANCE, _BEND_TIP, _BEND_BASE = 0.006, 0.004, 0.003
+#: :func:`surface_bends`: fewest points per line.
+_BEND_MIN_POINTS = 20
+
+
+def _robust_line(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of y on x by least squares, refitted twice without the points beyond 2.5 robust sigmas (at least 1 mm
+    off): a depth edge's flying pixels should not tilt it."""
+    keep = np.ones(len(x), dtype=bool)
+    slope = 0.0
+    for _ in range(3):
+        A = np.column_stack([x[keep], np.ones(int(keep.sum()))])
+        (slope, offset), *_ = np.linalg.lstsq(A, y[keep], rcond=None)
+        r = y - (slope * x + offset)
+        keep = np.abs(r) < max(2.5 * 1.4826 * np.median(np.abs(r[keep])), 1e-3)
+    return float(slope)
+
+
+def surface_bends(hand: HandModel, q, points, *, fingers=("index", "middle", "ring", "little")) -> dict[str, float]:
+    """How far each finger's seen surface bends at its PIP joint, degrees: a check of a fit's flexion that does not
+    take the fitted flexion's word for it.
+
+    The pose ``q`` only says which points are a finger's (within 6 mm of its three solids) and where its PIP lies
+    along it. In the plane of the finger's line (proximal to distal component centre) and its flexion direction
+    (perpendicular to the line and the PIP's axis), a line is fitted to the points along the proximal phalanx and
+    one to those past the PIP, the last 4 mm (the rounded tip) left out (:func:`_robust_line`, trimmed least
+    squares). The bend is the angle from the first line to the second, positive toward flexion: the surface of a
+    straight finger reads about 0 whichever side the camera sees, and the fitted pose's own flexion does not enter.
+
+    The same measure on the model's own image at the fitted pose (:func:`model_surface_bends`) says whether the fit
+    bends a finger as much as its surface bends. On rendered hands (:func:`estimation.rig.render_depth`, 1 mm noise;
+    ``tests/test_depth.py``) all four fingers read -1.5 to 2.0 deg straight, -11 to -14 at a PIP of -10 deg, 24-26
+    at 20 and 35-39 at 30 (DIP = 2/3 PIP), whichever side faces the camera: about 1.2 times the PIP. Over the fold,
+    wave and fold-turn sequences (every 10th frame, palm toward the camera, DIP = PIP, so about 1.3 times) it reads
+    5.8 +- 1.1 deg at PIPs of 0-5 deg (mean 4.4), 13.0 +- 6.2 at 5-15 (9.7) and 29.3 +- 6.4 at 15-30 (21.9): a
+    single finger-frame is good to about 6 deg; past about 45 deg the two lines saturate (PIPs of 45-120, mean 53:
+    73 +- 14). The pose's own flexion hardly enters: a finger rendered at PIP 20 reads 20-27 with the pose's PIP
+    anywhere from 0 to 40. A real finger's pads and creases add to the spread.
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    points : (N, 3) float, metres
+        The seen surface, camera frame (:func:`backproject` of the hand's pixels).
+    fingers : sequence of str
+
+    Returns
+    -------
+    dict
+        Finger -> bend, degrees; NaN where fewer than 20 of the finger's points lie on either side of the PIP.
+    """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
+    q = hand.validate(q)
+    mu, R = hand.segment_frames(q)
+    segment, _, _, signed = nearest_surface(hand, mu, R, points)
+    out = {}
+    for finger in fingers:
+        ids = [hand.segment_index(f"{finger}_{part}") for part in ("proximal", "middle", "distal")]
+        mine = points[np.isin(segment, ids) & (signed < _BEND_TOLERANCE)]
+        line = mu[ids[2]] - mu[ids[0]]
+        line /= np.linalg.norm(line)
+        spec = next(j for j in hand.joint_specs if j.child == f"{finger}_middle")  # the PIP, in the proximal's frame
+        pip = mu[ids[0]] + R[ids[0]] @ spec.a_ij
+        # flexion direction: where the middle segment's centre goes as the PIP flexes, off the finger's line
+        flex = np.cross(R[ids[0]] @ spec.q_ij, mu[ids[1]] - pip)
+        flex -= (flex @ line) * line
+        flex /= np.linalg.norm(flex)
+        x, y = (mine - pip) @ line, (mine - pip) @ flex
+        before = (x > x.min(initial=0.0) + _BEND_BASE) & (x < 0.0)
+        after = (x > _BEND_BASE) & (x < x.max(initial=0.0) - _BEND_TIP)
+        if before.sum() < _BEND_MIN_POINTS or after.sum() < _BEND_MIN_POINTS:
+            out[finger] = float("nan")
+            continue
+        out[finger] = math.degrees(math.atan(_robust_line(x[after], y[after])) -
+                                   math.atan(_robust_line(x[before], y[before])))
+    return out
+
+
+def model_surface_bends(hand: HandModel, q, intrinsics: Intrinsics, **options) -> dict[str, float]:
+    """:func:`surface_bends` of the model's own image at pose q: the hand rendered by this camera
+    (:func:`estimation.rig.render_depth`, noise-free) and back-projected, for comparison with the real points'."""
+    from .rig import render_depth
+
+    return surface_bends(hand, q, backproject(render_depth(hand, q, intrinsics), intrinsics), **options)
 
 
 def model_silhouette(hand: HandModel, q, intrinsics: Intrinsics) -> np.ndarray:

@@ -27,12 +27,15 @@ from estimation.depth import (
     load_depth_sequence,
     load_intrinsics,
     model_silhouette,
+    model_surface_bends,
     nearest_surface,
     palm_faces_camera,
     palm_roll,
+    read_depth_image,
     save_intrinsics,
     segment_hand,
     silhouette_agreement,
+    surface_bends,
     surface_distance,
     track_depth_sequence,
 )
@@ -45,6 +48,7 @@ BENT = SR305 / "20210326-231615"
 needs_sr305 = pytest.mark.skipif(not SR305.is_dir(), reason=f"SR305 depth frames not found at {SR305}")
 
 INTR = SR305_INTRINSICS
+FINGERS = ("index", "middle", "ring", "little")
 
 
 @pytest.fixture(scope="module")
@@ -589,6 +593,48 @@ def test_silhouette_agreement_of_the_true_pose_and_an_offset_one(hand):
         assert off.model_only.sum() > true.model_only.sum()
 
 
+def _fingers_flexed(hand, pip_deg: float, palm_toward_camera: bool = True) -> np.ndarray:
+    """The four fingers together, PIP at pip_deg and DIP at 2/3 of it, the hand before the SR305 camera."""
+    from estimation.rig import place_before_camera
+
+    q = hand.neutral()
+    for f in FINGERS:
+        q[hand.joint_index(f"{f}_mcp_abduction")] = 0.0
+        q[hand.joint_index(f"{f}_pip_flexion")] = np.radians(pip_deg)
+        q[hand.joint_index(f"{f}_dip_flexion")] = np.radians(2.0 * pip_deg / 3.0)
+    return place_before_camera(hand, q[None], roll_step=0.0, palm_toward_camera=palm_toward_camera)[0]
+
+
+@pytest.mark.parametrize("palm_toward_camera", [True, False])
+def test_surface_bends_read_a_rendered_fingers_flexion(hand, palm_toward_camera):
+    from estimation.rig import render_depth
+
+    # measured, palm / back toward the camera: -11.0 to -13.3 / -10.7 to -11.1 at -10, -1.5 to 1.2 / 1.3 to 2.0 at 0,
+    # 24.0-25.9 / 24.1-26.4 at 20, 36.3-39.4 / 35.0-36.6 at 30: about 1.2 times the PIP whichever side is seen
+    for pip, low, high in ((-10.0, -17.0, -7.0), (0.0, -4.0, 4.0), (20.0, 20.0, 30.0), (30.0, 31.0, 43.0)):
+        q = _fingers_flexed(hand, pip, palm_toward_camera)
+        points = backproject(render_depth(hand, q, INTR, noise=0.001, rng=np.random.default_rng(1)), INTR)
+        bends = surface_bends(hand, q, points)
+        assert all(low < bends[f] < high for f in FINGERS), (pip, bends)
+        model = model_surface_bends(hand, q, INTR)  # the same hand noise-free
+        assert all(abs(model[f] - bends[f]) < 3.0 for f in FINGERS), (pip, bends, model)
+
+
+def test_surface_bends_do_not_take_the_poses_flexion(hand):
+    from estimation.rig import render_depth
+
+    points = backproject(render_depth(hand, _fingers_flexed(hand, 20.0), INTR, noise=0.001,
+                                      rng=np.random.default_rng(1)), INTR)
+    # the pose says which points are a finger's and where its PIP is, not how bent it is: measured 20.3-26.6 with
+    # the pose's PIPs at 0-40 deg, 24.0-25.9 at the true 20
+    for guess in (0.0, 10.0, 30.0, 40.0):
+        bends = surface_bends(hand, _fingers_flexed(hand, guess), points)
+        assert all(18.0 < bends[f] < 30.0 for f in FINGERS), (guess, bends)
+    assert all(np.isnan(v) for v in surface_bends(hand, _fingers_flexed(hand, 0.0), np.zeros((0, 3))).values())
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        surface_bends(hand, hand.neutral(), np.zeros((5, 2)))
+
+
 def test_surface_distance_of_known_points(hand):
     q = hand.neutral()
     mu, R = hand.segment_frames(q)
@@ -646,8 +692,6 @@ def test_real_segmentation_finds_a_hand_in_every_frame():
             assert extent[:2].max() < 0.25
 
 
-FINGERS = ("index", "middle", "ring", "little")
-
 
 @pytest.fixture(scope="module")
 def real_tracks(hand):
@@ -664,13 +708,18 @@ def real_tracks(hand):
                                                                                             strict=True)])
         flexion = np.degrees([[[hand.joint_angles(q)[f"{f}_{j}_flexion"] for j in ("pip", "dip")] for f in FINGERS]
                               for q in track.q])  # (frames, 4 fingers, PIP/DIP)
-        out[folder.name] = track, flags, dists, flexion, ious
+        bends = []  # per frame and finger: the real surface's bend and the model's at the fit (surface_bends)
+        for q, path, (_, seg) in zip(track.q, list_depth_images(folder), pairs, strict=True):
+            seen = surface_bends(hand, q, backproject(read_depth_image(path), intr, mask=seg.mask))
+            model = model_surface_bends(hand, q, intr)
+            bends.append([[seen[f], model[f]] for f in FINGERS])
+        out[folder.name] = track, flags, dists, flexion, ious, np.array(bends)  # bends (frames, 4, seen/model)
     return out
 
 
 @needs_sr305
 def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
-    track, flags, dists, flexion, ious = real_tracks[OPEN.name]
+    track, flags, dists, flexion, ious, _ = real_tracks[OPEN.name]
     extended = np.all(np.abs(flexion) <= 15.0, axis=2)
     spread = []
     for q in track.q:
@@ -707,7 +756,7 @@ def test_real_open_palm_roll_turns_smoothly(hand, real_tracks):
 
 @needs_sr305
 def test_real_bent_fingers_pip_flexed(real_tracks):
-    _, flags, dists, flexion, ious = real_tracks[BENT.name]
+    _, flags, dists, flexion, ious, _ = real_tracks[BENT.name]
     pip = flexion[:, :, 0]
     print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", dists.round(1), "IoU",
           ious.round(2))
@@ -719,3 +768,28 @@ def test_real_bent_fingers_pip_flexed(real_tracks):
     assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed
     assert dists.max() < 4.5  # measured 2.5-3.0 mm
     assert ious.min() > 0.65  # measured 0.73-0.83
+
+
+@needs_sr305
+def test_real_surfaces_bend_as_the_fits_say(real_tracks):
+    """The fits' flexion against what the real surfaces show without the model's say (surface_bends): a check the
+    tests above, which read the fitted angles, cannot make."""
+    open_bends, bent_bends = (real_tracks[folder.name][5] for folder in (OPEN, BENT))
+    print("\nopen palm surface bends deg, seen / model at the fit:\n", np.round(open_bends, 0).tolist(),
+          "\nbent fingers:\n", np.round(bent_bends, 0).tolist())
+    seen, model = open_bends[..., 0], open_bends[..., 1]
+    assert np.isfinite(seen).all() and np.isfinite(model).all()
+    # the open palm's surfaces are nearly straight (measured median 4 deg; a straight rendered finger reads -2 to 2,
+    # one at PIP 20 reads 24-26), the ring's the most bent of them: 27, 19, 18 deg in frames 0-2, about 1.2 times a
+    # PIP of 15-22, at or past the 15 deg the fitted angles are held to
+    assert np.median(seen) < 10.0
+    ring = FINGERS.index("ring")
+    others = np.delete(seen, ring, axis=1)
+    assert seen[:3, ring].min() > np.percentile(others, 90)
+    # the fits bend the open-palm fingers less than their surfaces do: 8 deg on average (RMS 11), the fingers at
+    # the PIP's -10 deg limit by 10-25; with the MCP joints on the palm's mid-plane 1 deg (RMS 6), but the ring
+    # over-bent (HandDimensions.mcp_dorsal_offset)
+    gap = model - seen
+    assert -12.0 < gap.mean() < 0.0 and np.sqrt(np.mean(gap**2)) < 14.0
+    # the bent sequence's surfaces confirm the flexed PIPs without the model: measured median 30 deg
+    assert np.nanmedian(bent_bends[..., 0]) > 20.0
