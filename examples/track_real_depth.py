@@ -3,8 +3,10 @@
 Runs on ``../shared/data/sr305_hand_depth`` (beside the repository); exits 0 with a message when it is absent.
 Prints per frame the palm's in-plane roll, the main joint angles (degrees), the mean distance (mm) from the
 real surface points to the fitted model's solids and, the other way round, how well the model's image covers the
-hand's pixels (IoU); writes a PNG per frame (model over the voxels), the model's image over the hand's pixels and
-the joint angles over each sequence into ``--out`` (default a temporary folder).
+hand's pixels (IoU); then how far each finger's seen surface bends at the PIP against the model's at the fit
+(``estimation.depth.surface_bends``, about 1.2 times the PIP flexion; the fitted angles do not enter it). Writes a
+PNG per frame (model over the voxels), the model's image over the hand's pixels and the joint angles over each
+sequence into ``--out`` (default a temporary folder).
 
     .venv/bin/python examples/track_real_depth.py [--out DIR] [--sequence 20210326-230536]
 """
@@ -19,10 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from estimation.depth import (
+    backproject,
+    list_depth_images,
     load_depth_sequence,
     load_intrinsics,
+    model_surface_bends,
     palm_roll,
+    read_depth_image,
     silhouette_agreement,
+    surface_bends,
     surface_distance,
     track_depth_sequence,
 )
@@ -54,6 +61,7 @@ def main() -> int:
         pairs = load_depth_sequence(folder, intrinsics, fill_back=0.0, with_segmentation=True)  # the bare surface
         agreements = {}
         print("frame  roll  " + "  ".join(f"{f[:3]}:mcp/pip/dip" for f in FINGERS) + "  thumb:mcp/ip  dist[mm]  IoU")
+        files = list_depth_images(folder)
         for k, (q, image, (surface, seg)) in enumerate(zip(track.q, images, pairs, strict=True)):
             a = {n: np.degrees(v) for n, v in hand.joint_angles(q).items()}
             fingers = "  ".join("/".join(f"{a[f + j]:4.0f}" for j in ("_mcp_flexion", "_pip_flexion", "_dip_flexion"))
@@ -66,6 +74,11 @@ def main() -> int:
                 iou = f"{agreements[k].iou:4.2f}"
             print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
                   f"{','.join(sorted(flags[k]))}")
+            if seg is not None:
+                seen = surface_bends(hand, q, backproject(read_depth_image(files[k]), intrinsics, mask=seg.mask))
+                model = model_surface_bends(hand, q, intrinsics)
+                print("       surface bend at the PIP, seen/model: " +
+                      "  ".join(f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS))
             plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=CAMERA_VIEW,
                                    title=f"{name} frame {k}: model over the real voxels")
         plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")
