@@ -164,7 +164,27 @@ class HandDimensions:
 
         The open palm's likelihood is flat between 2/3 and 5/6 and falls beyond; at 1 the finger axes would lie on
         the back of the palm. One subject is little to go on, and the rendered hands of the benchmarks are built from
-        these same dimensions, so they cannot tell; a subclass overriding this property gives another offset."""
+        these same dimensions, so they cannot tell; a subclass overriding this property gives another offset.
+
+        The real surfaces disagree in part (:func:`estimation.depth.surface_bends`, which the fitted angles do not
+        enter; measured later on the same two sequences). Open palm, the model's surface bend at the PIP at each fit
+        minus the real surface's, mean (RMS) degrees; PIPs at their -10 deg limit; finger-frames within 15 deg; mean
+        distance from the hand's points to the model:
+
+        ======  ============  ==============  ============  ========
+        offset  fit - seen    PIPs at -10     within 15     distance
+        ======  ============  ==============  ============  ========
+        0       +1.0 (5.9)    4 of 32         25 of 32      2.10 mm
+        1/6     -1.4 (6.2)    5               26            2.10
+        1/3     -3.6 (8.1)    8               28            2.14
+        2/3     -8.2 (10.9)   14              31            2.29
+        ======  ============  ==============  ============  ========
+
+        Nearer the mid-plane most fingers follow their surfaces (at 0, all but three finger-frames within about 3
+        deg), but the ring is over-bent by 14-21 deg in frames 0-2 (35/25 deg in frame 0, whose surface reads 28)
+        and the bent sequence's median PIP rises from 28.5 to 38 deg. At 2/3 the ring is read about as its surface
+        shows and the other fingers 10-25 deg straighter than theirs. No single offset fits every finger of this
+        subject; the default stays at 2/3, which every benchmark of the README was measured with."""
         return 2.0 * self.palm_radius / 3.0
 
     @property
