@@ -49,6 +49,8 @@ measured with the finger MCP joints at a third of a palm radius toward the back 
 7. :class:`DepthView` adds the camera's free space and silhouette to the fit (``free_space=True``, the default).
 8. :func:`silhouette_agreement` checks a pose the other way round: the model's image (:func:`model_silhouette`)
    against the hand's pixels, as an IoU and the pixels each has that the other lacks.
+9. :func:`surface_bends` checks a fit's flexion without its word for it: how far each finger's seen surface bends
+   at the PIP, to compare with the model's own (:func:`model_surface_bends`).
 
 Ground truth for all this comes from rendered frames (:func:`estimation.rig.render_depth`,
 ``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``).
