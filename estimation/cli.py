@@ -47,7 +47,8 @@ def _ecm(hand, method: str, projection: str = "newton"):
     return ECM(hand)  # the default: joint-space ECM
 
 
-def _initial_pose(hand, init: str, sequence=None):
+def _initial_pose(hand, init: str, sequence=None, *, side: str = "right", scale: float = 1.0):
+    """The start pose of ``--init``; a pose file must have been made with the hand of ``--side`` / ``--scale``."""
     from handkin.io import load_poses
 
     if init == "auto":
@@ -57,10 +58,17 @@ def _initial_pose(hand, init: str, sequence=None):
         if truth is None:
             raise UsageError("--init first-truth needs a truth.npz in the sequence folder; use --init auto or FILE")
         return truth.q[0]
+    from handkin import HandMismatchError, HandModel
+
     path = Path(init)
     if not path.is_file():
         raise UsageError(f"--init must be first-truth, auto or a pose file; {init!r} is none of these")
-    return load_poses(path).q[0]
+    track = load_poses(path)
+    try:  # a start pose of another hand would put the components where this one's are not
+        HandModel.for_track(track, side=side, scale=scale)
+    except HandMismatchError as exc:
+        raise UsageError(f"--init {path}: {exc}; give the --side / --scale it was made with") from None
+    return track.q[0]
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -190,7 +198,7 @@ def cmd_track(args) -> int:
         sequence = open_sequence(args.dir)
     except (ValueError, OSError) as exc:
         raise UsageError(str(exc)) from exc
-    q0 = _initial_pose(hand, args.init, sequence)
+    q0 = _initial_pose(hand, args.init, sequence, side=args.side, scale=args.scale)
     frames = list(sequence)
     track = _track_frames(hand, frames, q0, args.method, projection=args.projection, quiet=args.quiet)
     failed = _save_track(args, hand, track)
@@ -362,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("track", parents=[common], help="track a voxel sequence folder")
     s.add_argument("dir", type=Path)
     s.add_argument("--out", type=Path, required=True, help="pose file to write (.npz)")
-    s.add_argument("--init", default="first-truth", help="first-truth (default), auto, or a pose file")
+    s.add_argument("--init", default="first-truth",
+                   help="first-truth (default), auto, or a pose file made with the same hand (--side, --scale)")
     s.add_argument("--csv", type=Path, help="also write the joint trajectory as CSV")
     s.add_argument("--method", choices=METHODS, default="joint",
                    help="joint: joint-space ECM (default); paper: the paper's ECM")

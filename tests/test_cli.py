@@ -46,6 +46,18 @@ def test_track_missing_folder_and_bad_init(tmp_path, capsys):
     main(["synth", "fold", "--frames", "3", "--out", str(seq), "--quiet"])
     assert main(["track", str(seq), "--out", str(tmp_path / "p.npz"), "--init", "bogus"]) == 2
     assert "--init" in capsys.readouterr().err
+    # a pose file as the start: it must be of the hand being tracked
+    assert main(["track", str(seq), "--out", str(tmp_path / "p.npz"), "--quiet"]) == 0
+    assert main(["track", str(seq), "--out", str(tmp_path / "q.npz"), "--init", str(tmp_path / "p.npz"),
+                 "--quiet"]) == 0
+    assert np.allclose(load_poses(tmp_path / "q.npz").q[0], load_poses(tmp_path / "p.npz").q[0], atol=0.05)
+    for option, said in ((["--side", "left"], "right hand"), (["--scale", "0.9"], "scale 1")):
+        capsys.readouterr()
+        assert main(["track", str(seq), "--out", str(tmp_path / "r.npz"), "--init", str(tmp_path / "p.npz"),
+                     *option, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "--init" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "r.npz").exists()
 
 
 @pytest.mark.parametrize("method", ["joint", "both"])
