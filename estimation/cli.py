@@ -301,9 +301,18 @@ def cmd_plot(args) -> int:
     if (args.depth is None) != (args.intrinsics is None):
         raise UsageError("--depth DIR and --intrinsics FILE go together")
     box = _box(args)
-    view, every_frame, agreements = None, args.every_frame, {}
+    view, every_frame, agreements, bends = None, args.every_frame, {}, {}
     if args.depth:
-        from .depth import load_depth_sequence, load_intrinsics, silhouette_agreement
+        from .depth import (
+            backproject,
+            list_depth_images,
+            load_depth_sequence,
+            load_intrinsics,
+            model_surface_bends,
+            read_depth_image,
+            silhouette_agreement,
+            surface_bends,
+        )
 
         # The bare visible surface (no back-side extrusion): the real points under the model, as in fig. 9.
         intrinsics = load_intrinsics(args.intrinsics)
@@ -315,6 +324,10 @@ def cmd_plot(args) -> int:
         sequence = [image for image, _ in pairs]
         agreements = {k: silhouette_agreement(hand, q, seg, intrinsics)
                       for k, (q, (_, seg)) in enumerate(zip(track.q, pairs, strict=True)) if seg is not None}
+        files = list_depth_images(args.depth)
+        bends = {k: (surface_bends(hand, track.q[k], backproject(read_depth_image(files[k]), intrinsics,
+                                                                 mask=pairs[k][1].mask)),
+                     model_surface_bends(hand, track.q[k], intrinsics)) for k in agreements}
         view, every_frame = CAMERA_VIEW, True
     else:
         sequence = open_sequence(args.voxels) if args.voxels else None
@@ -325,12 +338,21 @@ def cmd_plot(args) -> int:
 
         paths["silhouettes"] = Path(args.out) / "silhouettes.png"
         plot_silhouettes(agreements.values(), frames=agreements.keys(), path=paths["silhouettes"])
+        from .figures import plot_surface_bends
+
+        paths["surface_bends"] = Path(args.out) / "surface_bends.png"
+        plot_surface_bends([b for b, _ in bends.values()], [m for _, m in bends.values()], frames=bends.keys(),
+                           path=paths["surface_bends"])
     if not args.quiet:
         for name, path in paths.items():
             print(f"{name}: {path}")
         if agreements:
             print("model's image against the hand's pixels, IoU per frame: "
                   + " ".join(f"{a.iou:.2f}" for a in agreements.values()))
+            fingers = next(iter(bends.values()))[0]
+            print("surface bend at the PIP per frame, seen/model deg (about 1.2 x the PIP flexion):")
+            for k, (seen, model) in bends.items():
+                print(f"  {k:3d}  " + "  ".join(f"{f} {seen[f]:4.0f}/{model[f]:4.0f}" for f in fingers))
     return 0
 
 

@@ -51,6 +51,7 @@ __all__ = [
     "plot_model_over_voxels",
     "plot_progression",
     "plot_silhouettes",
+    "plot_surface_bends",
 ]
 
 logger = logging.getLogger(__name__)
@@ -591,6 +592,54 @@ def plot_silhouettes(agreements, *, frames: Sequence[int] | None = None, path: s
     fig.suptitle("the model's image (blue) over the hand's pixels (red), both grey", fontsize=9,
                  y=1.0 - 0.1 / height, va="top")
     fig.subplots_adjust(left=0.01, right=0.99, top=1.0 - 0.5 / height, bottom=0.01, wspace=0.05, hspace=0.2)
+    _save(fig, path)
+    return fig
+
+
+def plot_surface_bends(seen, model, *, frames: Sequence[int] | None = None,
+                       fingers: Sequence[str] = ("index", "middle", "ring", "little"),
+                       path: str | os.PathLike | None = None, dpi: float = 100.0) -> Figure:
+    """Each finger's seen surface bend at the PIP over the frames against the model's at the fit
+    (:func:`estimation.depth.surface_bends`, :func:`~estimation.depth.model_surface_bends`), one panel a finger.
+
+    Parameters
+    ----------
+    seen, model : sequence of dict
+        Per frame, finger -> bend in degrees (NaN where the measure has too few points).
+    frames : sequence of int, optional
+        Frame numbers (default 0, 1, ...).
+    fingers : sequence of str
+    path : path-like, optional
+    dpi : float
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    seen, model = list(seen), list(model)
+    if not seen or len(seen) != len(model):
+        raise ValueError(f"need as many model bends as seen ones, at least one: got {len(seen)} and {len(model)}")
+    frames = list(range(len(seen))) if frames is None else list(frames)
+    if len(frames) != len(seen):
+        raise ValueError(f"{len(frames)} frame numbers for {len(seen)} frames of bends")
+    fig = _new_figure((2.6 * len(fingers) + 0.4, 2.8), dpi)
+    axes = fig.subplots(1, len(fingers), sharey=True, squeeze=False).ravel()
+    for ax, finger in zip(axes, fingers, strict=True):
+        try:
+            a = np.array([[b[finger] for b in seen], [b[finger] for b in model]], dtype=float)
+        except KeyError:
+            raise ValueError(f"no bend of the {finger} finger in every frame") from None
+        ax.axhspan(-18.0, 18.0, color="0.92", zorder=0)  # a PIP within 15 deg of straight (bend about 1.2 x PIP)
+        ax.plot(frames, a[0], "o-", color="#d62728", ms=3, lw=1, label="seen surface")
+        ax.plot(frames, a[1], "s--", color="#1f77b4", ms=3, lw=1, label="model at the fit")
+        ax.axhline(0.0, color="0.6", lw=0.6)
+        ax.set_title(finger, fontsize=9)
+        ax.set_xlabel("frame", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].set_ylabel("bend at the PIP, deg", fontsize=8)
+    axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle("how far each finger's surface bends at the PIP (about 1.2 x the PIP flexion)", fontsize=9)
+    fig.subplots_adjust(left=0.07, right=0.99, top=0.82, bottom=0.17, wspace=0.08)
     _save(fig, path)
     return fig
 

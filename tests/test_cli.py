@@ -260,6 +260,7 @@ def test_track_depth_of_a_left_hand(tmp_path, capsys):
     assert main(plot) == 0
     assert len(list((figures / "frames").glob("*.png"))) == 2
     assert (figures / "silhouettes.png").is_file()  # the model's image over the hand's pixels
+    assert (figures / "surface_bends.png").is_file()  # the surfaces' bends against the model's
     assert main(plot + ["--side", "left", "--scale", "0.9"]) == 0
     assert main(plot + ["--side", "right"]) == 2
     assert "made with a left hand (scale 0.9), not a right one" in _one_line_error(capsys)

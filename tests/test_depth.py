@@ -605,12 +605,14 @@ def _fingers_flexed(hand, pip_deg: float, palm_toward_camera: bool = True) -> np
     return place_before_camera(hand, q[None], roll_step=0.0, palm_toward_camera=palm_toward_camera)[0]
 
 
-@pytest.mark.parametrize("palm_toward_camera", [True, False])
-def test_surface_bends_read_a_rendered_fingers_flexion(hand, palm_toward_camera):
+@pytest.mark.parametrize("side, palm_toward_camera", [("right", True), ("right", False), ("left", True)])
+def test_surface_bends_read_a_rendered_fingers_flexion(side, palm_toward_camera):
     from estimation.rig import render_depth
 
+    hand = HandModel.adult(side=side)
     # measured, palm / back toward the camera: -11.0 to -13.3 / -10.7 to -11.1 at -10, -1.5 to 1.2 / 1.3 to 2.0 at 0,
-    # 24.0-25.9 / 24.1-26.4 at 20, 36.3-39.4 / 35.0-36.6 at 30: about 1.2 times the PIP whichever side is seen
+    # 24.0-25.9 / 24.1-26.4 at 20, 36.3-39.4 / 35.0-36.6 at 30: about 1.2 times the PIP whichever side is seen (the
+    # left hand's palm: -9.5 to -13.4, -1.1 to 0.7, 23.7-26.2)
     for pip, low, high in ((-10.0, -17.0, -7.0), (0.0, -4.0, 4.0), (20.0, 20.0, 30.0), (30.0, 31.0, 43.0)):
         q = _fingers_flexed(hand, pip, palm_toward_camera)
         points = backproject(render_depth(hand, q, INTR, noise=0.001, rng=np.random.default_rng(1)), INTR)

@@ -23,6 +23,7 @@ from estimation.figures import (
     plot_model_over_voxels,
     plot_progression,
     plot_silhouettes,
+    plot_surface_bends,
 )
 from estimation.metrics import evaluate
 from handkin.io import PoseTrack, VoxelImage, write_sequence
@@ -206,6 +207,25 @@ def test_silhouettes_png(tmp_path):
         plot_silhouettes([])
     with pytest.raises(ValueError, match="2 frame numbers for 3"):
         plot_silhouettes([agreement(0)] * 3, frames=[0, 1])
+
+
+def test_surface_bends_png(tmp_path):
+    seen = [{"index": 2.0, "ring": 20.0}, {"index": -3.0, "ring": float("nan")}]
+    model = [{"index": -10.0, "ring": 25.0}, {"index": -12.0, "ring": 9.0}]
+    path = tmp_path / "bends.png"
+    fig = plot_surface_bends(seen, model, frames=[4, 5], fingers=("index", "ring"), path=path, dpi=DPI)
+    _check_png(path, (5.6, 2.8))
+    axes = [ax for ax in fig.axes if ax.get_title()]
+    assert [ax.get_title() for ax in axes] == ["index", "ring"]
+    lines = axes[1].get_lines()
+    assert list(lines[0].get_xdata()) == [4, 5] and lines[0].get_ydata()[0] == 20.0  # seen, then the model's
+    assert np.isnan(lines[0].get_ydata()[1]) and list(lines[1].get_ydata()) == [25.0, 9.0]
+    with pytest.raises(ValueError, match="as many model bends"):
+        plot_surface_bends(seen, model[:1])
+    with pytest.raises(ValueError, match="3 frame numbers for 2"):
+        plot_surface_bends(seen, model, frames=[0, 1, 2], fingers=("index",))
+    with pytest.raises(ValueError, match="no bend of the middle"):
+        plot_surface_bends(seen, model, fingers=("middle",))
 
 
 # --------------------------------------------------------------------------------------------- report
