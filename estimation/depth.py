@@ -1283,9 +1283,13 @@ def surface_bends(hand: HandModel, q, points, *, fingers=("index", "middle", "ri
     The pose ``q`` only says which points are a finger's (within 6 mm of its three solids) and where its PIP lies
     along it. In the plane of the finger's line (proximal to distal component centre) and its flexion direction
     (perpendicular to the line and the PIP's axis), a line is fitted to the points along the proximal phalanx and
-    one to those past the PIP, the last 4 mm (the rounded tip) left out (:func:`_robust_line`, trimmed least
-    squares). The bend is the angle from the first line to the second, positive toward flexion: the surface of a
-    straight finger reads about 0 whichever side the camera sees, and the fitted pose's own flexion does not enter.
+    one to those past the PIP (:func:`_robust_line`, trimmed least squares), leaving out the points before the MCP
+    (the palm's) and the last 4 mm (the rounded tip). The bend is the angle from the first line to the second,
+    positive toward flexion: the surface of a straight finger reads about 0 whichever side the camera sees, and the
+    fitted pose's own flexion does not enter. (Leaving out the first 40% of the proximal phalanx as well, where the
+    web between the fingers and the palm's pad are, moves the SR305 open palm's median by 1.5 deg and its mean gap
+    to the fits by 0.2, single finger-frames by up to 12 in frame 0, where the sensor lost much of the fingers,
+    and 5 elsewhere: the pad does not bias the measure.)
 
     The same measure on the model's own image at the fitted pose (:func:`model_surface_bends`) says whether the fit
     bends a finger as much as its surface bends. On rendered hands (:func:`estimation.rig.render_depth`, 1 mm noise;
@@ -1329,7 +1333,9 @@ def surface_bends(hand: HandModel, q, points, *, fingers=("index", "middle", "ri
         flex -= (flex @ line) * line
         flex /= np.linalg.norm(flex)
         x, y = (mine - pip) @ line, (mine - pip) @ flex
-        before = (x > x.min(initial=0.0) + _BEND_BASE) & (x < 0.0)
+        mcp = next(j for j in hand.joint_specs if j.child == f"{finger}_proximal")
+        proximal = np.linalg.norm(pip - (mu[ids[0]] + R[ids[0]] @ mcp.a_ji))  # MCP to PIP: the palm's points before
+        before = (x > max(x.min(initial=0.0) + _BEND_BASE, -proximal)) & (x < 0.0)
         after = (x > _BEND_BASE) & (x < x.max(initial=0.0) - _BEND_TIP)
         if before.sum() < _BEND_MIN_POINTS or after.sum() < _BEND_MIN_POINTS:
             out[finger] = float("nan")
