@@ -38,7 +38,8 @@ wave                  4.8 / 3.5, 0 -> 5.1 / 1.6, 0      13.3 / 5.8, 11 -> 10.6 /
 (32 -> 23 frames lost in all. Before the segmentation fix of fingers held side by side, a constant 12 mm had lost
 31 frames, 8 mm 35, 16 mm 37 and the chord 28; the cap hardly matters, 15 mm 28, 18 mm 27. These comparisons were
 measured with the finger MCP joints at a third of a palm radius toward the back of the hand, before
-:attr:`handkin.HandDimensions.mcp_dorsal_offset` became two thirds; the rendered hand changes with it.)
+:attr:`handkin.HandDimensions.mcp_dorsal_offset` became two thirds, and then a sixth; the rendered hand changes with
+it.)
 ``fill_back=0`` keeps the bare surface.
 
 5. :func:`initial_pose_from_depth` starts a sequence without any ground truth (``--init auto``), and
@@ -51,6 +52,10 @@ measured with the finger MCP joints at a third of a palm radius toward the back 
    against the hand's pixels, as an IoU and the pixels each has that the other lacks.
 9. :func:`surface_bends` checks a fit's flexion without its word for it: how far each finger's seen surface bends
    at the PIP, to compare with the model's own (:func:`model_surface_bends`).
+
+The SR305 figures in the option docstrings below were measured with the finger MCP joints at 2/3 of a palm radius
+toward the back of the hand, the default until :func:`surface_bends` showed that it read the fingers straighter
+than their surfaces (:attr:`handkin.HandDimensions.mcp_dorsal_offset`, now 1/6, has the figures at both).
 
 Ground truth for all this comes from rendered frames (:func:`estimation.rig.render_depth`,
 ``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``).
@@ -777,13 +782,13 @@ class DepthView:
     ==========  ==================================  ==================================
 
     (Measured with the finger MCP joints at a third of a palm radius toward the back of the hand; at two thirds,
-    the default now, the "with" column reads 6.3 / 2.2, 0 and 11.8 / 5.3, 5; 6.5 / 3.6, 0 and 20.2 / 14.2, 9;
-    4.7 / 1.5, 0 and 11.3 / 4.4, 6, and with the screened re-detection of :func:`initial_pose_from_depth` as in
-    its docstring.) On the SR305 open palm the view changes nothing in the fingers within 15 deg
-    of straight: 29 of 32 with and without it at a third, 31 of 32 with and without it at two thirds. (It had been
-    off: before the segmentation stopped cutting fingers held side by side off as a "forearm", the view's
-    silhouette excluded those fingers and pushed the model away from them, and the fold got worse with it,
-    9.8 -> 15.5 deg.)
+    the default of the fifth to eighth sessions, the "with" column reads 6.3 / 2.2, 0 and 11.8 / 5.3, 5; 6.5 /
+    3.6, 0 and 20.2 / 14.2, 9; 4.7 / 1.5, 0 and 11.3 / 4.4, 6, and with the screened re-detection of
+    :func:`initial_pose_from_depth` as in its docstring.) On the SR305 open palm the view changes nothing in the
+    fingers within 15 deg of straight: 29 of 32 with and without it at a third, 31 of 32 with and without it at two
+    thirds. (It had been off: before the segmentation stopped cutting fingers held side by side off as a
+    "forearm", the view's silhouette excluded those fingers and pushed the model away from them, and the fold got
+    worse with it, 9.8 -> 15.5 deg.)
 
     Parameters
     ----------

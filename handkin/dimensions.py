@@ -143,49 +143,40 @@ class HandDimensions:
     @property
     def mcp_dorsal_offset(self) -> float:
         """How far the four finger MCP joints lie toward the back of the hand (+z) from the palm cylinders' mid-plane:
-        a third of the palm thickness, putting the finger axes a sixth of the thickness from the back.
+        a sixth of a palm radius (a twelfth of the palm's thickness, about 1.8 mm).
 
-        The metacarpal heads lie nearer the back of the hand than the palm, whose side carries the thicker tissue
-        (fat pad, flexor tendons, intrinsic muscles). With the joints on the mid-plane, fits to real depth frames
-        of an open palm bent straight fingers into S shapes (MCP hyperextended, PIP flexed) to put them where the
-        camera saw them. The offset is fitted to those frames (SR305 open palm and bent fingers, one subject,
-        ``track_depth_sequence`` defaults) by their summed log-likelihood, offsets in palm radii:
+        Anatomy puts the proximal phalanx's axis about a finger radius below the back of the hand (the dorsum runs
+        on into the finger's back with no step): for this model's 10.9 mm palm radius and 8.2-9.7 mm proximal
+        radii, 1.2-2.7 mm toward the back, a ninth to a quarter of a palm radius. The value was chosen on real depth
+        frames (SR305 open palm and bent fingers, one subject, ``track_depth_sequence`` defaults) by what the real
+        surfaces show, :func:`estimation.depth.surface_bends`: each finger's seen surface bend at the PIP, which the
+        fitted angles do not enter, against the model's at the fit. Open palm: that gap's mean (RMS) and median
+        size, degrees; PIPs at their -10 deg limit; finger-frames with PIP and DIP within 15 deg of straight; mean
+        distance from the hand's points to the model; the bent sequence's median PIP:
 
-        ======  ===============  ===============  ===================================
-        offset  open palm ll     bent fingers ll  open-palm finger-frames within 15 deg
-        ======  ===============  ===============  ===================================
-        0       -                -                25 of 32 (earlier defaults, before 1/3)
-        1/3     307,093          384,406          29 of 32
-        1/2     307,392          384,898          29 of 32
-        2/3     307,598          385,357          31 of 32
-        5/6     307,578          386,108          31 of 32 (a bent-finger frame at the PIP limit)
-        1       307,308          385,635          30 of 32
-        ======  ===============  ===============  ===================================
+        ======  ============  ======  ============  ==========  ========  ==========
+        offset  fit - seen    median  PIPs at -10   within 15   distance  bent PIP
+        ======  ============  ======  ============  ==========  ========  ==========
+        0       +1.0 (5.9)    3.1     4 of 32       25 of 32    2.10 mm   38.1 deg
+        1/6     -1.4 (6.2)    2.6     5             26          2.10      35.7
+        1/3     -3.6 (8.1)    5.4     8             28          2.14      32.5
+        2/3     -8.2 (10.9)   9.6     14            31          2.29      28.5
+        ======  ============  ======  ============  ==========  ========  ==========
 
-        The open palm's likelihood is flat between 2/3 and 5/6 and falls beyond; at 1 the finger axes would lie on
-        the back of the palm. One subject is little to go on, and the rendered hands of the benchmarks are built from
-        these same dimensions, so they cannot tell; a subclass overriding this property gives another offset.
-
-        The real surfaces disagree in part (:func:`estimation.depth.surface_bends`, which the fitted angles do not
-        enter; measured later on the same two sequences). Open palm, the model's surface bend at the PIP at each fit
-        minus the real surface's, mean (RMS) degrees; PIPs at their -10 deg limit; finger-frames within 15 deg; mean
-        distance from the hand's points to the model:
-
-        ======  ============  ==============  ============  ========
-        offset  fit - seen    PIPs at -10     within 15     distance
-        ======  ============  ==============  ============  ========
-        0       +1.0 (5.9)    4 of 32         25 of 32      2.10 mm
-        1/6     -1.4 (6.2)    5               26            2.10
-        1/3     -3.6 (8.1)    8               28            2.14
-        2/3     -8.2 (10.9)   14              31            2.29
-        ======  ============  ==============  ============  ========
-
-        Nearer the mid-plane most fingers follow their surfaces (at 0, all but three finger-frames within about 3
-        deg), but the ring is over-bent by 14-21 deg in frames 0-2 (35/25 deg in frame 0, whose surface reads 28)
-        and the bent sequence's median PIP rises from 28.5 to 38 deg. At 2/3 the ring is read about as its surface
-        shows and the other fingers 10-25 deg straighter than theirs. No single offset fits every finger of this
-        subject; the default stays at 2/3, which every benchmark of the README was measured with."""
-        return 2.0 * self.palm_radius / 3.0
+        At 1/6 the fits follow the surfaces to within their measure's own spread (about 6 deg a finger-frame on
+        rendered hands). The finger-frames out of 15 deg are the ring of frames 0-2, whose surfaces bend 27, 19 and
+        18 deg (a PIP of about 15-22: this subject's ring is not quite straight there; the fits over-bend it by
+        8-19 deg, PIP 29, 24 and 31), and the index and middle of frame 2 and the ring of frame 4, over-bent by 8-9
+        deg into a PIP of 16-18. From the fifth to the eighth session the
+        offset was 2/3, chosen by the summed log-likelihood of both sequences' voxels (307,093 / 384,406 at 1/3,
+        307,598 / 385,357 at 2/3, flat to 5/6) and the count within 15 deg. But the voxels' back side is the chord
+        fill's guess, and 2/3 reads the other fingers 10-25 deg straighter than their surfaces, 14 of their PIPs
+        at the hyperextension limit: it hid the ring's bend by biasing every finger straight. With the joints on
+        the mid-plane (0, the first sessions' value) frame 2's fingers and the ring bend into S shapes (MCP
+        hyperextended, PIP flexed) 14-21 deg past their surfaces. One subject is little to go on, and the rendered
+        hands of the benchmarks are built from these same dimensions, so they cannot tell; a subclass overriding
+        this property gives another offset."""
+        return self.palm_radius / 6.0
 
     @property
     def carpal_length(self) -> float:

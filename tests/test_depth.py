@@ -732,16 +732,18 @@ def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
           "\n  finger-frames within 15 deg %.0f%%" % (100 * extended.mean()), "index-little spread deg",
           np.round(spread, 0), "\n  model's image against the hand's pixels, IoU", ious.round(2))
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
-    assert dists.max() < 4.5  # measured 2.1-3.5 mm (2.3-3.7 before the surface refinement, SURFACE_REFINE)
-    # measured 0.77-0.81, 0.62 in frame 0, where the sensor lost much of the fingers; the rendered hand's true pose
+    assert dists.max() < 4.5  # measured 2.0-3.5 mm (2.1-3.5 with the MCP offset at 2/3, 2.3-3.7 before SURFACE_REFINE)
+    # measured 0.78-0.81, 0.61 in frame 0, where the sensor lost much of the fingers; the rendered hand's true pose
     # scores 0.85 (test_silhouette_agreement_of_the_true_pose_and_an_offset_one), a centimetre off 0.55-0.64
     assert ious.min() > 0.55 and np.median(ious) > 0.72
-    # measured 31 of 32: the ring finger's PIP/DIP come out 23/16 deg in frame 2 (README, known limits; 27/19
-    # without the surface refinement); 29 of 32 with the MCP joints half as far toward the back of the hand
+    # measured 26 of 32. Out: the ring of frames 0-2 (PIP/DIP 29/21, 24/16, 31/19), whose surfaces bend 27, 19
+    # and 18 deg, a PIP of about 15-22 (test_real_surfaces_bend_as_the_fits_say); the index and middle of frame 2
+    # and the ring of frame 4 (PIP 16-18, their surfaces 10-13). 31 of 32 with the MCP joints at 2/3 of a palm
+    # radius toward the back of the hand, which read every other finger straighter than its surface
     # (HandDimensions.mcp_dorsal_offset)
-    assert extended.sum() >= 30
-    assert np.abs(flexion).max() <= 35.0  # measured 23
-    assert min(spread) >= 15.0  # measured 21-33 deg; the model's rest spread is 30, fingers together about 0
+    assert extended.sum() >= 25
+    assert np.abs(flexion).max() <= 35.0  # measured 31
+    assert min(spread) >= 15.0  # measured 20-33 deg; the model's rest spread is 30, fingers together about 0
 
 
 @needs_sr305
@@ -751,7 +753,7 @@ def test_real_open_palm_roll_turns_smoothly(hand, real_tracks):
     steps = (np.diff(rolls) + 180) % 360 - 180
     print("\nopen palm: roll", rolls.round(0), "steps", steps.round(0))
     # the hand turns clockwise in the image, about 330 deg over the 8 frames (20 raw frames apart): every step
-    # turns the same way, none by more than a quarter turn (measured 6-71 deg)
+    # turns the same way, none by more than a quarter turn (measured 5-71 deg)
     assert np.all(steps > 0) and np.all(steps < 90)
     assert 270 < steps.sum() < 400
 
@@ -763,13 +765,13 @@ def test_real_bent_fingers_pip_flexed(real_tracks):
     print("\nbent fingers PIP deg", pip.round(0).tolist(), "surface distance mm", dists.round(1), "IoU",
           ious.round(2))
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
-    # flexed: well outside the 15 deg the open palm is held to (measured median 28.5 deg over all 11 frames, open
-    # palm -8; 30.8 with the MCP joints half as far toward the back of the hand, 39 before the chord fill and the
-    # camera's view, which the rendered ground truth both favours)
+    # flexed: well outside the 15 deg the open palm is held to (measured median 36 deg over all 11 frames, open
+    # palm 2; 28.5 with the MCP joints at 2/3 of a palm radius toward the back of the hand, 39 before the chord fill
+    # and the camera's view, which the rendered ground truth both favours)
     assert np.median(pip) > 25.0
-    assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed
-    assert dists.max() < 4.5  # measured 2.5-3.0 mm
-    assert ious.min() > 0.65  # measured 0.73-0.83
+    assert np.all(pip.max(axis=1) > 30.0)  # in every frame at least one finger is clearly flexed (measured 42-110)
+    assert dists.max() < 4.5  # measured 2.4-3.0 mm
+    assert ious.min() > 0.65  # measured 0.74-0.84
 
 
 @needs_sr305
@@ -788,10 +790,11 @@ def test_real_surfaces_bend_as_the_fits_say(real_tracks):
     ring = FINGERS.index("ring")
     others = np.delete(seen, ring, axis=1)
     assert seen[:3, ring].min() > np.percentile(others, 90)
-    # the fits bend the open-palm fingers less than their surfaces do: 8 deg on average (RMS 11), the fingers at
-    # the PIP's -10 deg limit by 10-25; with the MCP joints on the palm's mid-plane 1 deg (RMS 6), but the ring
-    # over-bent (HandDimensions.mcp_dorsal_offset)
+    # the fits bend the open-palm fingers as their surfaces do: measured -0.8 deg on average, RMS 7.0, median 3.5
+    # (the measure is good to about 6 deg a finger-frame), the ring of frames 0-2 over-bent by 8-19. With the MCP
+    # joints at 2/3 of a palm radius toward the back of the hand -8 on average, RMS 11, median 9.6, the fingers at
+    # the PIP's -10 deg limit by 10-25 (HandDimensions.mcp_dorsal_offset)
     gap = model - seen
-    assert -12.0 < gap.mean() < 0.0 and np.sqrt(np.mean(gap**2)) < 14.0
-    # the bent sequence's surfaces confirm the flexed PIPs without the model: measured median 30 deg
+    assert abs(gap.mean()) < 4.0 and np.sqrt(np.mean(gap**2)) < 10.0 and np.median(np.abs(gap)) < 6.0
+    # the bent sequence's surfaces confirm the flexed PIPs without the model: measured median 32.5 deg
     assert np.nanmedian(bent_bends[..., 0]) > 20.0

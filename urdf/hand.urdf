@@ -494,7 +494,7 @@
     <limit lower="-0.3490658503988659" upper="1.4835298641951802" effort="1" velocity="10" />
   </joint>
   <joint name="index_mcp_abduction" type="revolute">
-    <origin xyz="0.084293999999999994 0.0326025 0.0072450000000000006" rpy="0 0 0.17453292519943295" />
+    <origin xyz="0.084293999999999994 0.0326025 0.0018112500000000001" rpy="0 0 0.17453292519943295" />
     <parent link="palm" />
     <child link="index_mcp_virtual" />
     <axis xyz="0 0 1" />
@@ -522,7 +522,7 @@
     <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
   </joint>
   <joint name="middle_mcp_abduction" type="revolute">
-    <origin xyz="0.084104999999999999 0.0108675 0.0072450000000000006" rpy="0 0 0" />
+    <origin xyz="0.084104999999999999 0.0108675 0.0018112500000000001" rpy="0 0 0" />
     <parent link="palm" />
     <child link="middle_mcp_virtual" />
     <axis xyz="0 0 1" />
@@ -550,7 +550,7 @@
     <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
   </joint>
   <joint name="ring_mcp_abduction" type="revolute">
-    <origin xyz="0.077112 -0.0108675 0.0072450000000000006" rpy="0 0 -0.17453292519943295" />
+    <origin xyz="0.077112 -0.0108675 0.0018112500000000001" rpy="0 0 -0.17453292519943295" />
     <parent link="palm" />
     <child link="ring_mcp_virtual" />
     <axis xyz="0 0 1" />
@@ -578,7 +578,7 @@
     <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
   </joint>
   <joint name="little_mcp_abduction" type="revolute">
-    <origin xyz="0.069362999999999994 -0.0326025 0.0072450000000000006" rpy="0 0 -0.3490658503988659" />
+    <origin xyz="0.069362999999999994 -0.0326025 0.0018112500000000001" rpy="0 0 -0.3490658503988659" />
     <parent link="palm" />
     <child link="little_mcp_virtual" />
     <axis xyz="0 0 1" />
