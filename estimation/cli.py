@@ -304,14 +304,12 @@ def cmd_plot(args) -> int:
     view, every_frame, agreements, bends = None, args.every_frame, {}, {}
     if args.depth:
         from .depth import (
-            backproject,
-            list_depth_images,
             load_depth_sequence,
             load_intrinsics,
             model_surface_bends,
-            read_depth_image,
             silhouette_agreement,
             surface_bends,
+            visible_points,
         )
 
         # The bare visible surface (no back-side extrusion): the real points under the model, as in fig. 9.
@@ -324,9 +322,7 @@ def cmd_plot(args) -> int:
         sequence = [image for image, _ in pairs]
         agreements = {k: silhouette_agreement(hand, q, seg, intrinsics)
                       for k, (q, (_, seg)) in enumerate(zip(track.q, pairs, strict=True)) if seg is not None}
-        files = list_depth_images(args.depth)
-        bends = {k: (surface_bends(hand, track.q[k], backproject(read_depth_image(files[k]), intrinsics,
-                                                                 mask=pairs[k][1].mask)),
+        bends = {k: (surface_bends(hand, track.q[k], visible_points(pairs[k][1], intrinsics)),
                      model_surface_bends(hand, track.q[k], intrinsics)) for k in agreements}
         view, every_frame = CAMERA_VIEW, True
     else:

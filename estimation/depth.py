@@ -119,6 +119,7 @@ __all__ = [
     "surface_bends",
     "surface_distance",
     "track_depth_sequence",
+    "visible_points",
 ]
 
 log = logging.getLogger(__name__)
@@ -846,7 +847,7 @@ class DepthView:
         near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
         mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
         if "points" not in kwargs and kwargs.get("point_weight", POINT_WEIGHT) > 0:
-            kwargs["points"] = _visible_points(segmentation, intrinsics, max_points)
+            kwargs["points"] = visible_points(segmentation, intrinsics, max_points)
         return cls(z, mask, intrinsics, **kwargs)
 
     def _set_points(self, points, point_weight: float) -> None:
@@ -1428,16 +1429,21 @@ def silhouette_agreement(hand: HandModel, q, segmentation: HandSegmentation,
 
 def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
                    max_points: int = VIEW_POINTS) -> float:
-    """Mean :func:`surface_distance` of the visible hand points (:func:`_visible_points`), metres."""
-    return float(surface_distance(hand, q, _visible_points(segmentation, intrinsics, max_points)).mean())
+    """Mean :func:`surface_distance` of the visible hand points (:func:`visible_points`), metres."""
+    return float(surface_distance(hand, q, visible_points(segmentation, intrinsics, max_points)).mean())
 
 
-def _visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
-                    max_points: int = VIEW_POINTS) -> np.ndarray:
-    """At most ``max_points`` of the hand's surface points (its pixels with depth, without the forearm), evenly
-    taken in pixel order, camera frame, metres: the points of :class:`DepthView`'s data-to-model term."""
+def visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
+                   max_points: int | None = None) -> np.ndarray:
+    """The hand's seen surface points (its pixels with depth, without the forearm), camera frame, metres: all of
+    them, or at most ``max_points`` evenly taken in pixel order (:class:`DepthView`'s data-to-model term keeps
+    :data:`VIEW_POINTS`). What :func:`surface_bends` and :func:`surface_distance` take for a segmented frame."""
     z = segmentation.depth
+    if z is None:
+        raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
     v, u = np.nonzero(segmentation.mask & (z > 0))
+    if max_points is None:
+        return _lift(u, v, z[v, u], intrinsics)
     step = max(1, -(-len(u) // max(int(max_points), 1)))
     u, v = u[::step], v[::step]
     return _lift(u, v, z[v, u], intrinsics)
@@ -1767,7 +1773,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                 if digit_search and not fit.failed:
                     fit = search_digits(hand, image, fit, ecm, view=view)
                 if view is not None and surface_refine > 0 and not fit.failed and palm_faces_camera(hand, fit.q):
-                    points = view.points if view.points is not None else _visible_points(seg, intrinsics)
+                    points = view.points if view.points is not None else visible_points(seg, intrinsics, VIEW_POINTS)
                     fine = view.with_points(points, surface_refine)
                     refined = ecm.fit(image, fit.q, q_prior=fit.q, view=fine)
                     if not refined.failed:

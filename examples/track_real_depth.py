@@ -21,17 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from estimation.depth import (
-    backproject,
-    list_depth_images,
     load_depth_sequence,
     load_intrinsics,
     model_surface_bends,
     palm_roll,
-    read_depth_image,
     silhouette_agreement,
     surface_bends,
     surface_distance,
     track_depth_sequence,
+    visible_points,
 )
 from estimation.figures import CAMERA_VIEW, plot_joint_angles, plot_model_over_voxels, plot_silhouettes
 from handkin import HandModel
@@ -61,7 +59,6 @@ def main() -> int:
         pairs = load_depth_sequence(folder, intrinsics, fill_back=0.0, with_segmentation=True)  # the bare surface
         agreements = {}
         print("frame  roll  " + "  ".join(f"{f[:3]}:mcp/pip/dip" for f in FINGERS) + "  thumb:mcp/ip  dist[mm]  IoU")
-        files = list_depth_images(folder)
         for k, (q, image, (surface, seg)) in enumerate(zip(track.q, images, pairs, strict=True)):
             a = {n: np.degrees(v) for n, v in hand.joint_angles(q).items()}
             fingers = "  ".join("/".join(f"{a[f + j]:4.0f}" for j in ("_mcp_flexion", "_pip_flexion", "_dip_flexion"))
@@ -75,7 +72,7 @@ def main() -> int:
             print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
                   f"{','.join(sorted(flags[k]))}")
             if seg is not None:
-                seen = surface_bends(hand, q, backproject(read_depth_image(files[k]), intrinsics, mask=seg.mask))
+                seen = surface_bends(hand, q, visible_points(seg, intrinsics))
                 model = model_surface_bends(hand, q, intrinsics)
                 print("       surface bend at the PIP, seen/model: " +
                       "  ".join(f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS))

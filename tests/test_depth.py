@@ -31,13 +31,13 @@ from estimation.depth import (
     nearest_surface,
     palm_faces_camera,
     palm_roll,
-    read_depth_image,
     save_intrinsics,
     segment_hand,
     silhouette_agreement,
     surface_bends,
     surface_distance,
     track_depth_sequence,
+    visible_points,
 )
 from handkin import HandModel
 from handkin.rotations import orthonormal_complement
@@ -256,6 +256,22 @@ def test_segmentation_keeps_a_finger_curled_toward_the_camera(hand):
     assert finger.sum() > 100
     assert seg.mask[finger].mean() > 0.99
     assert seg.mask.sum() > 0.95 * np.count_nonzero(depth)
+
+
+def test_visible_points_are_the_hands_pixels(hand):
+    import dataclasses
+
+    from estimation.rig import place_before_camera, render_depth
+
+    depth = render_depth(hand, place_before_camera(hand, hand.neutral()[None])[0], INTR)
+    seg = segment_hand(depth, INTR)
+    points = visible_points(seg, INTR)
+    np.testing.assert_array_equal(points, backproject(depth, INTR, mask=seg.mask))
+    assert len(points) > 1000
+    some = visible_points(seg, INTR, max_points=500)
+    assert 250 < len(some) <= 500 and np.isin(some[:, 0], points[:, 0]).all()  # evenly taken of the same points
+    with pytest.raises(DepthError, match="no depth image"):
+        visible_points(dataclasses.replace(seg, depth=None), INTR)
 
 
 def test_segmentation_keeps_fingers_side_by_side(hand):
@@ -697,8 +713,9 @@ def test_real_segmentation_finds_a_hand_in_every_frame():
 
 @pytest.fixture(scope="module")
 def real_tracks(hand):
-    """Both SR305 sequences tracked once, whole (about 45 s), with the bare surface points of every frame: the
-    points' distance to the model (mm) and the model's image against the hand's pixels (IoU)."""
+    """Both SR305 sequences tracked once, whole (about 40 s), with the bare surface points of every frame: the
+    points' distance to the model (mm), the model's image against the hand's pixels (IoU) and each finger's surface
+    bend, seen and the model's (about 10 s more)."""
     out = {}
     intr = load_intrinsics(SR305 / "readme.txt")
     for folder in (OPEN, BENT):
@@ -711,8 +728,8 @@ def real_tracks(hand):
         flexion = np.degrees([[[hand.joint_angles(q)[f"{f}_{j}_flexion"] for j in ("pip", "dip")] for f in FINGERS]
                               for q in track.q])  # (frames, 4 fingers, PIP/DIP)
         bends = []  # per frame and finger: the real surface's bend and the model's at the fit (surface_bends)
-        for q, path, (_, seg) in zip(track.q, list_depth_images(folder), pairs, strict=True):
-            seen = surface_bends(hand, q, backproject(read_depth_image(path), intr, mask=seg.mask))
+        for q, (_, seg) in zip(track.q, pairs, strict=True):
+            seen = surface_bends(hand, q, visible_points(seg, intr))
             model = model_surface_bends(hand, q, intr)
             bends.append([[seen[f], model[f]] for f in FINGERS])
         out[folder.name] = track, flags, dists, flexion, ious, np.array(bends)  # bends (frames, 4, seen/model)
