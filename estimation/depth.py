@@ -1353,10 +1353,16 @@ def surface_bends(hand: HandModel, q, points, *, fingers=("index", "middle", "ri
 
 def model_surface_bends(hand: HandModel, q, intrinsics: Intrinsics, **options) -> dict[str, float]:
     """:func:`surface_bends` of the model's own image at pose q: the hand rendered by this camera
-    (:func:`estimation.rig.render_depth`, noise-free) and back-projected, for comparison with the real points'."""
+    (:func:`estimation.rig.render_depth`, noise-free) and back-projected, for comparison with the real points'.
+    A pose that puts part of the hand behind the camera has no image: every finger's bend is NaN."""
     from .rig import render_depth
 
-    return surface_bends(hand, q, backproject(render_depth(hand, q, intrinsics), intrinsics), **options)
+    try:
+        depth = render_depth(hand, q, intrinsics)
+    except ValueError as exc:  # the hand not wholly in front of the camera
+        log.warning("no model image to measure bends on: %s", exc)
+        return {f: float("nan") for f in options.get("fingers", ("index", "middle", "ring", "little"))}
+    return surface_bends(hand, q, backproject(depth, intrinsics), **options)
 
 
 def model_silhouette(hand: HandModel, q, intrinsics: Intrinsics) -> np.ndarray:

@@ -651,6 +651,8 @@ def test_surface_bends_do_not_take_the_poses_flexion(hand):
     assert all(np.isnan(v) for v in surface_bends(hand, _fingers_flexed(hand, 0.0), np.zeros((0, 3))).values())
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         surface_bends(hand, hand.neutral(), np.zeros((5, 2)))
+    behind = hand.neutral()  # the neutral pose sits on the camera: no image to measure
+    assert all(np.isnan(v) for v in model_surface_bends(hand, behind, INTR).values())
 
 
 def test_surface_distance_of_known_points(hand):
