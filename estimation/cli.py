@@ -329,13 +329,11 @@ def cmd_plot(args) -> int:
         sequence = open_sequence(args.voxels) if args.voxels else None
     paths = make_report_figures(hand, track, args.out, truth=truth, sequence=sequence, view=view,
                                 every_frame=every_frame)
-    if agreements:  # the model's image over the hand's pixels: the model-to-data side of the fit
-        from .figures import plot_silhouettes
+    if agreements:  # the model's image over the hand's pixels and its bends: the model-to-data side of the fit
+        from .figures import plot_silhouettes, plot_surface_bends
 
         paths["silhouettes"] = Path(args.out) / "silhouettes.png"
         plot_silhouettes(agreements.values(), frames=agreements.keys(), path=paths["silhouettes"])
-        from .figures import plot_surface_bends
-
         paths["surface_bends"] = Path(args.out) / "surface_bends.png"
         plot_surface_bends([b for b, _ in bends.values()], [m for _, m in bends.values()], frames=bends.keys(),
                            path=paths["surface_bends"])

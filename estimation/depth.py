@@ -81,6 +81,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handkin.dimensions import FINGERS
 from handkin.io import PoseTrack, VoxelImage
 from handkin.model import HandModel
 from handkin.rotations import orthonormal_complement
@@ -841,9 +842,7 @@ class DepthView:
         pixels and those of its blob within ``band`` metres of the hand's depth range (the forearm near the
         wrist, not the body the arm leads to); for the data-to-model term, at most ``max_points`` of the hand's
         own surface points (the forearm's left out: the model has none), evenly taken in pixel order."""
-        z = segmentation.depth
-        if z is None:
-            raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
+        z = _segmentation_depth(segmentation)
         near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
         mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
         if "points" not in kwargs and kwargs.get("point_weight", POINT_WEIGHT) > 0:
@@ -1282,7 +1281,7 @@ def _robust_line(x: np.ndarray, y: np.ndarray) -> float:
     return float(slope)
 
 
-def surface_bends(hand: HandModel, q, points, *, fingers=("index", "middle", "ring", "little")) -> dict[str, float]:
+def surface_bends(hand: HandModel, q, points, *, fingers=FINGERS) -> dict[str, float]:
     """How far each finger's seen surface bends at its PIP joint, degrees: a check of a fit's flexion that does not
     take the fitted flexion's word for it.
 
@@ -1351,7 +1350,7 @@ def surface_bends(hand: HandModel, q, points, *, fingers=("index", "middle", "ri
     return out
 
 
-def model_surface_bends(hand: HandModel, q, intrinsics: Intrinsics, **options) -> dict[str, float]:
+def model_surface_bends(hand: HandModel, q, intrinsics: Intrinsics, *, fingers=FINGERS) -> dict[str, float]:
     """:func:`surface_bends` of the model's own image at pose q: the hand rendered by this camera
     (:func:`estimation.rig.render_depth`, noise-free) and back-projected, for comparison with the real points'.
     A pose that puts part of the hand behind the camera has no image: every finger's bend is NaN."""
@@ -1361,8 +1360,8 @@ def model_surface_bends(hand: HandModel, q, intrinsics: Intrinsics, **options) -
         depth = render_depth(hand, q, intrinsics)
     except ValueError as exc:  # the hand not wholly in front of the camera
         log.warning("no model image to measure bends on: %s", exc)
-        return {f: float("nan") for f in options.get("fingers", ("index", "middle", "ring", "little"))}
-    return surface_bends(hand, q, backproject(depth, intrinsics), **options)
+        return {f: float("nan") for f in fingers}
+    return surface_bends(hand, q, backproject(depth, intrinsics), fingers=fingers)
 
 
 def model_silhouette(hand: HandModel, q, intrinsics: Intrinsics) -> np.ndarray:
@@ -1444,15 +1443,19 @@ def visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
     """The hand's seen surface points (its pixels with depth, without the forearm), camera frame, metres: all of
     them, or at most ``max_points`` evenly taken in pixel order (:class:`DepthView`'s data-to-model term keeps
     :data:`VIEW_POINTS`). What :func:`surface_bends` and :func:`surface_distance` take for a segmented frame."""
-    z = segmentation.depth
-    if z is None:
-        raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
+    z = _segmentation_depth(segmentation)
     v, u = np.nonzero(segmentation.mask & (z > 0))
-    if max_points is None:
-        return _lift(u, v, z[v, u], intrinsics)
-    step = max(1, -(-len(u) // max(int(max_points), 1)))
-    u, v = u[::step], v[::step]
+    if max_points is not None:
+        step = max(1, -(-len(u) // max(int(max_points), 1)))
+        u, v = u[::step], v[::step]
     return _lift(u, v, z[v, u], intrinsics)
+
+
+def _segmentation_depth(segmentation: HandSegmentation) -> np.ndarray:
+    """The frame's depth (metres) that :func:`segment_hand` keeps with its segmentation."""
+    if segmentation.depth is None:
+        raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
+    return segmentation.depth
 
 
 def palm_faces_camera(hand: HandModel, q) -> bool:
@@ -1607,7 +1610,7 @@ DIGIT_CURLS = (0.0, 0.8, 1.4)
 
 
 def search_digits(hand: HandModel, image: VoxelImage, fit, ecm, *, view: DepthView | None = None,
-                  curls=DIGIT_CURLS, fingers=("index", "middle", "ring", "little")):
+                  curls=DIGIT_CURLS, fingers=FINGERS):
     """Escape the local optima of single fingers: re-fit with each finger in turn set straight or curled.
 
     A finger that moved far between two frames (a wave folds a digit by 60 deg in 20 raw frames) is often caught

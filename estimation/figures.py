@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from handkin import HandModel, JointType
+from handkin.dimensions import FINGERS
 from handkin.io import PoseTrack, VoxelImage, atomic_write
 from handkin.voxelize import unique_keys
 
@@ -597,7 +598,7 @@ def plot_silhouettes(agreements, *, frames: Sequence[int] | None = None, path: s
 
 
 def plot_surface_bends(seen, model, *, frames: Sequence[int] | None = None,
-                       fingers: Sequence[str] = ("index", "middle", "ring", "little"),
+                       fingers: Sequence[str] = FINGERS,
                        path: str | os.PathLike | None = None, dpi: float = 100.0) -> Figure:
     """Each finger's seen surface bend at the PIP over the frames against the model's at the fit
     (:func:`estimation.depth.surface_bends`, :func:`~estimation.depth.model_surface_bends`), one panel a finger.

@@ -64,18 +64,17 @@ def main() -> int:
             fingers = "  ".join("/".join(f"{a[f + j]:4.0f}" for j in ("_mcp_flexion", "_pip_flexion", "_dip_flexion"))
                                 for f in FINGERS)
             thumb = f"{a['thumb_mcp_flexion']:4.0f}/{a['thumb_ip_flexion']:4.0f}"
-            dist, iou = "   -", "   -"
+            dist, iou, bends = "   -", "   -", ""
             if surface is not None:
                 dist = f"{1e3 * surface_distance(hand, q, surface.points).mean():4.1f}"
                 agreements[k] = silhouette_agreement(hand, q, seg, intrinsics)
                 iou = f"{agreements[k].iou:4.2f}"
-            print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
-                  f"{','.join(sorted(flags[k]))}")
-            if seg is not None:
                 seen = surface_bends(hand, q, visible_points(seg, intrinsics))
                 model = model_surface_bends(hand, q, intrinsics)
-                print("       surface bend at the PIP, seen/model: " +
-                      "  ".join(f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS))
+                bends = "\n       surface bend at the PIP, seen/model: " + "  ".join(
+                    f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS)
+            print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
+                  f"{','.join(sorted(flags[k]))}{bends}")
             plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=CAMERA_VIEW,
                                    title=f"{name} frame {k}: model over the real voxels")
         plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")
