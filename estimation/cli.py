@@ -47,8 +47,9 @@ def _ecm(hand, method: str, projection: str = "newton"):
     return ECM(hand)  # the default: joint-space ECM
 
 
-def _initial_pose(hand, init: str, sequence=None, *, side: str = "right", scale: float = 1.0):
-    """The start pose of ``--init``; a pose file must have been made with the hand of ``--side`` / ``--scale``."""
+def _initial_pose(hand, init: str, sequence=None, *, side: str = "right", scale: float = 1.0, urdf=None):
+    """The start pose of ``--init``; a pose file must have been made with the hand of ``--side`` / ``--scale``, or
+    with ``hand`` itself when it is read from ``--urdf``."""
     from handkin.io import load_poses
 
     if init == "auto":
@@ -65,9 +66,14 @@ def _initial_pose(hand, init: str, sequence=None, *, side: str = "right", scale:
         raise UsageError(f"--init must be first-truth, auto or a pose file; {init!r} is none of these")
     track = load_poses(path)
     try:  # a start pose of another hand would put the components where this one's are not
-        HandModel.for_track(track, side=side, scale=scale)
+        if urdf is not None:
+            hand.check_track(track)
+        else:
+            HandModel.for_track(track, side=side, scale=scale)
     except HandMismatchError as exc:
-        raise UsageError(f"--init {path}: {exc}; give the --side / --scale it was made with") from None
+        hint = (f"give the --urdf it was made with, not {urdf}" if urdf
+                else "give the --side / --scale (or the --urdf) it was made with")
+        raise UsageError(f"--init {path}: {exc}; {hint}") from None
     return track.q[0]
 
 
@@ -82,17 +88,23 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def cmd_urdf(args) -> int:
-    from handkin import HandDimensions, build_description, write_urdf
+    from handkin import DimensionError, HandDimensions, build_description, write_urdf
     from handkin.urdf import urdf_string
 
-    dims = HandDimensions.adult(side=args.side, scale=args.scale)
+    try:
+        dims = HandDimensions.adult(side=args.side, scale=args.scale)
+        if args.digit_lengths:
+            dims = dims.with_digit_lengths(_digit_factors(args.digit_lengths))
+    except DimensionError as exc:
+        raise UsageError(str(exc)) from None
     description = build_description(dims)
     if args.out is None:
         sys.stdout.write(urdf_string(description))
     else:
         write_urdf(description, args.out)
         if not args.quiet:
-            print(f"wrote {args.out} ({args.side} hand, scale {args.scale})")
+            digits = f"; digit lengths {' '.join(args.digit_lengths)}" if args.digit_lengths else ""
+            print(f"wrote {args.out} ({args.side} hand, scale {args.scale}{digits})")
     return 0
 
 
@@ -128,10 +140,40 @@ def _save_track(args, hand, track) -> int:
     return int(np.count_nonzero(track.flags & 16))
 
 
+def _digit_factors(items) -> dict[str, float]:
+    """``--digit-lengths ring=0.9 little=0.85`` as {digit: factor}; HandDimensions checks the names and values."""
+    factors = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            factors[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise UsageError(f"--digit-lengths takes DIGIT=FACTOR items (e.g. ring=0.9), got {item!r}")
+    return factors
+
+
+def _urdf_hand(path: Path):
+    """The hand of a URDF file of one's own (``--urdf``), its problems as one line."""
+    from handkin import HandModel, URDFError
+
+    try:
+        return HandModel(path)
+    except URDFError as exc:
+        raise UsageError(f"--urdf: {exc}") from None
+
+
 def _hand(args):
-    """The hand model of ``--side`` and ``--scale`` (``handpose urdf``'s options): the adult hand by default."""
+    """The hand model: that of ``--urdf`` if given, else the adult hand of ``--side`` and ``--scale`` (``handpose
+    urdf``'s options; right and 1 by default)."""
     from handkin import DimensionError, HandModel
 
+    if getattr(args, "urdf", None) is not None:
+        if args.side is not None or args.scale is not None:
+            raise UsageError("--urdf gives the hand: leave out --side and --scale")
+        return _urdf_hand(args.urdf)
+    args.side, args.scale = args.side or "right", 1.0 if args.scale is None else args.scale
     try:
         return HandModel.adult(side=args.side, scale=args.scale)  # argparse has checked the side
     except DimensionError:
@@ -198,7 +240,7 @@ def cmd_track(args) -> int:
         sequence = open_sequence(args.dir)
     except (ValueError, OSError) as exc:
         raise UsageError(str(exc)) from exc
-    q0 = _initial_pose(hand, args.init, sequence, side=args.side, scale=args.scale)
+    q0 = _initial_pose(hand, args.init, sequence, side=args.side, scale=args.scale, urdf=args.urdf)
     frames = list(sequence)
     track = _track_frames(hand, frames, q0, args.method, projection=args.projection, quiet=args.quiet)
     failed = _save_track(args, hand, track)
@@ -289,10 +331,18 @@ def cmd_plot(args) -> int:
     from .figures import CAMERA_VIEW, make_report_figures
 
     track = load_poses(args.poses)
-    try:  # the hand the poses were made with, read back from the file (checked against --side / --scale if given)
-        hand = HandModel.for_track(track, side=args.side, scale=args.scale)
+    if args.urdf is not None and (args.side is not None or args.scale is not None):
+        raise UsageError("--urdf gives the hand: leave out --side and --scale")
+    try:  # the hand the poses were made with: read back from the file (checked against --side / --scale if
+        # given), or the --urdf one, checked against the file
+        if args.urdf is not None:
+            hand = _urdf_hand(args.urdf)
+            hand.check_track(track)
+        else:
+            hand = HandModel.for_track(track, side=args.side, scale=args.scale)
     except HandMismatchError as exc:
-        raise UsageError(f"{args.poses}: {exc}") from None
+        hint = "" if args.urdf is not None else " (a hand of your own: give its --urdf)"
+        raise UsageError(f"{args.poses}: {exc}{hint}") from None
     truth = load_poses(args.truth) if args.truth else None
     if truth is not None and truth.frames != track.frames:
         raise UsageError(f"{args.truth} has {truth.frames} frames but {args.poses} has {track.frames}")
@@ -373,6 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("urdf", parents=[common], help="write the hand URDF")
     s.add_argument("--side", choices=("right", "left"), default="right")
     s.add_argument("--scale", type=float, default=1.0, help="multiplies every length (default 1)")
+    s.add_argument("--digit-lengths", nargs="+", metavar="DIGIT=FACTOR",
+                   help="lengthen or shorten digits' phalanges, the palm kept (e.g. ring=0.9 little=0.85; digits "
+                        "thumb, index, middle, ring, little)")
     s.add_argument("--out", type=Path, help="output file (default: standard output)")
     s.set_defaults(func=cmd_urdf)
 
@@ -403,9 +456,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--point-weight", type=float, default=None,
                    help="depth input: weight of the term holding every visible point on the model's surface "
                         "(default 0, off; 1 helps a palm facing the camera, see the README)")
-    s.add_argument("--side", choices=("right", "left"), default="right", help="which hand (default right)")
-    s.add_argument("--scale", type=float, default=1.0,
+    s.add_argument("--side", choices=("right", "left"), help="which hand (default right)")
+    s.add_argument("--scale", type=float,
                    help="size of the hand against the adult model's (default 1; voxel input refines it per frame)")
+    s.add_argument("--urdf", type=Path, help="track with the hand of this URDF (e.g. from handpose urdf "
+                   "--digit-lengths) instead of the adult hand of --side / --scale")
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("bench", parents=[common], help="the paper's Table 1 on fold, fold-turn and wave")
@@ -433,6 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--side", choices=("right", "left"),
                    help="check that the poses are of this hand (default: the hand they were made with, read back)")
     s.add_argument("--scale", type=float, help="check that the poses are of a hand of this size (default: read back)")
+    s.add_argument("--urdf", type=Path, help="the hand of this URDF made the poses (a hand of one's own, handpose "
+                   "track --urdf); checked against the file")
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(func=cmd_plot)
 

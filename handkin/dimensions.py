@@ -21,6 +21,7 @@ x-z plane; see :func:`handkin.urdf.build_description`.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 from .exceptions import DimensionError
@@ -130,6 +131,43 @@ class HandDimensions:
             lengths={k: v * scale for k, v in self.lengths.items()},
             radii={k: v * scale for k, v in self.radii.items()},
         )
+
+    def with_digit_lengths(self, factors: Mapping[str, float]) -> HandDimensions:
+        """A copy with some digits' phalanges lengthened or shortened, the palm kept: for a hand whose fingers are
+        not in the adult proportions (measure each digit from its knuckle crease to its tip and divide by the
+        model's).
+
+        Parameters
+        ----------
+        factors : mapping of str to float
+            Digit ("thumb" or one of :data:`FINGERS`) -> factor (> 0) multiplying the lengths of its phalanges
+            (a finger's proximal, middle and distal segments; the thumb's proximal and distal). Radii, the
+            metacarpals and the palm stay; ``hand_length`` follows the middle finger.
+
+        Raises
+        ------
+        DimensionError
+            An unknown digit or a factor that is not a positive finite number.
+
+        Examples
+        --------
+        >>> dims = HandDimensions.adult().with_digit_lengths({"ring": 0.9, "little": 0.9})
+        >>> round(dims.lengths["ring_distal"] / HandDimensions.adult().lengths["ring_distal"], 3)
+        0.9
+        """
+        digits = {"thumb": ("proximal", "distal"), **{f: ("proximal", "middle", "distal") for f in FINGERS}}
+        lengths = dict(self.lengths)
+        hand_length = self.hand_length
+        for digit, factor in dict(factors).items():
+            if digit not in digits:
+                raise DimensionError(f"unknown digit {digit!r}; expected one of {', '.join(digits)}")
+            if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
+                raise DimensionError(f"the {digit}'s length factor must be a positive finite number, got {factor!r}")
+            for part in digits[digit]:
+                lengths[f"{digit}_{part}"] = self.lengths[f"{digit}_{part}"] * factor
+            if digit == "middle":  # the hand's length runs to the middle fingertip; the palm under it stays
+                hand_length += sum(lengths[f"middle_{p}"] - self.lengths[f"middle_{p}"] for p in digits[digit])
+        return replace(self, hand_length=hand_length, lengths=lengths)
 
     def mirrored(self) -> HandDimensions:
         """The same sizes for the other hand."""

@@ -243,6 +243,35 @@ class HandModel:
                                     f"{scale:g}")
         return hands[found] if found_scale == 1.0 else cls.adult(side=found, scale=found_scale)
 
+    def check_track(self, track, *, tol: float = 1e-4) -> None:
+        """Check that a pose file was made with this hand: that each stored q puts the component centroids where
+        the file holds them (scaled about the palm's origin ``q[:3]`` by a voxel track's per-frame size refinement
+        ``extras["scale"]``, when it has one). The test :meth:`for_track` makes of the adult hands, for a hand of
+        one's own (a URDF of other dimensions, :meth:`HandDimensions.with_digit_lengths`).
+
+        Parameters
+        ----------
+        track : handkin.io.PoseTrack
+        tol : float, metres
+            Largest distance of a stored centroid from where this hand puts it (0.1 mm).
+
+        Raises
+        ------
+        HandMismatchError
+            The file's joint names are another model's, or some centroid is more than ``tol`` from this hand's.
+        """
+        if tuple(str(n) for n in track.joint_names) != tuple(self.joint_names):
+            raise HandMismatchError("the pose file's joint names are not this hand's: it was made with another "
+                                    "hand model")
+        frames = np.unique(np.linspace(0, track.frames - 1, min(track.frames, 5)).round().astype(int))
+        refine = np.asarray(track.extras.get("scale", np.ones(track.frames)), float)
+        d = np.array([self.segment_frames(track.q[t])[0] - track.q[t, :3] for t in frames])
+        p = track.positions[frames] - track.q[frames, None, :3]
+        off = float(np.linalg.norm(p - refine[frames, None, None] * d, axis=2).max())
+        if off > tol:
+            raise HandMismatchError(f"the pose file was not made with this hand: its components lie up to "
+                                    f"{off * 1e3:.1f} mm from where this hand puts them")
+
     @property
     def nq(self) -> int:
         """Length of q: 7 (palm position and quaternion) + 21 joint angles = 28."""

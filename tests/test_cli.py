@@ -60,6 +60,48 @@ def test_track_missing_folder_and_bad_init(tmp_path, capsys):
     assert not (tmp_path / "r.npz").exists()
 
 
+def test_track_and_plot_with_a_hand_of_ones_own(tmp_path, capsys):
+    """``handpose urdf --digit-lengths`` writes a hand of other proportions; ``track --urdf`` tracks with it and
+    ``plot --urdf`` draws it, each checking that a pose file given to it was made with that hand."""
+    from handkin import HandDimensions
+
+    own = tmp_path / "own.urdf"
+    assert main(["urdf", "--digit-lengths", "ring=0.9", "little=0.85", "--out", str(own), "--quiet"]) == 0
+    made = HandModel.from_dimensions(HandDimensions.adult().with_digit_lengths({"ring": 0.9, "little": 0.85}))
+    assert read_urdf(own) == made.description
+    seq = tmp_path / "fold"
+    assert main(["synth", "fold", "--frames", "3", "--out", str(seq), "--quiet"]) == 0
+    poses = tmp_path / "own.npz"
+    assert main(["track", str(seq), "--urdf", str(own), "--out", str(poses), "--quiet"]) == 0
+    made.check_track(load_poses(poses))  # the centroids are the own hand's
+    assert main(["track", str(seq), "--urdf", str(own), "--init", str(poses), "--out", str(tmp_path / "again.npz"),
+                 "--quiet"]) == 0
+    figures = tmp_path / "figures"
+    assert main(["plot", str(poses), "--urdf", str(own), "--out", str(figures), "--quiet"]) == 0
+    assert (figures / "joint_angles.png").is_file()
+    # each refuses a pose file of another hand, in one line that says what to give
+    capsys.readouterr()
+    assert main(["plot", str(poses), "--out", str(figures), "--quiet"]) == 2
+    assert "another hand model" in (err := _one_line_error(capsys)) and "--urdf" in err, err
+    assert main(["track", str(seq), "--init", str(poses), "--out", str(tmp_path / "adult.npz"), "--quiet"]) == 2
+    assert "--urdf" in _one_line_error(capsys)
+    assert main(["track", str(seq), "--out", str(tmp_path / "adult.npz"), "--quiet"]) == 0
+    assert main(["plot", str(tmp_path / "adult.npz"), "--urdf", str(own), "--out", str(figures), "--quiet"]) == 2
+    assert "not made with this hand" in _one_line_error(capsys)
+    for bad, said in ((["urdf", "--digit-lengths", "ring"], "DIGIT=FACTOR"),
+                      (["urdf", "--digit-lengths", "pinky=0.9"], "unknown digit 'pinky'"),
+                      (["urdf", "--digit-lengths", "ring=-1"], "positive"),
+                      (["track", str(seq), "--urdf", str(own), "--side", "left", "--out", str(tmp_path / "x.npz")],
+                       "leave out --side and --scale"),
+                      (["track", str(seq), "--urdf", str(tmp_path / "none.urdf"), "--out", str(tmp_path / "x.npz")],
+                       "no such URDF file"),
+                      (["plot", str(poses), "--urdf", str(own), "--scale", "1", "--out", str(figures)],
+                       "leave out --side and --scale")):
+        assert main(bad) == 2, bad
+        assert said in _one_line_error(capsys), bad
+    assert not (tmp_path / "x.npz").exists()
+
+
 @pytest.mark.parametrize("method", ["joint", "both"])
 def test_bench_json_schema(tmp_path, method):
     out = tmp_path / "bench.json"

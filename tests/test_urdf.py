@@ -221,6 +221,47 @@ def test_hand_read_back_from_a_pose_file():
         handkin.HandModel.for_track(_poses_of(other, qs))
 
 
+def test_digit_lengths_change_only_the_digits_phalanges():
+    base = HandDimensions.adult()
+    dims = base.with_digit_lengths({"ring": 0.9, "middle": 0.8, "thumb": 1.1})
+    for name, length in base.lengths.items():
+        digit, part = name.rsplit("_", 1)
+        factor = {"ring": 0.9, "middle": 0.8, "thumb": 1.1}.get(digit, 1.0) if part != "metacarpal" else 1.0
+        assert math.isclose(dims.lengths[name], factor * length), name
+    assert dims.radii == base.radii and dims.hand_breadth == base.hand_breadth
+    assert math.isclose(dims.carpal_length, base.carpal_length)  # the palm under the middle finger stays
+    assert dims.hand_length < base.hand_length
+    hand, adult = handkin.HandModel.from_dimensions(dims), handkin.HandModel()
+    q = adult.neutral()
+    tips, adult_tips = hand.fingertips(q), adult.fingertips(q)
+    palm = hand.segment_index("palm")
+    assert np.allclose(hand.segment_frames(q)[0][palm], adult.segment_frames(q)[0][palm])
+    moved = np.linalg.norm(tips - adult_tips, axis=1)  # thumb, index, middle, ring, little
+    assert moved[1] < 1e-12 and moved[4] < 1e-12 and min(moved[0], moved[2], moved[3]) > 0.005
+    for bad, said in (({"pinky": 0.9}, "unknown digit 'pinky'"), ({"ring": 0.0}, "ring's length factor"),
+                      ({"ring": float("nan")}, "ring's length factor")):
+        with pytest.raises(handkin.DimensionError, match=said):
+            base.with_digit_lengths(bad)
+
+
+def test_a_hand_of_ones_own_checks_its_pose_files():
+    """``HandModel.check_track``: the exact hand's files pass, with or without a voxel track's size refinement;
+    the adult hand's do not, nor those of another model."""
+    rng = np.random.default_rng(SEED)
+    qs = np.array([handkin.HandModel().random_configuration(rng) for _ in range(5)])
+    own = handkin.HandModel.from_dimensions(HandDimensions.adult().with_digit_lengths({"little": 0.85}))
+    own.check_track(_poses_of(own, qs))
+    own.check_track(_poses_of(own, qs, refine=np.linspace(0.95, 1.05, len(qs))))
+    with pytest.raises(handkin.HandMismatchError, match="not made with this hand: .* up to [0-9.]+ mm"):
+        own.check_track(_poses_of(handkin.HandModel(), qs))
+    with pytest.raises(handkin.HandMismatchError, match="another hand model"):  # nor is it an adult hand
+        handkin.HandModel.for_track(_poses_of(own, qs))
+    renamed = _poses_of(own, qs)
+    object.__setattr__(renamed, "joint_names", tuple(f"x_{n}" for n in own.joint_names))
+    with pytest.raises(handkin.HandMismatchError, match="joint names"):
+        own.check_track(renamed)
+
+
 def test_scaled_hand_scales_every_position():
     scale = 1.1
     base = handkin.HandModel()
