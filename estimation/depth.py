@@ -546,8 +546,10 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     1. Candidate pixels: the valid ones, or with ``box`` those whose 3D point lies in the box.
     2. Blobs: 4-connected components of the candidates after removing the far side of every depth jump
        larger than ``jump`` (so a hand in front of the body is its own blob); blobs whose metric area (the sum
-       of the pixels' footprints, (z/f)^2 each) is below ``min_area`` are noise. The blob whose nearest
-       percentile is closest to the camera is the hand (without a box).
+       of the pixels' footprints, (z/f)^2 each) is below ``min_area`` are noise. So is a blob with a place more
+       than 2 cm wider (in inscribed radius) than ``palm_radius_range`` allows within 4 cm of its palm-wide place
+       (:func:`_find_palm`): a wall or the body, whose palm-wide places are a band along its edge. The blob whose
+       nearest percentile is closest to the camera is the hand (without a box).
     3. Palm: the maximum of the distance transform of the blob's pixels not far behind its nearest part
        (the palm is the widest part of hand and forearm); the hand is then the blob's pixels within
        ``palm_band`` = (in front, behind) metres of the palm's depth and within ``reach`` metres of its centre,
@@ -610,17 +612,27 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     footprint = (z / f) ** 2
     areas = np.bincount(labels.ravel(), weights=footprint.ravel(), minlength=n)
     blobs = []  # (has fingers, nearest depth, label, palm)
+    widest = []  # of the hand-sized blobs without a palm
     for i in range(1, n):
         if areas[i] < min_area:
             continue
         zs = np.sort(z[labels == i])
         palm = _find_palm(labels == i, z, f, footprint, palm_radius_range)
-        blobs.append((palm[3] < min_finger_area, float(zs[min(len(zs) - 1, 100)]), i, palm))
+        if palm[5] > palm_radius_range[1] + _WIDER_THAN_A_PALM:
+            widest.append(palm[5])  # its palm-wide places are a band along the edge of something wider
+            continue
+        blobs.append((palm[3] < min_finger_area, float(zs[min(len(zs) - 1, 100)]), i, palm[:5]))
+    where = " in the box" if box is not None else ""
+    if not blobs and widest:
+        raise DepthFrameError(
+            f"no blob{where} has a palm: next to each one's palm-wide place (at most "
+            f"{palm_radius_range[1] * 100:g} cm in radius) lies a place over "
+            f"{(palm_radius_range[1] + _WIDER_THAN_A_PALM) * 100:g} cm in radius (the least "
+            f"{min(widest) * 100:.3g} cm): a wall or the body, not a hand", reason="no-hand")
     if not blobs:
         raise DepthFrameError(
             f"no blob of a hand's size (>= {min_area * 1e4:.0f} cm^2; the largest is "
-            f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + (" in the box" if box is not None else ""),
-            reason="no-hand")
+            f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + where, reason="no-hand")
     # The nearest blob with fingers (thin parts around a palm-sized place); the nearest one if none has.
     _, _, best, (pv, pu, palm_radius, _, thin) = min(blobs, key=lambda b: b[:3])
     blob = labels == best
@@ -655,10 +667,18 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     return HandSegmentation(hand, blob, centre, palm_radius, forearm, z, fingers)
 
 
+#: :func:`segment_hand`: a blob with a place this much wider than the largest palm (metres of inscribed radius)
+#: within 4 cm of its palm-wide place is a wall or the body: a palm is the widest place about it. (From the
+#: corner of a wall's palm-wide band, 4 cm inward reaches 2.8 cm wider.)
+_WIDER_THAN_A_PALM = 0.02
+
+
 def _find_palm(blob, z, f, footprint, palm_radius_range):
-    """(row, col, radius m, finger area m^2, thin-parts mask) of the palm-like place of a blob: a place as wide
-    as a palm with the most thin (finger-like) area within 12 cm; the nearest or widest place alone fails when an
-    arm joins the hand to the body."""
+    """(row, col, radius m, finger area m^2, thin-parts mask, widest m) of the palm-like place of a blob: a place
+    as wide as a palm with the most thin (finger-like) area within 12 cm; the nearest or widest place alone fails
+    when an arm joins the hand to the body. ``widest`` is the largest inscribed radius within 4 cm of it: about the
+    palm's own for a hand, more for a wall or the body, whose palm-wide places are only a band along their edge.
+    (A blob that fills the whole image has no edge at all: every radius is OpenCV's "infinite".)"""
     import cv2
 
     px = f / float(np.median(z[blob]))  # pixels per metre at the blob's depth
@@ -683,9 +703,11 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     pv, pu = np.unravel_index(int(np.argmax(score)), score.shape)
     fingers = float(score[pv, pu])
     rows, cols = np.ogrid[:z.shape[0], :z.shape[1]]
-    local = np.where(palm_like & ((rows - pv) ** 2 + (cols - pu) ** 2 < (0.03 * px) ** 2), dist, 0.0)
+    near = (rows - pv) ** 2 + (cols - pu) ** 2
+    local = np.where(palm_like & (near < (0.03 * px) ** 2), dist, 0.0)
+    widest = float(np.max(np.where(near < (0.04 * px) ** 2, dist, 0.0)))  # a palm is the widest place about it
     pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
-    return int(pv), int(pu), float(dist[pv, pu]), fingers, thin
+    return int(pv), int(pu), float(dist[pv, pu]), fingers, thin, widest
 
 
 def _component_at(mask: np.ndarray, row: int, col: int) -> np.ndarray:
@@ -1165,6 +1187,8 @@ def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str 
         except DepthFrameError as exc:
             log.warning("%s: frame skipped (%s): %s", path, exc.reason, exc)
             image = seg = None
+        except DepthError as exc:  # not the frame's content but the file against the intrinsics: say which file
+            raise DepthError(f"{path}: {exc}") from None
         else:
             log.debug("%s: %d voxels", path, image.n_points)
         out.append((image, seg) if with_segmentation else image)

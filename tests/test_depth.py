@@ -208,7 +208,7 @@ def test_chord_fill_puts_a_fingers_voxels_around_its_axis():
 def test_nearest_blob_and_box():
     v, u = np.mgrid[:INTR.height, :INTR.width]
     near = (u - 200) ** 2 + (v - 240) ** 2 < 60**2
-    far = (u - 480) ** 2 + (v - 240) ** 2 < 60**2
+    far = (u - 480) ** 2 + (v - 240) ** 2 < 35**2  # 6 cm in radius at 0.8 m, as wide as a palm
     depth = np.zeros((INTR.height, INTR.width), np.uint16)
     depth[far] = round(0.8 / INTR.depth_scale)
     depth[near] = round(0.5 / INTR.depth_scale)
@@ -221,6 +221,22 @@ def test_nearest_blob_and_box():
     with pytest.raises(DepthFrameError, match="outside the box") as info:
         segment_hand(depth, INTR, box=[[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
     assert info.value.reason == "outside-box"
+
+
+def test_a_wall_is_not_a_hand(hand):
+    """A blob far wider than a palm about its palm-wide places (a wall, the body) is no hand, whether it fills the
+    image or not; a hand in front of the same wall is found."""
+    from estimation.rig import place_before_camera, render_depth
+
+    wall = np.full((INTR.height, INTR.width), round(3.0 / INTR.depth_scale), np.uint16)
+    for depth in (wall, np.where(np.pad(np.ones((280, 440), bool), ((100, 100), (100, 100))), wall // 3, 0)):
+        with pytest.raises(DepthFrameError, match="wall or the body") as info:
+            segment_hand(depth, INTR)
+        assert info.value.reason == "no-hand"
+    q = place_before_camera(hand, [hand.neutral()])[0]
+    rendered = render_depth(hand, q, INTR)
+    seg = segment_hand(np.where(rendered > 0, rendered, round(0.9 / INTR.depth_scale)).astype(np.uint16), INTR)
+    assert (seg.mask & (rendered > 0)).sum() > 0.9 * (rendered > 0).sum() and not seg.mask[rendered == 0].any()
 
 
 def test_empty_depth_image_and_noise_are_flagged(tmp_path, intrinsics_file):
