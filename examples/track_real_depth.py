@@ -8,7 +8,11 @@ hand's pixels (IoU); then how far each finger's seen surface bends at the PIP ag
 PNG per frame (model over the voxels), the model's image over the hand's pixels and the joint angles over each
 sequence into ``--out`` (default a temporary folder).
 
-    .venv/bin/python examples/track_real_depth.py [--out DIR] [--sequence 20210326-230536]
+    .venv/bin/python examples/track_real_depth.py [--out DIR] [--sequence 20210326-230536] [--urdf OWN.urdf]
+
+``--urdf`` tracks with a hand of one's own proportions, e.g. this subject's shorter fingers::
+
+    .venv/bin/handpose urdf --digit-lengths index=0.85 middle=0.85 ring=0.85 little=0.85 --out sr305.urdf
 """
 
 from __future__ import annotations
@@ -32,25 +36,30 @@ from estimation.depth import (
     visible_points,
 )
 from estimation.figures import CAMERA_VIEW, plot_joint_angles, plot_model_over_voxels, plot_silhouettes
-from handkin import HandModel
+from handkin import HandModel, URDFError
+from handkin.dimensions import FINGERS
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sr305_hand_depth"
 SEQUENCES = {"20210326-230536": "open palm, fingers stretched and apart, turning in the image plane",
              "20210326-231615": "fingers apart but bent"}
-FINGERS = ("index", "middle", "ring", "little")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None, help="folder for the figures (default: a temp folder)")
     parser.add_argument("--sequence", choices=sorted(SEQUENCES), action="append", help="default: both")
+    parser.add_argument("--urdf", type=Path, help="track with the hand of this URDF (default: the adult hand)")
     args = parser.parse_args()
+    try:
+        hand = HandModel(args.urdf) if args.urdf else HandModel()
+    except URDFError as exc:
+        print(f"--urdf: {exc}", file=sys.stderr)
+        return 2
     if not DATA.is_dir():
         print(f"SR305 depth frames not found at {DATA}; nothing to do")
         return 0
     out = args.out or Path(tempfile.mkdtemp(prefix="track_real_depth_"))
     out.mkdir(parents=True, exist_ok=True)
-    hand = HandModel()
     intrinsics = load_intrinsics(DATA / "readme.txt")
     for name in args.sequence or sorted(SEQUENCES):
         folder = DATA / name

@@ -24,12 +24,15 @@ def test_there_are_examples():
     assert {"load_in_pinocchio.py", "load_in_mujoco.py", "sweep_joint_limits.py"} <= {p.name for p in EXAMPLES}
 
 
+def _env() -> dict:
+    return dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=os.pathsep.join(
+        [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
+
+
 @pytest.mark.parametrize("script", EXAMPLES, ids=[p.name for p in EXAMPLES])
 def test_example_runs(script: Path):
-    env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=os.pathsep.join(
-        [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
     try:
-        result = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=env, capture_output=True, text=True,
+        result = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=_env(), capture_output=True, text=True,
                                 timeout=TIMEOUT, check=False)
     except subprocess.TimeoutExpired:
         pytest.fail(f"{script.name} did not finish within {TIMEOUT:.0f} s")
@@ -38,3 +41,12 @@ def test_example_runs(script: Path):
         f"--- stderr (tail)\n{result.stderr[-4000:]}"
     )
     assert result.stdout.strip(), f"{script.name} printed nothing on stdout"
+
+
+def test_track_real_depth_refuses_a_missing_urdf(tmp_path):
+    """``examples/track_real_depth.py --urdf`` tracks with a hand of one's own; a file that is not there is one
+    line on stderr and exit 2, before any data is read."""
+    result = subprocess.run([sys.executable, str(ROOT / "examples" / "track_real_depth.py"), "--urdf",
+                             str(tmp_path / "none.urdf")], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                            timeout=TIMEOUT, check=False)
+    assert result.returncode == 2 and "no such URDF file" in result.stderr, result.stderr
