@@ -194,7 +194,7 @@ def _box(args):
 
 
 def _track_depth(args, hand) -> int:
-    from .depth import POINT_WEIGHT, list_depth_images, load_intrinsics, track_depth_sequence
+    from .depth import MIN_SUPPORT, POINT_WEIGHT, list_depth_images, load_intrinsics, track_depth_sequence
 
     if args.init not in ("auto", "first-truth"):
         raise UsageError("a depth folder is tracked from --init auto (no truth exists for real depth images)")
@@ -215,7 +215,25 @@ def _track_depth(args, hand) -> int:
         print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
               + (f"; frames {no_hand} had no usable hand and kept the previous pose" if no_hand else "")
               + (f"; the fits of frames {failed} failed and kept the previous pose" if failed else ""))
+        unseen = _unseen_segments(hand, track, exclude=no_hand)
+        if unseen:
+            print(f"segments backed by fewer than {MIN_SUPPORT} of the hand's pixels (their poses are the priors', "
+                  "not the data's; extras['support'] in the pose file): "
+                  + "; ".join(f"{name} in frames {frames}" for name, frames in unseen.items()))
     return 1 if kept == track.frames else 0
+
+
+def _unseen_segments(hand, track, *, exclude=()) -> dict[str, list[int]]:
+    """Segment name -> the frames (other than ``exclude``) in which fewer than MIN_SUPPORT pixels back it."""
+    from .depth import MIN_SUPPORT
+
+    support = track.extras["support"]
+    out = {}
+    for j, name in enumerate(hand.segment_names):
+        frames = [k for k in np.flatnonzero(support[:, j] < MIN_SUPPORT).tolist() if k not in exclude]
+        if frames:
+            out[name] = frames
+    return out
 
 
 def cmd_track(args) -> int:

@@ -116,6 +116,7 @@ __all__ = [
     "save_intrinsics",
     "search_digits",
     "segment_hand",
+    "segment_support",
     "silhouette_agreement",
     "surface_bends",
     "surface_distance",
@@ -1285,6 +1286,47 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     return np.abs(nearest_surface(hand, mu, R, points)[3])
 
 
+#: :func:`segment_support`: a visible point within this of the model's surface (metres) supports the segment it
+#: lies nearest to.
+SUPPORT_TOLERANCE = 0.006
+#: :func:`track_depth_sequence` reports a segment as unseen in a frame when fewer of the hand's pixels than this
+#: support it: its pose there is the priors' and its neighbours', not the data's.
+MIN_SUPPORT = 20
+
+
+def segment_support(hand: HandModel, q, points, *, tolerance: float = SUPPORT_TOLERANCE) -> np.ndarray:
+    """How many of the seen points back each segment of a fit: the points nearest to the segment's solids
+    (:func:`nearest_surface`) and within ``tolerance`` of their surface.
+
+    A single view sees one side of the hand; a digit curled behind the palm, the thumb's tip past the real one's
+    (the SR305 subject's shorter thumb) or a finger hidden by another has next to no support, and its fitted pose
+    says what the priors and its neighbours put there, not what the data show. :func:`track_depth_sequence`
+    stores these counts with each frame (``extras["support"]``) and ``handpose track`` names the segments below
+    :data:`MIN_SUPPORT`.
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    points : (N, 3) float, metres
+        The seen surface, camera frame (:func:`visible_points`, one point a pixel).
+    tolerance : float, metres
+
+    Returns
+    -------
+    (16,) int
+        Per segment, in ``hand.segment_names`` order.
+    """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
+    if not (math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be positive finite metres, got {tolerance!r}")
+    mu, R = hand.segment_frames(hand.validate(q))
+    segment, _, _, signed = nearest_surface(hand, mu, R, points)
+    return np.bincount(segment[signed < tolerance], minlength=len(hand.segment_names)).astype(int)
+
+
 #: :func:`surface_bends`: a point within this of a finger's solids is that finger's (metres), and the ends left out
 #: of the two lines: the fingertip's rounded end and the first points, where the palm's pad meets the finger.
 _BEND_TOLERANCE, _BEND_TIP, _BEND_BASE = 0.006, 0.004, 0.003
@@ -1739,7 +1781,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     track : PoseTrack
         One pose per depth image, camera frame. A frame without a usable hand keeps the previous pose (the
         next one at the start) and has ``flags`` bits ``kept-previous`` (16) and ``no-hand`` (32,
-        :data:`DEPTH_FLAG_BITS`).
+        :data:`DEPTH_FLAG_BITS`). ``extras["support"]`` (T, 16) int: per frame and segment, how many of the
+        hand's pixels back the fit there (:func:`segment_support`; 0 in frames without a hand).
     images : list of VoxelImage or None
         The voxel images (None for unusable frames).
     flags : list of set of str
@@ -1827,6 +1870,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         if progress is not None:
             progress(n)
     frames = [hand.segment_frames(q) for q in qs]
+    support = np.array([segment_support(hand, q, visible_points(pairs[k][1], intrinsics)) for q, k in zip(qs, good,
+                                                                                                        strict=True)])
     track = PoseTrack(
         q=np.array(qs), joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
         positions=np.array([p for p, _ in frames]), rotations=np.array([r for _, r in frames]),
@@ -1850,5 +1895,6 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         log_likelihood=per_frame(track.log_likelihood), iterations=per_frame(track.iterations),
         constraint_residual=per_frame(track.constraint_residual), seconds=per_frame(track.seconds),
         flags=bits.astype(int), converged=np.where(missing, False, per_frame(track.converged)),
+        extras={"support": np.where(missing[:, None], 0, support[index])},
     )
     return full, images, flags

@@ -3,8 +3,10 @@
 Runs on ``../shared/data/sr305_hand_depth`` (beside the repository); exits 0 with a message when it is absent.
 Prints per frame the palm's in-plane roll, the main joint angles (degrees), the mean distance (mm) from the
 real surface points to the fitted model's solids and, the other way round, how well the model's image covers the
-hand's pixels (IoU); then how far each finger's seen surface bends at the PIP against the model's at the fit
-(``estimation.depth.surface_bends``, about 1.2 times the PIP flexion; the fitted angles do not enter it). Writes a
+hand's pixels (IoU), and the segments that fewer than 20 of the hand's pixels back ("unseen",
+``estimation.depth.segment_support``: their poses are the priors'); then how far each finger's seen surface
+bends at the PIP against the model's at the fit (``estimation.depth.surface_bends``, about 1.2 times the PIP
+flexion; the fitted angles do not enter it). Writes a
 PNG per frame (model over the voxels), the model's image over the hand's pixels and the joint angles over each
 sequence into ``--out`` (default a temporary folder).
 
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from estimation.depth import (
+    MIN_SUPPORT,
     load_depth_sequence,
     load_intrinsics,
     model_surface_bends,
@@ -82,8 +85,10 @@ def main() -> int:
                 model = model_surface_bends(hand, q, intrinsics)
                 bends = "\n       surface bend at the PIP, seen/model: " + "  ".join(
                     f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS)
+            unseen = [n for n, c in zip(hand.segment_names, track.extras["support"][k], strict=True) if c < MIN_SUPPORT]
+            unseen = f"  unseen: {', '.join(unseen)}" if unseen else ""
             print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
-                  f"{','.join(sorted(flags[k]))}{bends}")
+                  f"{','.join(sorted(flags[k]))}{unseen}{bends}")
             plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=CAMERA_VIEW,
                                    title=f"{name} frame {k}: model over the real voxels")
         plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")

@@ -182,7 +182,7 @@ def test_track_depth_folder_needs_intrinsics(tmp_path, capsys):
 
 
 @pytest.mark.skipif(not DEPTH.is_dir(), reason=f"real depth data not found at {DEPTH}")
-def test_track_real_depth_from_the_command_line(tmp_path):
+def test_track_real_depth_from_the_command_line(tmp_path, capsys):
     import shutil
 
     folder = tmp_path / "open"
@@ -191,8 +191,14 @@ def test_track_real_depth_from_the_command_line(tmp_path):
         shutil.copy(DEPTH / "20210326-230536" / name, folder / name)
     out = tmp_path / "depth.npz"
     assert main(["track", str(folder), "--intrinsics", str(DEPTH / "readme.txt"), "--init", "auto",
-                 "--out", str(out), "--quiet"]) == 0
-    assert load_poses(out).q.shape == (2, 28)
+                 "--out", str(out)]) == 0
+    track = load_poses(out)
+    assert track.q.shape == (2, 28)
+    # the fit's segments that the hand's pixels do not back are named: here the thumb's and index's tips, which
+    # reach past this subject's (measured: thumb_distal 20 and 0 pixels, index_distal 14 and 0 in these frames)
+    assert "segments backed by fewer than 20" in capsys.readouterr().out
+    support = track.extras["support"]
+    assert support.shape == (2, 16) and support[:, HandModel().segment_index("palm")].min() > 1000
 
 
 @pytest.fixture(scope="module")

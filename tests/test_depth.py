@@ -33,6 +33,7 @@ from estimation.depth import (
     palm_roll,
     save_intrinsics,
     segment_hand,
+    segment_support,
     silhouette_agreement,
     surface_bends,
     surface_distance,
@@ -317,12 +318,43 @@ def test_synthetic_depth_tracking_against_ground_truth(hand, tmp_path):
     write_depth_sequence(hand, truth, INTR, tmp_path, noise=0.001)
     track, _, flags = track_depth_sequence(tmp_path, INTR, hand=hand)
     acc = evaluate_tracks(track, truth_track(hand, truth))
+    support = track.extras["support"]  # the hand's pixels backing each segment of the fit
     print(f"\nsynthetic depth, wave: {acc.rms_geodesic_deg:.2f} deg geodesic, {acc.rms_distance_mm:.2f} mm, "
-          f"{acc.lost_frames} of {len(truth)} lost")
+          f"{acc.lost_frames} of {len(truth)} lost; least support per segment {support.min(axis=0).tolist()}")
+    assert support.shape == (len(truth), 16) and support.dtype.kind == "i"
+    assert support.min() >= 20  # measured at least 61 pixels a segment: the palm faces the camera
     assert not any(f & {"kept-previous", "no-hand"} for f in flags), flags
     assert acc.lost_frames == 0
     assert acc.rms_distance_mm < 5.0  # measured 1.6 mm (2.9 with the constant 16 mm fill, no view)
     assert acc.rms_geodesic_deg < 8.0  # measured 5.1 deg (4.4 with the MCP joints half as far toward the back)
+
+
+def test_segment_support_counts_the_points_that_back_each_segment(hand):
+    """``segment_support``: at the rendered hand's true pose every segment has the seen pixels' backing; with the
+    index finger's pixels gone, its three segments have none; a fit an index length too far along the finger
+    leaves the tips without support."""
+    from estimation.depth import MIN_SUPPORT
+    from estimation.rig import place_before_camera, render_depth
+
+    q = place_before_camera(hand, [hand.neutral()])[0]
+    points = backproject(render_depth(hand, q, INTR), INTR)
+    support = segment_support(hand, q, points)
+    assert support.shape == (16,) and support.sum() <= len(points)
+    assert support.min() >= MIN_SUPPORT, dict(zip(hand.segment_names, support.tolist(), strict=True))
+    index = [hand.segment_index(f"index_{p}") for p in ("proximal", "middle", "distal")]
+    mu, R = hand.segment_frames(q)
+    nearest = nearest_surface(hand, mu, R, points)[0]
+    without = segment_support(hand, q, points[~np.isin(nearest, index)])
+    assert without[index].max() == 0 and (np.delete(without, index) == np.delete(support, index)).all()
+    moved = q.copy()  # the whole hand 3 cm toward the fingertips: the distal segments hang past the real ones
+    moved[:3] += 0.03 * hand.link_placements(q)["palm"][1][:, 0]  # the palm link's x is distal
+    past = segment_support(hand, moved, points)
+    distal = [hand.segment_index(f"{f}_distal") for f in ("index", "middle", "ring", "little")]
+    assert past[distal].max() < MIN_SUPPORT <= support[distal].min()
+    with pytest.raises(ValueError, match="points must be"):
+        segment_support(hand, q, points[:, :2])
+    with pytest.raises(ValueError, match="tolerance"):
+        segment_support(hand, q, points, tolerance=0.0)
 
 
 def test_initialisation_screens_candidates_without_losing_the_pose(hand):
