@@ -154,12 +154,15 @@ def _digit_factors(items) -> dict[str, float]:
     return factors
 
 
-def _urdf_hand(path: Path):
-    """The hand of a URDF file of one's own (``--urdf``), its problems as one line."""
+def _urdf_hand(args):
+    """The hand of ``--urdf``, a URDF file of one's own, which ``--side`` and ``--scale`` must not contradict; its
+    problems as one line."""
     from handkin import HandModel, URDFError
 
+    if args.side is not None or args.scale is not None:
+        raise UsageError("--urdf gives the hand: leave out --side and --scale")
     try:
-        return HandModel(path)
+        return HandModel(args.urdf)
     except URDFError as exc:
         raise UsageError(f"--urdf: {exc}") from None
 
@@ -170,9 +173,7 @@ def _hand(args):
     from handkin import DimensionError, HandModel
 
     if getattr(args, "urdf", None) is not None:
-        if args.side is not None or args.scale is not None:
-            raise UsageError("--urdf gives the hand: leave out --side and --scale")
-        return _urdf_hand(args.urdf)
+        return _urdf_hand(args)
     args.side, args.scale = args.side or "right", 1.0 if args.scale is None else args.scale
     try:
         return HandModel.adult(side=args.side, scale=args.scale)  # argparse has checked the side
@@ -349,12 +350,10 @@ def cmd_plot(args) -> int:
     from .figures import CAMERA_VIEW, make_report_figures
 
     track = load_poses(args.poses)
-    if args.urdf is not None and (args.side is not None or args.scale is not None):
-        raise UsageError("--urdf gives the hand: leave out --side and --scale")
     try:  # the hand the poses were made with: read back from the file (checked against --side / --scale if
         # given), or the --urdf one, checked against the file
         if args.urdf is not None:
-            hand = _urdf_hand(args.urdf)
+            hand = _urdf_hand(args)
             hand.check_track(track)
         else:
             hand = HandModel.for_track(track, side=args.side, scale=args.scale)

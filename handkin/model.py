@@ -220,15 +220,12 @@ class HandModel:
         if tuple(str(n) for n in track.joint_names) != tuple(hands["right"].joint_names):
             raise HandMismatchError("the pose file's joint names are not the adult hand's: it was made with "
                                     "another hand model")
-        frames = np.unique(np.linspace(0, track.frames - 1, min(track.frames, 5)).round().astype(int))
-        refine = np.asarray(track.extras.get("scale", np.ones(track.frames)), float)
         fits = {}
         for s, hand in hands.items():
-            d = np.array([hand.segment_frames(track.q[t])[0] - track.q[t, :3] for t in frames])
-            p = track.positions[frames] - track.q[frames, None, :3]
+            d, p, refine = hand._centroids_of(track)
             k = np.sum(d * p, axis=(1, 2)) / np.sum(d * d, axis=(1, 2))  # least-squares scale per frame
             off = np.linalg.norm(p - k[:, None, None] * d, axis=2).max()
-            fits[s] = (float(off), k / refine[frames])
+            fits[s] = (float(off), k / refine)
         found = min(fits, key=lambda s: fits[s][0])
         off, sizes = fits[found]
         if off > tol or np.ptp(sizes) > 1e-3 * np.median(sizes):
@@ -263,14 +260,20 @@ class HandModel:
         if tuple(str(n) for n in track.joint_names) != tuple(self.joint_names):
             raise HandMismatchError("the pose file's joint names are not this hand's: it was made with another "
                                     "hand model")
-        frames = np.unique(np.linspace(0, track.frames - 1, min(track.frames, 5)).round().astype(int))
-        refine = np.asarray(track.extras.get("scale", np.ones(track.frames)), float)
-        d = np.array([self.segment_frames(track.q[t])[0] - track.q[t, :3] for t in frames])
-        p = track.positions[frames] - track.q[frames, None, :3]
-        off = float(np.linalg.norm(p - refine[frames, None, None] * d, axis=2).max())
+        d, p, refine = self._centroids_of(track)
+        off = float(np.linalg.norm(p - refine[:, None, None] * d, axis=2).max())
         if off > tol:
             raise HandMismatchError(f"the pose file was not made with this hand: its components lie up to "
                                     f"{off * 1e3:.1f} mm from where this hand puts them")
+
+    def _centroids_of(self, track) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """On up to 5 frames of a pose file, spread over it: where this hand puts the component centroids about
+        the palm's origin ``q[:3]`` at the stored q, where the file has them, (F, 16, 3) each, and the file's
+        per-frame size refinement ``extras["scale"]`` (F,) (ones without one)."""
+        frames = np.unique(np.linspace(0, track.frames - 1, min(track.frames, 5)).round().astype(int))
+        refine = np.asarray(track.extras.get("scale", np.ones(track.frames)), float)[frames]
+        d = np.array([self.segment_frames(track.q[t])[0] - track.q[t, :3] for t in frames])
+        return d, track.positions[frames] - track.q[frames, None, :3], refine
 
     @property
     def nq(self) -> int:
