@@ -63,6 +63,7 @@ _TRIAD_COLOURS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z
 _PARENT_AXIS_COLOUR = "#7b2cbf"  # q_ij, fixed in the parent segment
 _CHILD_AXIS_COLOUR = "#ff8c00"  # q_ji, fixed in the child segment
 _SKIN = (0.85, 0.65, 0.55)
+_UNSEEN = (0.85, 0.15, 0.1)  # a segment no data back (estimation.depth.segment_support)
 _VOXEL_FACE = (0.35, 0.55, 0.85, 0.10)
 _VOXEL_EDGE = (0.20, 0.35, 0.60, 0.35)
 _DEFAULT_VIEW = (28.0, -62.0)
@@ -177,8 +178,9 @@ def _skeleton(hand: HandModel, placements: dict) -> list[np.ndarray]:
 
 
 def _draw_model(ax: Axes, hand: HandModel, q: np.ndarray, image: VoxelImage | None, *, max_voxels: int,
-                ellipsoids: bool, scale: float = 1.0) -> np.ndarray:
-    """Draw fig. 3 into a 3D axes; returns the (M, 3) millimetre points that bound the drawing."""
+                ellipsoids: bool, scale: float = 1.0, unseen: Sequence[int] = ()) -> np.ndarray:
+    """Draw fig. 3 into a 3D axes; returns the (M, 3) millimetre points that bound the drawing. The segments
+    ``unseen`` get red ellipsoids and centroids."""
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
     ax.computed_zorder = False  # draw in this order: voxels, ellipsoids, skeleton, triads, joint axes
@@ -204,7 +206,8 @@ def _draw_model(ax: Axes, hand: HandModel, q: np.ndarray, image: VoxelImage | No
         for s in range(len(mu)):
             radii = 2.0 * np.sqrt(hand.component_variances[s])
             surface = (mu[s] + np.einsum("ij,uvj->uvi", R[s], sphere * radii)) * _MM
-            ax.plot_surface(surface[..., 0], surface[..., 1], surface[..., 2], color=_SKIN, alpha=0.18,
+            ax.plot_surface(surface[..., 0], surface[..., 1], surface[..., 2],
+                            color=_UNSEEN if s in unseen else _SKIN, alpha=0.35 if s in unseen else 0.18,
                             linewidth=0, shade=False, zorder=2)
 
     skeleton = _skeleton(hand, placements)
@@ -225,6 +228,9 @@ def _draw_model(ax: Axes, hand: HandModel, q: np.ndarray, image: VoxelImage | No
         ax.add_collection3d(Line3DCollection(triads[axis], colors=_TRIAD_COLOURS[axis], linewidths=2.0 * scale,
                                              zorder=4))
     ax.scatter(*(mu * _MM).T, s=6 * scale, color="k", depthshade=False, zorder=4)
+    if len(unseen):
+        ax.scatter(*(mu[list(unseen)] * _MM).T, s=40 * scale, color=_UNSEEN, marker="x", depthshade=False,
+                   zorder=5)
 
     # Joint axes through the joint centres.
     parent_axes, child_axes, balls = [], [], []
@@ -266,7 +272,7 @@ def _frame_axes(ax: Axes, points_mm: np.ndarray, *, view: tuple[float, float], l
         ax.tick_params(labelsize=5, pad=-2)
 
 
-def _legend_3d(ax: Axes) -> None:
+def _legend_3d(ax: Axes, unseen: bool = False) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -276,6 +282,8 @@ def _legend_3d(ax: Axes) -> None:
                 Line2D([], [], color=_CHILD_AXIS_COLOUR, lw=1.2, label="joint axis $q_{ji}$ (child)"),
                 Line2D([], [], color="0.15", lw=1.6, label="skeleton"),
                 Patch(facecolor=_VOXEL_FACE, edgecolor=_VOXEL_EDGE, label="voxels")]
+    if unseen:
+        handles.append(Line2D([], [], color=_UNSEEN, marker="x", lw=0, label="no data behind it"))
     ax.legend(handles=handles, loc="upper left", fontsize=6, frameon=False)
 
 
@@ -286,7 +294,8 @@ def plot_model_over_voxels(hand: HandModel, q, voxels: VoxelImage | None = None,
                            path: str | os.PathLike | None = None, dpi: float = 100.0,
                            size: tuple[float, float] = (6.0, 6.0), title: str | None = None,
                            max_voxels: int = 4000, ellipsoids: bool = True,
-                           view: tuple[float, float] = _DEFAULT_VIEW, legend: bool = True) -> Figure:
+                           view: tuple[float, float] = _DEFAULT_VIEW, legend: bool = True,
+                           unseen: Sequence[str] = ()) -> Figure:
     """The paper's fig. 3: the hand model at pose q over a voxel image.
 
     Parameters
@@ -312,6 +321,8 @@ def plot_model_over_voxels(hand: HandModel, q, voxels: VoxelImage | None = None,
         Draw each Gaussian component as a faint ellipsoid at two standard deviations.
     view : (elevation, azimuth), degrees
     legend : bool
+    unseen : sequence of str
+        Segments that no data back at this pose (:func:`estimation.depth.segment_support`), drawn in red.
 
     Returns
     -------
@@ -323,8 +334,11 @@ def plot_model_over_voxels(hand: HandModel, q, voxels: VoxelImage | None = None,
         q is malformed.
     TypeError
         ``voxels`` is not a VoxelImage.
+    UnknownJointError
+        ``unseen`` names a segment the hand does not have.
     """
     q = hand.validate(q)
+    unseen_ids = [hand.segment_index(name) for name in unseen]
     image = _voxels_of(voxels)
     if int(max_voxels) < 1:
         raise ValueError(f"max_voxels must be a positive int, got {max_voxels!r}")
@@ -336,10 +350,10 @@ def plot_model_over_voxels(hand: HandModel, q, voxels: VoxelImage | None = None,
         if getattr(ax, "name", None) != "3d":
             raise TypeError("ax must be a 3D axes (projection='3d')")
         fig = ax.figure
-    bounds = _draw_model(ax, hand, q, image, max_voxels=int(max_voxels), ellipsoids=ellipsoids)
+    bounds = _draw_model(ax, hand, q, image, max_voxels=int(max_voxels), ellipsoids=ellipsoids, unseen=unseen_ids)
     _frame_axes(ax, bounds, view=view)
     if legend:
-        _legend_3d(ax)
+        _legend_3d(ax, unseen=bool(unseen_ids))
     if title is not None:
         ax.set_title(title, fontsize=9)
     _save(fig, path)
@@ -654,6 +668,18 @@ def _component_frames(hand: HandModel, track, qs: np.ndarray) -> tuple[np.ndarra
     return np.array([p for p, _ in frames]), np.array([r for _, r in frames])
 
 
+def _unseen(hand: HandModel, track, frames: int) -> list[list[str]]:
+    """Per frame, the segments a depth track's ``extras["support"]`` has below
+    :data:`estimation.depth.MIN_SUPPORT` (none without it, or in a frame without a hand, where all are 0)."""
+    from .depth import MIN_SUPPORT
+
+    support = getattr(track, "extras", {}).get("support")
+    if support is None or np.shape(support) != (frames, len(hand.segment_names)):
+        return [[] for _ in range(frames)]
+    return [[] if not row.any() else [n for n, c in zip(hand.segment_names, row, strict=True) if c < MIN_SUPPORT]
+            for row in np.asarray(support)]
+
+
 def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, truth=None, sequence=None,
                         frame: int | None = None, dpi: float = 100.0, every_frame: bool = False,
                         view: tuple[float, float] | None = None) -> dict[str, Path]:
@@ -676,7 +702,8 @@ def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, t
     dpi : float
     every_frame : bool
         Also draw the model over its voxels for every frame (the paper's fig. 9 on real data), as
-        ``frames/frame_0000.png`` ...
+        ``frames/frame_0000.png`` ... A depth track's segments that its data do not back (``extras["support"]``,
+        :func:`estimation.depth.segment_support`) are drawn in red in these and fig. 3.
     view : (elevation, azimuth), degrees, optional
         Of the 3D figures (default the figures' oblique view); :data:`CAMERA_VIEW` for camera-frame poses from
         depth images.
@@ -711,7 +738,8 @@ def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, t
 
     paths["fig3"] = out / "fig3.png"
     voxels = None if sequence is None else sequence[frame]
-    plot_model_over_voxels(hand, qs[frame], voxels, path=paths["fig3"], dpi=dpi, view=view,
+    unseen = _unseen(hand, track, t_count)
+    plot_model_over_voxels(hand, qs[frame], voxels, path=paths["fig3"], dpi=dpi, view=view, unseen=unseen[frame],
                            title=f"estimate at frame {frame}" + ("" if voxels is None else " over its voxels"))
     paths["fig6_progression"] = out / "fig6_progression.png"
     plot_progression(hand, qs, sequence, path=paths["fig6_progression"], dpi=dpi, view=view,
@@ -722,7 +750,7 @@ def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, t
             voxels = None if sequence is None else sequence[t]
             key = f"frame_{t:04d}"
             paths[key] = out / "frames" / f"{key}.png"
-            plot_model_over_voxels(hand, qs[t], voxels, path=paths[key], dpi=dpi, view=view,
+            plot_model_over_voxels(hand, qs[t], voxels, path=paths[key], dpi=dpi, view=view, unseen=unseen[t],
                                    title=f"frame {t}" + (": no usable voxels" if voxels is None else ""))
     if true_qs is not None:
         est_p, est_r = _component_frames(hand, track, qs)

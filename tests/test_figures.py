@@ -246,6 +246,35 @@ def test_make_report_figures(hand, truth_qs, estimate_qs, images, tmp_path):
     _check_png(paths["joint_angles"], (9.0, 9.0))
 
 
+def test_unseen_segments_are_drawn_in_red(hand, truth_qs, images, tmp_path):
+    """Segments no data back (a depth track's ``extras["support"]``) are marked: red ellipsoids and centroids, and
+    a legend entry; make_report_figures takes them from the track."""
+    from matplotlib.colors import to_rgba
+
+    def red_surfaces(fig):
+        return sum(1 for c in fig.axes[0].collections if hasattr(c, "get_facecolor") and len(c.get_facecolor())
+                   and np.allclose(c.get_facecolor()[0][:3], to_rgba((0.85, 0.15, 0.1))[:3]))
+
+    plain = plot_model_over_voxels(hand, truth_qs[4], images[4], dpi=DPI)
+    marked = plot_model_over_voxels(hand, truth_qs[4], images[4], dpi=DPI,
+                                    unseen=["thumb_distal", "index_distal"])
+    assert red_surfaces(plain) == 0 and red_surfaces(marked) >= 3  # two ellipsoids and the centroids' crosses
+    assert "no data behind it" in [t.get_text() for t in marked.axes[0].get_legend().get_texts()]
+    with pytest.raises(handkin.UnknownJointError):
+        plot_model_over_voxels(hand, truth_qs[4], unseen=["sixth_finger"])
+    track = _track(hand, truth_qs[:3])
+    support = np.full((3, 16), 100)
+    support[1, hand.segment_index("ring_distal")] = 3
+    object.__setattr__(track, "extras", {"support": support})
+    from estimation.figures import _unseen
+
+    assert _unseen(hand, track, 3) == [[], ["ring_distal"], []]  # what make_report_figures marks, frame by frame
+    assert _unseen(hand, truth_qs[:3], 3) == [[], [], []]  # bare poses carry no support
+    paths = make_report_figures(hand, track, tmp_path, dpi=DPI, every_frame=True)
+    assert {"frame_0000", "frame_0001", "frame_0002"} <= set(paths)
+    assert paths["frame_0001"].stat().st_size > 0
+
+
 def test_make_report_figures_without_truth(hand, estimate_qs, tmp_path):
     paths = make_report_figures(hand, estimate_qs, tmp_path, dpi=DPI, frame=1)
     assert set(paths) == {"fig3", "fig6_progression", "joint_angles"}
