@@ -85,11 +85,12 @@ def main() -> int:
                 model = model_surface_bends(hand, q, intrinsics)
                 bends = "\n       surface bend at the PIP, seen/model: " + "  ".join(
                     f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS)
-            unseen = [n for n, c in zip(hand.segment_names, track.extras["support"][k], strict=True) if c < MIN_SUPPORT]
-            unseen = f"  unseen: {', '.join(unseen)}" if unseen else ""
+            support = track.extras["support"][k]  # all 0 in a frame without a hand
+            unseen = [n for n, c in zip(hand.segment_names, support, strict=True) if support.any() and c < MIN_SUPPORT]
+            listed = f"  unseen: {', '.join(unseen)}" if unseen else ""
             print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
-                  f"{','.join(sorted(flags[k]))}{unseen}{bends}")
-            plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=CAMERA_VIEW,
+                  f"{','.join(sorted(flags[k]))}{listed}{bends}")
+            plot_model_over_voxels(hand, q, image, path=out / f"{name}_{k:02d}.png", view=CAMERA_VIEW, unseen=unseen,
                                    title=f"{name} frame {k}: model over the real voxels")
         plot_joint_angles(hand, track, path=out / f"{name}_joint_angles.png", title=f"{name}: joint angles")
         if agreements:
