@@ -6,7 +6,10 @@ one depth camera (:func:`estimation.rig.render_depth`, SR305 intrinsics, 1 mm no
 back of the hand toward the camera, turning in the image plane) and tracked by
 :func:`estimation.depth.track_depth_sequence` from ``--init auto`` (its defaults: digit search on), without and
 with the camera's free space and silhouette (``free_space``). Every ``--step``-th frame of each sequence is used
-(the SR305 data are 20 raw frames apart).
+(the SR305 data are 20 raw frames apart). The last columns split the segment-frames by their support
+(:func:`estimation.depth.segment_support`, fewer than 20 of the hand's pixels = unseen): how many are unseen,
+their centroids' RMS distance from the truth against the seen ones', and how many of those more than 10 mm off
+are unseen.
 
 Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10] [--views off]``. Prints
 figures; asserts nothing.
@@ -22,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.depth import SR305_INTRINSICS, track_depth_sequence
+from estimation.depth import MIN_SUPPORT, SR305_INTRINSICS, track_depth_sequence
 from estimation.metrics import evaluate_tracks, wrap_degrees
 from estimation.rig import place_before_camera, write_depth_sequence
 from handkin import HandModel
@@ -50,13 +53,23 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
             track, _, flags = track_depth_sequence(Path(tmp), SR305_INTRINSICS, hand=model, free_space=free_space,
                                                     redetect=redetect, **extra)
         seconds = time.perf_counter() - t0
-    acc = evaluate_tracks(track, truth_track(hand, truth))
+    true_track = truth_track(hand, truth)
+    acc = evaluate_tracks(track, true_track)
+    # the segments the data do not back (segment_support) against the others: how far each is off
+    unseen = track.extras["support"] < MIN_SUPPORT
+    off = 1e3 * np.linalg.norm(track.positions - true_track.positions, axis=2)
     flex = [f"{f}_{j}_flexion" for f in FINGERS for j in ("mcp", "pip", "dip")]
     idx = [hand.joint_index(n) for n in flex]
     joint_err = wrap_degrees(np.degrees(track.q[:, idx] - truth[:, idx]))
     return {"geo": acc.rms_geodesic_deg, "mm": acc.rms_distance_mm, "lost": acc.lost_frames, "frames": len(truth),
             "flex_rms": float(np.sqrt(np.mean(joint_err**2))), "flex_max": float(np.abs(joint_err).max()),
-            "s_per_frame": seconds / len(truth), "flagged": sum(bool(f) for f in flags)}
+            "s_per_frame": seconds / len(truth), "flagged": sum(bool(f) for f in flags),
+            "unseen": int(unseen.sum()), "unseen_mm": _rms(off[unseen]), "seen_mm": _rms(off[~unseen]),
+            "far_unseen": int(np.sum(unseen & (off > 10.0))), "far": int(np.sum(off > 10.0))}
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
 
 
 def main() -> None:
@@ -83,7 +96,8 @@ def main() -> None:
     hand = HandModel.adult(scale=args.hand_scale)
     model = hand if args.model_scale is None else HandModel.adult(scale=args.model_scale)
     print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'points':>6s} {'geo deg':>8s} {'mm':>6s} "
-          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'s/frame':>8s}")
+          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'s/frame':>8s}   unseen segments: n, RMS mm (seen), "
+          f"of those >10 mm off")
     for name in args.sequences:
         for palm in (facing == "palm" for facing in args.facings):
             for free_space, redetect, weight in ((v == "on", policy, w) for v in args.views for policy in args.redetect
@@ -94,7 +108,9 @@ def main() -> None:
                 print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} {redetect:10s} "
                       f"{shown:>6s} "
                       f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
-                      f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {r['s_per_frame']:8.2f}", flush=True)
+                      f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {r['s_per_frame']:8.2f}   "
+                      f"{r['unseen']:3d}, {r['unseen_mm']:5.1f} ({r['seen_mm']:4.1f}), {r['far_unseen']} of {r['far']}",
+                      flush=True)
 
 
 if __name__ == "__main__":

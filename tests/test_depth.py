@@ -357,6 +357,31 @@ def test_segment_support_counts_the_points_that_back_each_segment(hand):
         segment_support(hand, q, points, tolerance=0.0)
 
 
+def test_unseen_segments_are_the_ones_to_distrust(hand, tmp_path):
+    """The back of a folded hand toward the camera hides the fingertips: the track says so (``extras["support"]``),
+    and the segments it says no data back are those far from the truth (``bench/bench_depth.py --views on`` gives
+    the whole table)."""
+    from estimation.depth import MIN_SUPPORT
+    from estimation.rig import place_before_camera, write_depth_sequence
+    from handkin.sequences import make_sequence
+    from handkin.synth import truth_track
+
+    truth = place_before_camera(hand, make_sequence("fold", hand)[80:130:10], roll_step=10.0,
+                                palm_toward_camera=False)
+    write_depth_sequence(hand, truth, INTR, tmp_path, noise=0.001)
+    track, _, _ = track_depth_sequence(tmp_path, INTR, hand=hand)
+    off = 1e3 * np.linalg.norm(track.positions - truth_track(hand, truth).positions, axis=2)
+    unseen = track.extras["support"] < MIN_SUPPORT
+    rms = np.sqrt(np.mean(off[unseen] ** 2)), np.sqrt(np.mean(off[~unseen] ** 2))
+    print(f"\nback of a folded hand: {unseen.sum()} unseen segment-frames of {unseen.size}, RMS {rms[0]:.1f} mm "
+          f"against {rms[1]:.1f} for the seen ones; {np.sum(unseen & (off > 10))} of the {np.sum(off > 10)} over "
+          "10 mm off")
+    distal = [hand.segment_index(f"{f}_distal") for f in ("index", "middle", "ring", "little")]
+    assert unseen[:, distal].mean() > 0.75  # the fingertips curled under (measured: all 20)
+    assert rms[0] > 1.5 * rms[1]  # measured 16.5 against 8.4 mm
+    assert np.sum(unseen & (off > 10)) >= 0.4 * np.sum(off > 10)  # measured 15 of 28
+
+
 def test_initialisation_screens_candidates_without_losing_the_pose(hand):
     """``initial_pose_from_depth`` fits only its 3 best candidates (after 5 iterations each) to the end: on a
     rendered frame it finds the pose as well as fitting every candidate to the end."""
