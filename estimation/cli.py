@@ -89,23 +89,57 @@ def _write_json(path: Path, data: dict) -> None:
 
 def cmd_urdf(args) -> int:
     from handkin import DimensionError, HandDimensions, build_description, write_urdf
+    from handkin.dimensions import FINGERS
     from handkin.urdf import urdf_string
 
+    given = _digit_factors(args.digit_lengths) if args.digit_lengths else {}
     try:
         dims = HandDimensions.adult(side=args.side, scale=args.scale)
-        if args.digit_lengths:
-            dims = dims.with_digit_lengths(_digit_factors(args.digit_lengths))
+        if given:
+            dims = dims.with_digit_lengths(given)
     except DimensionError as exc:
         raise UsageError(str(exc)) from None
+    if args.fit_fingers is not None:
+        dims, best = _fit_fingers(args, dims, given)
+        given.update({f: best for f in FINGERS})
+    elif args.intrinsics is not None or args.box is not None or args.factors is not None:
+        raise UsageError("--intrinsics, --factors and --box go with --fit-fingers DEPTH_DIR")
     description = build_description(dims)
     if args.out is None:
         sys.stdout.write(urdf_string(description))
     else:
         write_urdf(description, args.out)
         if not args.quiet:
-            digits = f"; digit lengths {' '.join(args.digit_lengths)}" if args.digit_lengths else ""
+            digits = f"; digit lengths {' '.join(f'{d}={k:g}' for d, k in given.items())}" if given else ""
             print(f"wrote {args.out} ({args.side} hand, scale {args.scale}{digits})")
     return 0
+
+
+def _fit_fingers(args, dims, given: dict):
+    """``--fit-fingers DEPTH_DIR``: the fingers' length factor that best fits those frames
+    (:func:`estimation.depth.fit_finger_lengths`); returns the hand's dimensions with it, and the factor. The
+    scores go to standard error, so that the URDF alone goes to standard output."""
+    from handkin.dimensions import FINGERS
+
+    from .depth import fit_finger_lengths, load_intrinsics
+
+    named = [f for f in FINGERS if f in given]
+    if named:
+        raise UsageError(f"--fit-fingers sets the fingers' lengths: leave {', '.join(named)} out of --digit-lengths")
+    if args.intrinsics is None:
+        raise UsageError("--fit-fingers DEPTH_DIR needs --intrinsics FILE")
+    box = _box(args)
+    intrinsics = load_intrinsics(args.intrinsics)
+
+    def report(factor, score):
+        if not args.quiet:
+            print(f"fingers {factor:g} times the adult's: median IoU {score:.3f}", file=sys.stderr, flush=True)
+
+    factors = {} if args.factors is None else {"factors": args.factors}
+    best, _ = fit_finger_lengths(args.fit_fingers, intrinsics, dimensions=dims, box=box, progress=report, **factors)
+    if not args.quiet:
+        print(f"best fit: fingers {best:g} times the adult's", file=sys.stderr)
+    return dims.with_digit_lengths({f: best for f in FINGERS}), best
 
 
 def cmd_synth(args) -> int:
@@ -443,6 +477,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--digit-lengths", nargs="+", metavar="DIGIT=FACTOR",
                    help="lengthen or shorten digits' phalanges, the palm kept (e.g. ring=0.9 little=0.85; digits "
                         "thumb, index, middle, ring, little)")
+    s.add_argument("--fit-fingers", type=Path, metavar="DEPTH_DIR",
+                   help="fit the four fingers' length to these depth images of the hand (with --intrinsics; an open "
+                        "hand, fingers apart, shows it best): each factor 0.75-1.15 tracked and scored, about a "
+                        "minute for 8 frames")
+    s.add_argument("--intrinsics", type=Path, help="camera intrinsics of --fit-fingers (JSON, or the SR305 readme)")
+    s.add_argument("--factors", type=float, nargs="+", help="--fit-fingers: the factors to try (default 0.75 to "
+                   "1.15 in steps of 0.05)")
+    s.add_argument("--box", **BOX_ARGUMENT)
     s.add_argument("--out", type=Path, help="output file (default: standard output)")
     s.set_defaults(func=cmd_urdf)
 

@@ -81,7 +81,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handkin.dimensions import FINGERS
+from handkin.dimensions import FINGERS, HandDimensions
 from handkin.io import PoseTrack, VoxelImage
 from handkin.model import HandModel
 from handkin.rotations import orthonormal_complement
@@ -103,6 +103,7 @@ __all__ = [
     "chord_thickness",
     "depth_ecm",
     "depth_to_voxels",
+    "fit_finger_lengths",
     "initial_pose_from_depth",
     "list_depth_images",
     "load_depth_sequence",
@@ -1898,3 +1899,79 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         extras={"support": np.where(missing[:, None], 0, support[index])},
     )
     return full, images, flags
+
+
+#: :func:`fit_finger_lengths`: the factors tried on the four fingers' phalanges, against the adult hand's.
+FINGER_LENGTH_FACTORS = (0.75, 0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15)
+
+
+def fit_finger_lengths(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
+                       dimensions: HandDimensions | None = None, factors=FINGER_LENGTH_FACTORS, box=None,
+                       progress=None) -> tuple[float, dict[float, float]]:
+    """How long this hand's fingers are against the model's: the factor on the four fingers' phalanges whose fits
+    best cover the hand's pixels.
+
+    The folder is tracked (:func:`track_depth_sequence`, its defaults) once per factor, with
+    ``dimensions.with_digit_lengths`` of that factor on every finger, and each track scored by the median over its
+    frames of the model's image against the hand's pixels (:func:`silhouette_agreement`'s IoU). A model whose
+    fingers are too long hangs past the fingertips; one whose fingers are too short leaves them bare. The points'
+    distance to the model cannot judge this (fingertips left bare cost it little), nor can one fit: the fit slides
+    the hand along its fingers. An open hand with the fingers apart shows their lengths best. A grid search, since
+    each score is a whole track; written here because it is this estimator's own calibration.
+
+    On rendered hands (palm toward the camera, every 25th frame of the wave, 8; scratch measurements) the score
+    peaks one step short of the true factor: for the model's own hand 0.821, 0.831, 0.841, 0.848, 0.854, 0.852,
+    0.843, 0.835 from 0.75 to 1.1 (peak 0.95), for one with fingers 0.85 times as long 0.847, 0.850, 0.847,
+    0.840, 0.832, 0.823, 0.813, 0.801 (peak 0.8); take the answer as good to about 0.05. (On the wave's curled
+    frames alone it can miss by more: the fingers must be seen long.) On the SR305 open palm it peaks at 0.85:
+    median IoU 0.792, 0.803, 0.808, 0.804 and 0.785 at 0.75, 0.8, 0.85, 0.9 and 1.
+
+    Parameters
+    ----------
+    folder : path-like
+        Depth PNGs (see :func:`list_depth_images`).
+    intrinsics : Intrinsics or path-like
+    dimensions : HandDimensions, optional
+        The hand whose fingers are scaled (default the adult right hand; its side and size as tracked).
+    factors : sequence of float
+        Positive factors to try.
+    box : (2, 3) float, metres, optional
+        As for :func:`track_depth_sequence`.
+    progress : callable, optional
+        Called with each factor and its score as it is done.
+
+    Returns
+    -------
+    best : float
+        The factor of the highest score.
+    scores : dict
+        Factor -> median IoU.
+
+    Raises
+    ------
+    DepthError
+        As :func:`track_depth_sequence`; also for an empty or non-positive ``factors``.
+    """
+    from handkin.exceptions import DimensionError
+
+    factors = [float(k) for k in factors]
+    if not factors or not all(math.isfinite(k) and k > 0 for k in factors):
+        raise DepthError(f"factors must be positive finite numbers, got {factors!r}")
+    if not isinstance(intrinsics, Intrinsics):
+        intrinsics = load_intrinsics(intrinsics)
+    dimensions = dimensions or HandDimensions.adult()
+    pairs = load_depth_sequence(folder, intrinsics, box=box, fill_back=0.0, with_segmentation=True)
+    scores = {}
+    for k in factors:
+        try:
+            hand = HandModel.from_dimensions(dimensions.with_digit_lengths({f: k for f in FINGERS}))
+        except DimensionError as exc:
+            raise DepthError(str(exc)) from None
+        track, _, _ = track_depth_sequence(folder, intrinsics, hand=hand, box=box)
+        ious = [silhouette_agreement(hand, q, seg, intrinsics).iou
+                for q, (_, seg) in zip(track.q, pairs, strict=True) if seg is not None]
+        scores[k] = float(np.median(ious))
+        log.info("fingers %.3g times as long: median IoU %.3f", k, scores[k])
+        if progress is not None:
+            progress(k, scores[k])
+    return max(scores, key=scores.get), scores

@@ -220,6 +220,32 @@ def rendered_depth(tmp_path_factory):
     return root / "depth", root / "intrinsics.json", truth
 
 
+def test_urdf_fits_the_fingers_to_depth_images(rendered_depth, tmp_path, capsys):
+    """``handpose urdf --fit-fingers DEPTH_DIR``: the fingers' length factor whose fits best cover the hand's pixels
+    (``estimation.depth.fit_finger_lengths``), written as the URDF; its scores on standard error."""
+    from handkin import HandDimensions
+
+    folder, intrinsics, _ = rendered_depth  # the adult hand, open
+    out = tmp_path / "fitted.urdf"
+    assert main(["urdf", "--fit-fingers", str(folder), "--intrinsics", str(intrinsics), "--factors", "0.8", "1.0",
+                 "--digit-lengths", "thumb=0.9", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.count("median IoU") == 2 and "best fit: fingers 1 times" in captured.err, captured.err
+    assert "thumb=0.9" in captured.out and "index=1" in captured.out
+    expected = HandDimensions.adult().with_digit_lengths({"thumb": 0.9, "index": 1.0})
+    assert read_urdf(out) == HandModel.from_dimensions(expected).description
+    for bad, said in ((["--fit-fingers", str(folder)], "needs --intrinsics"),
+                      (["--fit-fingers", str(folder), "--intrinsics", str(intrinsics), "--digit-lengths", "ring=0.9"],
+                       "leave ring out of --digit-lengths"),
+                      (["--intrinsics", str(intrinsics)], "go with --fit-fingers"),
+                      (["--factors", "0.9"], "go with --fit-fingers"),
+                      (["--fit-fingers", str(folder), "--intrinsics", str(intrinsics), "--factors", "-1"],
+                       "factors must be positive")):
+        assert main(["urdf", *bad, "--out", str(tmp_path / "bad.urdf")]) == 2, bad
+        assert said in _one_line_error(capsys), bad
+    assert not (tmp_path / "bad.urdf").exists()
+
+
 def test_track_depth_in_a_box_flags_the_frame_without_a_hand(rendered_depth, tmp_path, capsys):
     folder, intrinsics, truth = rendered_depth
     out = tmp_path / "p.npz"

@@ -22,6 +22,7 @@ from estimation.depth import (
     chord_thickness,
     depth_ecm,
     depth_to_voxels,
+    fit_finger_lengths,
     initial_pose_from_depth,
     list_depth_images,
     load_depth_sequence,
@@ -380,6 +381,28 @@ def test_unseen_segments_are_the_ones_to_distrust(hand, tmp_path):
     assert unseen[:, distal].mean() > 0.75  # the fingertips curled under (measured: all 20)
     assert rms[0] > 1.5 * rms[1]  # measured 16.5 against 8.4 mm
     assert np.sum(unseen & (off > 10)) >= 0.4 * np.sum(off > 10)  # measured 15 of 28
+
+
+@pytest.mark.parametrize("true_factor, best", [(0.85, 0.8), (1.0, 1.0)])
+def test_fit_finger_lengths_tells_a_short_fingered_hand(tmp_path, true_factor, best):
+    """``fit_finger_lengths`` on rendered hands whose fingers are 0.85 times or exactly the model's: of 0.8 and 1,
+    the nearer factor scores higher (the model's image against the hand's pixels)."""
+    from estimation.rig import place_before_camera, write_depth_sequence
+    from handkin import HandDimensions
+    from handkin.sequences import make_sequence
+
+    shown = HandModel.from_dimensions(HandDimensions.adult().with_digit_lengths(
+        dict.fromkeys(("index", "middle", "ring", "little"), true_factor)))
+    truth = place_before_camera(shown, make_sequence("wave", shown)[0:200:70], roll_step=40.0)
+    write_depth_sequence(shown, truth, INTR, tmp_path, noise=0.001)
+    seen = []
+    found, scores = fit_finger_lengths(tmp_path, INTR, factors=(0.8, 1.0), progress=lambda k, s: seen.append(k))
+    print(f"\nfingers {true_factor} times the model's: median IoU {scores}")
+    assert found == best and seen == [0.8, 1.0] and set(scores) == {0.8, 1.0}
+    with pytest.raises(DepthError, match="factors must be positive"):
+        fit_finger_lengths(tmp_path, INTR, factors=())
+    with pytest.raises(DepthError, match="factors must be positive"):
+        fit_finger_lengths(tmp_path, INTR, factors=(0.9, -1.0))
 
 
 def test_initialisation_screens_candidates_without_losing_the_pose(hand):
