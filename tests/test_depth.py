@@ -862,6 +862,17 @@ def test_real_open_palm_fingers_extended_and_spread(hand, real_tracks):
 
 
 @needs_sr305
+def test_real_fingers_are_shorter_than_the_models(real_tracks):
+    """The subject's fingertips end 1-2 cm short of the adult model's: fingers 0.85 times as long cover the hand's
+    pixels better (``fit_finger_lengths``, which picks 0.85 over 0.75-1.15; one factor here, the adult hand's
+    score from the fixture's track)."""
+    adult = float(np.median(real_tracks[OPEN.name][4]))
+    _, scores = fit_finger_lengths(OPEN, load_intrinsics(SR305 / "readme.txt"), factors=(0.85,))
+    print(f"\nopen palm, median IoU: fingers 0.85 times the adult's {scores[0.85]:.3f}, the adult's {adult:.3f}")
+    assert scores[0.85] > adult + 0.01  # measured 0.808 against 0.785
+
+
+@needs_sr305
 def test_real_open_palm_roll_turns_smoothly(hand, real_tracks):
     track = real_tracks[OPEN.name][0]
     rolls = np.array([palm_roll(hand, q) for q in track.q])
