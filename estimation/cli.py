@@ -250,7 +250,7 @@ def _track_depth(args, hand) -> int:
         print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
               + (f"; frames {no_hand} had no usable hand and kept the previous pose" if no_hand else "")
               + (f"; the fits of frames {failed} failed and kept the previous pose" if failed else ""))
-        unseen = _unseen_segments(hand, track, exclude=no_hand)
+        unseen = _unseen_by_segment(hand, track)
         if unseen:
             print(f"segments backed by fewer than {MIN_SUPPORT} of the hand's pixels (their poses are the priors', "
                   "not the data's; extras['support'] in the pose file): "
@@ -258,17 +258,14 @@ def _track_depth(args, hand) -> int:
     return 1 if kept == track.frames else 0
 
 
-def _unseen_segments(hand, track, *, exclude=()) -> dict[str, list[int]]:
-    """Segment name -> the frames (other than ``exclude``) in which fewer than MIN_SUPPORT pixels back it."""
-    from .depth import MIN_SUPPORT
+def _unseen_by_segment(hand, track) -> dict[str, list[int]]:
+    """Segment name -> the frames in which it is unseen (:func:`estimation.depth.unseen_segments`), in the
+    hand's segment order."""
+    from .depth import unseen_segments
 
-    support = track.extras["support"]
-    out = {}
-    for j, name in enumerate(hand.segment_names):
-        frames = [k for k in np.flatnonzero(support[:, j] < MIN_SUPPORT).tolist() if k not in exclude]
-        if frames:
-            out[name] = frames
-    return out
+    per_frame = unseen_segments(hand, track.extras["support"])
+    out = {name: [k for k, names in enumerate(per_frame) if name in names] for name in hand.segment_names}
+    return {name: frames for name, frames in out.items() if frames}
 
 
 def cmd_track(args) -> int:
@@ -479,8 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "thumb, index, middle, ring, little)")
     s.add_argument("--fit-fingers", type=Path, metavar="DEPTH_DIR",
                    help="fit the four fingers' length to these depth images of the hand (with --intrinsics; an open "
-                        "hand, fingers apart, shows it best): each factor 0.75-1.15 tracked and scored, about a "
-                        "minute for 8 frames")
+                        "hand, fingers apart, shows it best): each factor 0.75-1.15 tracked and scored, about 3 "
+                        "minutes for the 8 SR305 frames")
     s.add_argument("--intrinsics", type=Path, help="camera intrinsics of --fit-fingers (JSON, or the SR305 readme)")
     s.add_argument("--factors", type=float, nargs="+", help="--fit-fingers: the factors to try (default 0.75 to "
                    "1.15 in steps of 0.05)")

@@ -122,6 +122,7 @@ __all__ = [
     "surface_bends",
     "surface_distance",
     "track_depth_sequence",
+    "unseen_segments",
     "visible_points",
 ]
 
@@ -1326,6 +1327,13 @@ def segment_support(hand: HandModel, q, points, *, tolerance: float = SUPPORT_TO
     mu, R = hand.segment_frames(hand.validate(q))
     segment, _, _, signed = nearest_surface(hand, mu, R, points)
     return np.bincount(segment[signed < tolerance], minlength=len(hand.segment_names)).astype(int)
+
+
+def unseen_segments(hand: HandModel, support) -> list[list[str]]:
+    """Per frame of a depth track's ``extras["support"]`` (T, 16), the names of the segments fewer than
+    :data:`MIN_SUPPORT` pixels back; none in a frame without a hand (all counts 0: nothing was fitted there)."""
+    return [[] if not row.any() else [n for n, c in zip(hand.segment_names, row, strict=True) if c < MIN_SUPPORT]
+            for row in np.asarray(support)]
 
 
 #: :func:`surface_bends`: a point within this of a finger's solids is that finger's (metres), and the ends left out

@@ -671,13 +671,12 @@ def _component_frames(hand: HandModel, track, qs: np.ndarray) -> tuple[np.ndarra
 def _unseen(hand: HandModel, track, frames: int) -> list[list[str]]:
     """Per frame, the segments a depth track's ``extras["support"]`` has below
     :data:`estimation.depth.MIN_SUPPORT` (none without it, or in a frame without a hand, where all are 0)."""
-    from .depth import MIN_SUPPORT
+    from .depth import unseen_segments
 
     support = getattr(track, "extras", {}).get("support")
     if support is None or np.shape(support) != (frames, len(hand.segment_names)):
         return [[] for _ in range(frames)]
-    return [[] if not row.any() else [n for n, c in zip(hand.segment_names, row, strict=True) if c < MIN_SUPPORT]
-            for row in np.asarray(support)]
+    return unseen_segments(hand, support)
 
 
 def make_report_figures(hand: HandModel, track, out_dir: str | os.PathLike, *, truth=None, sequence=None,

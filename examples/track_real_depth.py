@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from estimation.depth import (
-    MIN_SUPPORT,
     load_depth_sequence,
     load_intrinsics,
     model_surface_bends,
@@ -36,6 +35,7 @@ from estimation.depth import (
     surface_bends,
     surface_distance,
     track_depth_sequence,
+    unseen_segments,
     visible_points,
 )
 from estimation.figures import CAMERA_VIEW, plot_joint_angles, plot_model_over_voxels, plot_silhouettes
@@ -68,6 +68,7 @@ def main() -> int:
         folder = DATA / name
         print(f"\n{name}: {SEQUENCES[name]}")
         track, images, flags = track_depth_sequence(folder, intrinsics, hand=hand)
+        unseen_per_frame = unseen_segments(hand, track.extras["support"])  # segments no data back, per frame
         pairs = load_depth_sequence(folder, intrinsics, fill_back=0.0, with_segmentation=True)  # the bare surface
         agreements = {}
         print("frame  roll  " + "  ".join(f"{f[:3]}:mcp/pip/dip" for f in FINGERS) + "  thumb:mcp/ip  dist[mm]  IoU")
@@ -85,8 +86,7 @@ def main() -> int:
                 model = model_surface_bends(hand, q, intrinsics)
                 bends = "\n       surface bend at the PIP, seen/model: " + "  ".join(
                     f"{f[:3]} {seen[f]:4.0f}/{model[f]:4.0f}" for f in FINGERS)
-            support = track.extras["support"][k]  # all 0 in a frame without a hand
-            unseen = [n for n, c in zip(hand.segment_names, support, strict=True) if support.any() and c < MIN_SUPPORT]
+            unseen = unseen_per_frame[k]
             listed = f"  unseen: {', '.join(unseen)}" if unseen else ""
             print(f"{k:5d} {palm_roll(hand, q):5.0f}  {fingers}    {thumb}   {dist}     {iou}  "
                   f"{','.join(sorted(flags[k]))}{listed}{bends}")

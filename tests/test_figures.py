@@ -265,6 +265,7 @@ def test_unseen_segments_are_drawn_in_red(hand, truth_qs, images, tmp_path):
     track = _track(hand, truth_qs[:3])
     support = np.full((3, 16), 100)
     support[1, hand.segment_index("ring_distal")] = 3
+    support[2] = 0  # a frame without a hand: nothing was fitted there, nothing is called unseen
     object.__setattr__(track, "extras", {"support": support})
     from estimation.figures import _unseen
 
