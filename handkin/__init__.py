@@ -21,6 +21,7 @@ from .exceptions import (
     UnknownJointError,
     URDFError,
     VoxelFileError,
+    VoxelSizeError,
 )
 from .joints import JointSpec, JointType
 from .model import HandModel, Solid
@@ -57,6 +58,7 @@ __all__ = [
     "URDFError",
     "UnknownJointError",
     "VoxelFileError",
+    "VoxelSizeError",
     "build_description",
     "read_urdf",
     "write_urdf",

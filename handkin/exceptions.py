@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 __all__ = [
     "ConfigurationError",
     "DimensionError",
@@ -13,6 +15,7 @@ __all__ = [
     "UnknownSequenceError",
     "URDFError",
     "VoxelFileError",
+    "VoxelSizeError",
 ]
 
 
@@ -35,6 +38,21 @@ class HandMismatchError(HandkinError, ValueError):
 class SyntheticDataError(HandkinError, ValueError):
     """A bad argument to a synthetic-data generator (sequences, voxelization, stress variants: frames, fractions,
     sizes, an image off its lattice)."""
+
+
+class VoxelSizeError(SyntheticDataError):
+    """A voxel size outside the range in which voxels can describe a hand.
+
+    Attributes
+    ----------
+    value, lower, upper : float
+        The size asked for and the range, metres.
+    """
+
+    def __init__(self, value: float, lower: float, upper: float, *, label: str = "voxel_size"):
+        self.value, self.lower, self.upper = float(value), float(lower), float(upper)
+        super().__init__(f"{label} must be between {self.lower * 1000:g} mm and {self.upper * 1000:g} mm "
+                         f"({self.lower:g} to {self.upper:g} m) to describe a hand, got {self.value:g} m")
 
 
 class _UnknownName:
@@ -78,10 +96,13 @@ class JointLimitError(HandkinError, ValueError):
         Radians for revolute joints.
     """
 
-    def __init__(self, joint: str, value: float, lower: float, upper: float):
+    def __init__(self, joint: str, value: float, lower: float, upper: float, *, hint: str = ""):
         self.joint, self.value, self.lower, self.upper = joint, float(value), float(lower), float(upper)
+        deg = 180.0 / math.pi
         super().__init__(
-            f"joint {joint!r} = {self.value:.6g} rad is outside its limits [{self.lower:.6g}, {self.upper:.6g}]"
+            f"joint {joint!r} = {self.value:.6g} rad ({self.value * deg:.4g} deg) is outside its limits "
+            f"[{self.lower:.6g}, {self.upper:.6g}] rad ([{self.lower * deg:.4g}, {self.upper * deg:.4g}] deg)"
+            + (f"; {hint}" if hint else "")
         )
 
 

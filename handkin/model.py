@@ -16,6 +16,7 @@ solids, recovered from the URDF's mass and inertia as ``Lambda = (tr(I)/2 - I) /
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -46,6 +47,43 @@ _JOINT_CHAINS: tuple[tuple[str, JointType, tuple[str, ...]], ...] = (
     )
 )
 _FINGERTIP_SEGMENTS = ("thumb_distal", "index_distal", "middle_distal", "ring_distal", "little_distal")
+
+#: Radians by which a joint angle given to :meth:`HandModel.configuration` may pass its limits (rounding).
+_LIMIT_TOL = 1e-9
+#: Tolerance of a rotation matrix's orthonormality and determinant.
+_ROTATION_TOL = 1e-6
+
+
+def _finite(value, shape: tuple, label: str, expected: str) -> np.ndarray:
+    """``value`` as a float array of ``shape``, or :class:`ConfigurationError` saying what was expected."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigurationError(f"{label} must be {expected}, got {value!r}") from None
+    if array.shape != shape:
+        raise ConfigurationError(f"{label} must be {expected}, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ConfigurationError(f"{label} must be finite, got {array.tolist()}")
+    return array
+
+
+def _quaternion(rotation) -> np.ndarray:
+    """The unit quaternion (x, y, z, w) of a proper rotation matrix (3, 3) or of a non-zero quaternion (4,)."""
+    shape = np.shape(rotation)
+    if shape == (4,):
+        quat = _finite(rotation, (4,), "rotation", "a (3, 3) rotation matrix or a (4,) quaternion (x, y, z, w)")
+        norm = float(np.linalg.norm(quat))
+        if norm < 1e-12:
+            raise ConfigurationError(f"rotation quaternion must be non-zero, got {quat.tolist()}")
+        return quat / norm
+    R = _finite(rotation, (3, 3), "rotation", "a (3, 3) rotation matrix or a (4,) quaternion (x, y, z, w)")
+    gap = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if gap > _ROTATION_TOL or abs(det - 1.0) > _ROTATION_TOL:
+        raise ConfigurationError(f"rotation must be a proper rotation matrix (R^T R = 1 and det R = +1 to "
+                                 f"{_ROTATION_TOL:g}), got |R^T R - 1| = {gap:.3g} and det R = {det:.6g}")
+    quat = pin.Quaternion(R).coeffs()
+    return quat / np.linalg.norm(quat)
 
 
 @dataclass(frozen=True)
@@ -332,24 +370,52 @@ class HandModel:
         """The paper's reference pose: palm at the origin, fingers straight and spread, thumb abducted."""
         return pin.neutral(self.model)
 
-    def configuration(self, *, position=(0.0, 0.0, 0.0), rotation=None, joints: dict | None = None) -> np.ndarray:
+    def configuration(self, *, position=(0.0, 0.0, 0.0), rotation=None, joints: dict | None = None,
+                      clip: bool = False) -> np.ndarray:
         """Build q from a palm pose and joint angles by name.
 
         Parameters
         ----------
         position : (3,) float, metres
             Palm link origin (the wrist centre).
-        rotation : (3, 3) float, optional
-            Palm link orientation in the world; identity by default.
+        rotation : (3, 3) float or (4,) float, optional
+            Palm link orientation in the world: a proper rotation matrix (orthonormal with determinant +1, to
+            1e-6), or a quaternion (x, y, z, w) of any non-zero norm, normalised here; identity by default.
         joints : dict of str -> float, radians
             Joint angles by URDF joint name; the others are 0.
+        clip : bool
+            Clip angles outside the joint limits into them instead of raising :class:`JointLimitError`.
+
+        Raises
+        ------
+        ConfigurationError
+            For a position or angle that is not a finite number, or a rotation that is not a rotation.
+        UnknownJointError
+            For a joint name the hand does not have.
+        JointLimitError
+            For an angle outside its joint's limits (by more than 1e-9 rad) unless ``clip``.
         """
         q = self.neutral()
-        q[:3] = np.asarray(position, dtype=float).reshape(3)
+        q[:3] = _finite(position, (3,), "position", "(3,) float metres")
         if rotation is not None:
-            q[3:7] = pin.Quaternion(np.asarray(rotation, dtype=float)).coeffs()
+            q[3:7] = _quaternion(rotation)
+        if joints is not None and not isinstance(joints, Mapping):
+            raise ConfigurationError(f"joints must be a dict of joint name -> radians, got {type(joints).__name__}")
         for name, value in (joints or {}).items():
-            q[self.joint_index(name)] = float(value)
+            i = self.joint_index(name)
+            try:
+                angle = float(value)
+            except (TypeError, ValueError):
+                raise ConfigurationError(f"joint {name!r} must be a number of radians, got {value!r}") from None
+            if not np.isfinite(angle):
+                raise ConfigurationError(f"joint {name!r} must be a finite number of radians, got {angle}")
+            k = self.joint_names.index(name)
+            lo, hi = float(self.joint_lower[k]), float(self.joint_upper[k])
+            if not lo - _LIMIT_TOL <= angle <= hi + _LIMIT_TOL:
+                if not clip:
+                    raise JointLimitError(name, angle, lo, hi, hint="pass clip=True to clip it into them")
+                angle = min(max(angle, lo), hi)
+            q[i] = angle
         return q
 
     def joint_angles(self, q) -> dict[str, float]:

@@ -21,7 +21,7 @@ from .exceptions import SyntheticDataError, UnknownSequenceError
 from .io import PoseTrack, SequenceWriter
 from .model import HandModel
 from .sequences import SEQUENCES, make_sequence
-from .voxelize import voxelize
+from .voxelize import check_hand_voxel_size, voxelize
 
 __all__ = [
     "SOURCE",
@@ -48,14 +48,9 @@ def check_frames(frames: object, minimum: int = 2) -> int:
 
 
 def check_voxel_size(voxel_size: object) -> float:
-    """``voxel_size`` as a float, or :class:`SyntheticDataError` unless it is a positive finite number (metres)."""
-    try:
-        value = float(voxel_size)
-    except (TypeError, ValueError):
-        value = float("nan")
-    if isinstance(voxel_size, (bool, np.bool_)) or not np.isfinite(value) or value <= 0:
-        raise SyntheticDataError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
-    return value
+    """``voxel_size`` as a float, or :class:`SyntheticDataError` unless it is a positive finite number of metres
+    within :data:`handkin.voxelize.HAND_VOXEL_SIZES` (:class:`~handkin.exceptions.VoxelSizeError` outside it)."""
+    return check_hand_voxel_size(voxel_size)
 
 
 def hand_scale(hand: HandModel) -> float:
@@ -146,7 +141,9 @@ def make_synthetic_sequence(
     UnknownSequenceError
         For an unknown sequence or variant name.
     SyntheticDataError
-        For frames < 2 or a bad voxel size.
+        For frames < 2 or a voxel size that is not a positive number.
+    VoxelSizeError
+        For a voxel size outside :data:`handkin.voxelize.HAND_VOXEL_SIZES` (1 to 20 mm).
     FileExistsError
         If ``out_dir`` already holds a sequence and ``overwrite`` is False.
     """

@@ -11,11 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .exceptions import SyntheticDataError
+from .exceptions import SyntheticDataError, VoxelSizeError
 from .io import VoxelImage
 from .model import HandModel
 
-__all__ = ["cylinder_voxels", "unique_keys", "voxelize", "voxelize_solids"]
+__all__ = [
+    "HAND_VOXEL_SIZES",
+    "check_hand_voxel_size",
+    "cylinder_voxels",
+    "unique_keys",
+    "voxelize",
+    "voxelize_solids",
+]
 
 
 def _check_voxel_size(voxel_size: float) -> float:
@@ -23,6 +30,35 @@ def _check_voxel_size(voxel_size: float) -> float:
     if not np.isfinite(voxel_size) or voxel_size <= 0:
         raise SyntheticDataError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
     return voxel_size
+
+
+#: The voxel sizes (metres, smallest and largest) at which a voxel image can describe a hand. At 1 mm the default
+#: hand is already 241,000 voxels (8 times more at each halving, about 2 million at 0.5 mm, past what a fit per
+#: frame or memory allow); its finger segments are 13 to 22 mm across, so at 2 cm a finger is one voxel across
+#: or less and the voxels no longer show its pose.
+HAND_VOXEL_SIZES = (0.001, 0.02)
+
+
+def check_hand_voxel_size(voxel_size: float, *, label: str = "voxel_size") -> float:
+    """``voxel_size`` as a float, checked to lie in :data:`HAND_VOXEL_SIZES` (the range a hand can be voxelized at).
+
+    Raises
+    ------
+    SyntheticDataError
+        If it is not a positive finite number.
+    VoxelSizeError
+        If it lies outside :data:`HAND_VOXEL_SIZES`; the message gives the range.
+    """
+    try:
+        value = float(voxel_size)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(voxel_size, (bool, np.bool_)) or not np.isfinite(value) or value <= 0:
+        raise SyntheticDataError(f"{label} must be a positive number of metres, got {voxel_size!r}")
+    lower, upper = HAND_VOXEL_SIZES
+    if not lower <= value <= upper:
+        raise VoxelSizeError(value, lower, upper, label=label)
+    return value
 
 
 #: Largest occupancy grid (cells) :func:`unique_keys` allocates; a wider spread of keys is sorted instead.
@@ -111,14 +147,20 @@ def voxelize(hand: HandModel, q, voxel_size: float = 0.006, *, return_labels: bo
     ----------
     hand : HandModel
     q : (nq,) float
-    voxel_size : float, metres (the paper: 6 mm)
+    voxel_size : float, metres (the paper: 6 mm), within :data:`HAND_VOXEL_SIZES`
     return_labels : bool
         Also return the segment index (0-15) of each voxel.
 
     Returns
     -------
     VoxelImage, and (N,) int labels when ``return_labels``.
+
+    Raises
+    ------
+    VoxelSizeError
+        For a voxel size outside :data:`HAND_VOXEL_SIZES`.
     """
+    voxel_size = check_hand_voxel_size(voxel_size)
     mu, R = hand.segment_frames(q)
     solids = [
         (mu[s.segment] + R[s.segment] @ s.centre, R[s.segment] @ s.axis, s.radius, s.length, s.segment)

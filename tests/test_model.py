@@ -102,7 +102,8 @@ def test_random_configuration_is_seeded_and_keeps_its_margin(hand):
 def test_check_limits_and_clip(hand):
     name = "index_pip_flexion"
     lo, hi = hand.joint_lower[hand.joint_names.index(name)], hand.joint_upper[hand.joint_names.index(name)]
-    q = hand.configuration(joints={name: hi + 0.1})
+    q = hand.neutral()
+    q[hand.joint_index(name)] = hi + 0.1  # configuration() refuses it
     assert not hand.within_limits(q)
     with pytest.raises(handkin.JointLimitError, match=name) as info:
         hand.check_limits(q)
