@@ -25,6 +25,10 @@ DIP 0..90, MCP abduction +-15..20), with the hyperextension of the American Acad
 (1965), "Joint motion: method of measuring and recording" (MCP up to 30-45 deg, PIP about 10, DIP 10-20, thumb IP
 about 20); thumb CMC ranges from Cobos et al. (2008), "Efficient human hand kinematics for manipulation tasks",
 IROS, table 1.
+
+A written URDF carries numbers a person can read and every machine prints alike: lengths and positions to
+:data:`LENGTH_PRECISION` (1e-9 m), angles, axes and colours to :data:`ANGLE_PRECISION` (1e-9 rad), masses and
+inertias to :data:`SIGNIFICANT_DIGITS` (9) significant digits, and a value that rounds to nothing as ``0``.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
+from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +47,9 @@ from .exceptions import URDFError
 from .rotations import euler_to_matrix, matrix_to_euler
 
 __all__ = [
+    "ANGLE_PRECISION",
+    "LENGTH_PRECISION",
+    "SIGNIFICANT_DIGITS",
     "TISSUE_DENSITY",
     "Cylinder",
     "HandDescription",
@@ -52,12 +60,30 @@ __all__ = [
     "SEGMENT_NAMES",
     "build_description",
     "read_urdf",
+    "scaled_description",
     "urdf_string",
     "write_urdf",
 ]
 
 #: Density of hand tissue, kg/m^3 (about 1.1 g/cm^3).
 TISSUE_DENSITY = 1100.0
+
+#: Metres: a written URDF gives lengths and positions to the nearest multiple of this (a nanometre, far below
+#: any voxel, and above the noise that one CPU or BLAS build leaves in the last bits of another's numbers).
+LENGTH_PRECISION = 1e-9
+#: Radians: rpy angles, joint limits, axis components (and colours, effort, velocity) likewise.
+ANGLE_PRECISION = 1e-9
+#: Masses, and inertia tensors relative to their largest entry, are written to this many significant digits:
+#: enough that the rounded tensors stay positive definite and keep the triangle inequality MuJoCo and PyBullet
+#: check.
+SIGNIFICANT_DIGITS = 9
+
+# Descriptions compare equal (==) when they agree to well within what a written file keeps, so that a file
+# read back, or written on another machine, equals the description it was written from: lengths, rotation
+# matrices, axes and limits to 10 times the precision above, masses and inertias to 1e-7 relative.
+_LENGTH_TOL = 10 * LENGTH_PRECISION
+_ANGLE_TOL = 10 * ANGLE_PRECISION
+_MASS_RTOL = 1e-7
 
 #: The 16 segments, in the order used by every array of the project.
 SEGMENT_NAMES: tuple[str, ...] = ("palm", "thumb_metacarpal", "thumb_proximal", "thumb_distal") + tuple(
@@ -95,7 +121,7 @@ def _vec(values, n: int = 3) -> np.ndarray:
     return a
 
 
-def _equal(a, b, tol: float = 1e-12) -> bool:
+def _equal(a, b, tol: float) -> bool:
     return bool(np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=0.0, atol=tol))
 
 
@@ -121,7 +147,7 @@ class Origin:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Origin):
             return NotImplemented
-        return _equal(self.xyz, other.xyz) and _equal(self.rotation, other.rotation)
+        return _equal(self.xyz, other.xyz, _LENGTH_TOL) and _equal(self.rotation, other.rotation, _ANGLE_TOL)
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,7 +172,11 @@ class Cylinder:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Cylinder):
             return NotImplemented
-        return _equal(self.radius, other.radius) and _equal(self.length, other.length) and self.origin == other.origin
+        return (
+            _equal(self.radius, other.radius, _LENGTH_TOL)
+            and _equal(self.length, other.length, _LENGTH_TOL)
+            and self.origin == other.origin
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,11 +193,10 @@ class Inertial:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Inertial):
             return NotImplemented
-        scale = max(self.mass, 1e-30)
         return (
-            _equal(self.mass, other.mass, 1e-12 * scale)
+            _equal(self.mass, other.mass, _MASS_RTOL * abs(self.mass))
             and self.origin == other.origin
-            and _equal(self.inertia, other.inertia, 1e-12 * scale)
+            and _equal(self.inertia, other.inertia, _MASS_RTOL * np.abs(self.inertia).max())
         )
 
 
@@ -214,8 +243,8 @@ class Joint:
         return (
             (self.name, self.parent, self.child) == (other.name, other.parent, other.child)
             and self.origin == other.origin
-            and _equal(self.axis, other.axis)
-            and _equal([self.lower, self.upper], [other.lower, other.upper])
+            and _equal(self.axis, other.axis, _ANGLE_TOL)
+            and _equal([self.lower, self.upper], [other.lower, other.upper], _ANGLE_TOL)
         )
 
 
@@ -382,19 +411,88 @@ def _mirror(d: HandDescription) -> HandDescription:
     return HandDescription(d.name.replace("right", "left"), links, joints)
 
 
+def scaled_description(d: HandDescription, factor: float) -> HandDescription:
+    """The same hand ``factor`` times as large about the palm link's origin, made of the same tissue.
+
+    Every length (joint and inertial origins, solids) is multiplied by ``factor``, each segment's mass by
+    ``factor**3`` and its inertia by ``factor**5``; angles, axes and limits are kept. The virtual links keep their
+    token inertial (it only lets simulators load them). A pose q of the original hand whose component centroids are
+    scaled by ``factor`` about ``q[:3]`` is, unchanged, a pose of this one: what a tracker that estimated the hand's
+    size has tracked.
+    """
+    factor = float(factor)
+    if not (math.isfinite(factor) and factor > 0):
+        raise ValueError(f"factor must be a positive finite number, got {factor!r}")
+
+    def origin(o: Origin) -> Origin:
+        return Origin(factor * o.xyz, o.rpy)
+
+    links = tuple(
+        link if not link.collisions else Link(
+            link.name,
+            Inertial(link.inertial.mass * factor**3, origin(link.inertial.origin), link.inertial.inertia * factor**5),
+            tuple(Cylinder(c.radius * factor, c.length * factor, origin(c.origin)) for c in link.collisions),
+            link.color,
+        )
+        for link in d.links
+    )
+    joints = tuple(
+        Joint(j.name, j.parent, j.child, origin(j.origin), j.axis, j.lower, j.upper, j.effort, j.velocity)
+        for j in d.joints
+    )
+    return HandDescription(d.name, links, joints)
+
+
 # --------------------------------------------------------------------------------------------- XML
 
 
-def _fmt(values) -> str:
-    return " ".join(f"{float(v):.17g}" for v in np.atleast_1d(values))
+def _decimal(value: float, exponent: int) -> Decimal:
+    """``value`` rounded to the nearest multiple of 10**exponent (half to even), exactly, in decimal."""
+    if not math.isfinite(value):
+        raise URDFError(f"cannot write a URDF number: expected a finite value, got {value!r}")
+    return Decimal(value).quantize(Decimal(1).scaleb(exponent), rounding=ROUND_HALF_EVEN)
+
+
+def _text(d: Decimal) -> str:
+    """The shortest plain text of a decimal: ``0`` for zero (never ``-0``), fixed point down to 1e-3, else
+    ``1.5e-7``."""
+    if d.is_zero():
+        return "0"
+    d = d.normalize()
+    return format(d, "f") if d.adjusted() >= -3 else format(d, "e")
+
+
+def _fmt(values, precision: float) -> str:
+    """Numbers to the nearest multiple of ``precision`` (a power of ten: LENGTH_PRECISION, ANGLE_PRECISION)."""
+    exponent = round(math.log10(precision))
+    return " ".join(_text(_decimal(float(v), exponent)) for v in np.atleast_1d(values))
+
+
+def _significant(values) -> list[str]:
+    """Numbers to SIGNIFICANT_DIGITS significant digits of the largest of them (a mass; an inertia tensor's
+    entries, so that products of inertia that are rounding noise beside the moments are written as 0)."""
+    values = [float(v) for v in np.atleast_1d(values)]
+    largest = max(abs(v) for v in values)
+    if not math.isfinite(largest):
+        raise URDFError(f"cannot write a URDF number: expected finite values, got {values!r}")
+    if largest == 0.0:
+        return ["0"] * len(values)
+    exponent = Decimal(largest).adjusted() - (SIGNIFICANT_DIGITS - 1)
+    if _decimal(largest, exponent).adjusted() - (SIGNIFICANT_DIGITS - 1) > exponent:
+        exponent += 1  # 9.9999999996e-6 rounds up to 1.00000000e-5: keep the digits a re-read would give
+    return [_text(_decimal(v, exponent)) for v in values]
 
 
 def _origin_xml(parent: ET.Element, o: Origin) -> None:
-    ET.SubElement(parent, "origin", xyz=_fmt(o.xyz), rpy=_fmt(o.rpy))
+    ET.SubElement(parent, "origin", xyz=_fmt(o.xyz, LENGTH_PRECISION), rpy=_fmt(o.rpy, ANGLE_PRECISION))
 
 
 def urdf_string(d: HandDescription) -> str:
-    """The URDF text of a description (deterministic: the same description gives the same bytes)."""
+    """The URDF text of a description, its numbers rounded as the module docstring says.
+
+    The same description gives the same bytes, and so does one that differs from it by floating-point noise
+    (a value within a few units of the last bit of a rounding boundary aside).
+    """
     robot = ET.Element("robot", name=d.name)
     robot.append(ET.Comment(" Generated by handkin.urdf.build_description; do not edit by hand. "))
     mj = ET.SubElement(robot, "mujoco")
@@ -403,27 +501,29 @@ def urdf_string(d: HandDescription) -> str:
         el = ET.SubElement(robot, "link", name=link.name)
         inertial = ET.SubElement(el, "inertial")
         _origin_xml(inertial, link.inertial.origin)
-        ET.SubElement(inertial, "mass", value=_fmt(link.inertial.mass))
+        ET.SubElement(inertial, "mass", value=_significant(link.inertial.mass)[0])
         I = link.inertial.inertia
-        ET.SubElement(inertial, "inertia", ixx=_fmt(I[0, 0]), ixy=_fmt(I[0, 1]), ixz=_fmt(I[0, 2]),
-                      iyy=_fmt(I[1, 1]), iyz=_fmt(I[1, 2]), izz=_fmt(I[2, 2]))
+        keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+        entries = (I[0, 0], I[0, 1], I[0, 2], I[1, 1], I[1, 2], I[2, 2])
+        ET.SubElement(inertial, "inertia", dict(zip(keys, _significant(entries), strict=True)))
         for k, solid in enumerate(link.collisions):
             for tag in ("visual", "collision"):
                 g = ET.SubElement(el, tag, name=f"{link.name}_{k}" if tag == "collision" else f"{link.name}_{k}_visual")
                 _origin_xml(g, solid.origin)
                 geometry = ET.SubElement(g, "geometry")
-                ET.SubElement(geometry, "cylinder", radius=_fmt(solid.radius), length=_fmt(solid.length))
+                ET.SubElement(geometry, "cylinder", radius=_fmt(solid.radius, LENGTH_PRECISION),
+                              length=_fmt(solid.length, LENGTH_PRECISION))
                 if tag == "visual":
                     material = ET.SubElement(g, "material", name="skin" if link.collisions else "virtual")
-                    ET.SubElement(material, "color", rgba=_fmt(link.color))
+                    ET.SubElement(material, "color", rgba=_fmt(link.color, ANGLE_PRECISION))
     for j in d.joints:
         el = ET.SubElement(robot, "joint", name=j.name, type="revolute")
         _origin_xml(el, j.origin)
         ET.SubElement(el, "parent", link=j.parent)
         ET.SubElement(el, "child", link=j.child)
-        ET.SubElement(el, "axis", xyz=_fmt(j.axis))
-        ET.SubElement(el, "limit", lower=_fmt(j.lower), upper=_fmt(j.upper), effort=_fmt(j.effort),
-                      velocity=_fmt(j.velocity))
+        ET.SubElement(el, "axis", xyz=_fmt(j.axis, ANGLE_PRECISION))
+        ET.SubElement(el, "limit", lower=_fmt(j.lower, ANGLE_PRECISION), upper=_fmt(j.upper, ANGLE_PRECISION),
+                      effort=_fmt(j.effort, ANGLE_PRECISION), velocity=_fmt(j.velocity, ANGLE_PRECISION))
     ET.indent(robot, space="  ")
     return '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n"
 

@@ -133,6 +133,6 @@ def test_position_scale_multiplies_only_the_position_rows(hand, constraints, con
 
 def test_casadi_euler_matches_numpy():
     rng = np.random.default_rng(SEED)
-    for theta in rng.uniform(-np.pi, np.pi, size=(20, 3)):
+    for theta in rng.uniform(-np.pi, np.pi, size=(20, 3)):  # NumPy's sin and cos vary by a few ulps with the CPU
         np.testing.assert_allclose(np.array(casadi_euler_to_matrix(theta), dtype=float), euler_to_matrix(theta),
-                                   atol=1e-15)
+                                   atol=1e-14)

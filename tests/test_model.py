@@ -64,7 +64,7 @@ def test_configuration_by_name(hand):
     R = pin.utils.rpyToMatrix(0.1, -0.2, 0.3)
     q = hand.configuration(position=(0.1, 0.2, 0.3), rotation=R, joints={"index_pip_flexion": 0.5})
     np.testing.assert_allclose(q[:3], [0.1, 0.2, 0.3], atol=0)
-    np.testing.assert_allclose(pin.XYZQUATToSE3(q[:7]).rotation, R, atol=1e-15)
+    np.testing.assert_allclose(pin.XYZQUATToSE3(q[:7]).rotation, R, atol=1e-14)  # via a quaternion: a few ulps
     angles = hand.joint_angles(q)
     assert angles.pop("index_pip_flexion") == 0.5
     assert all(v == 0.0 for v in angles.values())

@@ -6,83 +6,83 @@
   </mujoco>
   <link name="palm">
     <inertial>
-      <origin xyz="0.039597768907563016 0.0017873319327731088 0" rpy="-5.4436232107878904e-17 -3.1740811178591147e-17 -0.52788723483361322" />
-      <mass value="0.12851051287395365" />
-      <inertia ixx="8.701150926458055e-05" ixy="-3.1518670299955351e-21" ixz="2.085234988336087e-36" iyy="6.708967897614028e-05" iyz="-3.9147508363595238e-21" izz="0.0001465124782030146" />
+      <origin xyz="0.039597769 0.001787332 0" rpy="0 0 -0.527887235" />
+      <mass value="0.128510513" />
+      <inertia ixx="8.7011509e-5" ixy="0" ixz="0" iyy="6.7089679e-5" iyz="0" izz="1.46512478e-4" />
     </inertial>
     <visual name="palm_0_visual">
-      <origin xyz="0.0108675 0 0" rpy="1.5707963267948966 0 0" />
+      <origin xyz="0.0108675 0 0" rpy="1.570796327 0 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.086940000000000003" />
+        <cylinder radius="0.0108675" length="0.08694" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="palm_0">
-      <origin xyz="0.0108675 0 0" rpy="1.5707963267948966 0 0" />
+      <origin xyz="0.0108675 0 0" rpy="1.570796327 0 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.086940000000000003" />
+        <cylinder radius="0.0108675" length="0.08694" />
       </geometry>
     </collision>
     <visual name="palm_1_visual">
-      <origin xyz="0.053014499999999992 0.0326025 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0530145 0.0326025 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.06255899999999999" />
+        <cylinder radius="0.0108675" length="0.062559" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="palm_1">
-      <origin xyz="0.053014499999999992 0.0326025 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0530145 0.0326025 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.06255899999999999" />
+        <cylinder radius="0.0108675" length="0.062559" />
       </geometry>
     </collision>
     <visual name="palm_2_visual">
-      <origin xyz="0.052919999999999995 0.0108675 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.05292 0.0108675 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.062369999999999995" />
+        <cylinder radius="0.0108675" length="0.06237" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="palm_2">
-      <origin xyz="0.052919999999999995 0.0108675 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.05292 0.0108675 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.062369999999999995" />
+        <cylinder radius="0.0108675" length="0.06237" />
       </geometry>
     </collision>
     <visual name="palm_3_visual">
-      <origin xyz="0.049423499999999995 -0.0108675 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0494235 -0.0108675 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.055376999999999996" />
+        <cylinder radius="0.0108675" length="0.055377" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="palm_3">
-      <origin xyz="0.049423499999999995 -0.0108675 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0494235 -0.0108675 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.055376999999999996" />
+        <cylinder radius="0.0108675" length="0.055377" />
       </geometry>
     </collision>
     <visual name="palm_4_visual">
-      <origin xyz="0.045548999999999992 -0.0326025 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.045549 -0.0326025 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.04762799999999999" />
+        <cylinder radius="0.0108675" length="0.047628" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="palm_4">
-      <origin xyz="0.045548999999999992 -0.0326025 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.045549 -0.0326025 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0108675" length="0.04762799999999999" />
+        <cylinder radius="0.0108675" length="0.047628" />
       </geometry>
     </collision>
   </link>
@@ -90,79 +90,79 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.001" />
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08" />
+      <inertia ixx="1e-8" ixy="0" ixz="0" iyy="1e-8" iyz="0" izz="1e-8" />
     </inertial>
   </link>
   <link name="thumb_cmc_virtual2">
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.001" />
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08" />
+      <inertia ixx="1e-8" ixy="0" ixz="0" iyy="1e-8" iyz="0" izz="1e-8" />
     </inertial>
   </link>
   <link name="thumb_metacarpal">
     <inertial>
-      <origin xyz="0.023719500000000001 0 0" rpy="0 0 0" />
-      <mass value="0.019836427249244309" />
-      <inertia ixx="1.2001038485792805e-06" ixy="0" ixz="0" iyy="4.3201403156682982e-06" iyz="0" izz="4.3201403156682982e-06" />
+      <origin xyz="0.0237195 0 0" rpy="0 0 0" />
+      <mass value="0.0198364272" />
+      <inertia ixx="1.20010385e-6" ixy="0" ixz="0" iyy="4.32014032e-6" iyz="0" izz="4.32014032e-6" />
     </inertial>
     <visual name="thumb_metacarpal_0_visual">
-      <origin xyz="0.023719500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0237195 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.010999999999999999" length="0.047439000000000002" />
+        <cylinder radius="0.011" length="0.047439" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="thumb_metacarpal_0">
-      <origin xyz="0.023719500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0237195 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.010999999999999999" length="0.047439000000000002" />
+        <cylinder radius="0.011" length="0.047439" />
       </geometry>
     </collision>
   </link>
   <link name="thumb_proximal">
     <inertial>
       <origin xyz="0.018522 0 0" rpy="0 0 0" />
-      <mass value="0.012801487408553833" />
-      <inertia ixx="6.4007437042769172e-07" ixy="0" ixz="0" iyy="1.7839490759631851e-06" iyz="0" izz="1.7839490759631851e-06" />
+      <mass value="0.0128014874" />
+      <inertia ixx="6.4007437e-7" ixy="0" ixz="0" iyy="1.78394908e-6" iyz="0" izz="1.78394908e-6" />
     </inertial>
     <visual name="thumb_proximal_0_visual">
-      <origin xyz="0.018522 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.018522 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.01" length="0.037044000000000001" />
+        <cylinder radius="0.01" length="0.037044" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="thumb_proximal_0">
-      <origin xyz="0.018522 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.018522 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.01" length="0.037044000000000001" />
+        <cylinder radius="0.01" length="0.037044" />
       </geometry>
     </collision>
   </link>
   <link name="thumb_distal">
     <inertial>
-      <origin xyz="0.014931000000000002 0 0" rpy="0 0 0" />
-      <mass value="0.0083588487680955059" />
-      <inertia ixx="3.3853337510786791e-07" ixy="0" ixz="0" iyy="7.9042600500410586e-07" iyz="0" izz="7.9042600500410586e-07" />
+      <origin xyz="0.014931 0 0" rpy="0 0 0" />
+      <mass value="0.00835884877" />
+      <inertia ixx="3.38533375e-7" ixy="0" ixz="0" iyy="7.90426005e-7" iyz="0" izz="7.90426005e-7" />
     </inertial>
     <visual name="thumb_distal_0_visual">
-      <origin xyz="0.014931 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.014931 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0089999999999999993" length="0.029862" />
+        <cylinder radius="0.009" length="0.029862" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="thumb_distal_0">
-      <origin xyz="0.014931 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.014931 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0089999999999999993" length="0.029862" />
+        <cylinder radius="0.009" length="0.029862" />
       </geometry>
     </collision>
   </link>
@@ -170,72 +170,72 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.001" />
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08" />
+      <inertia ixx="1e-8" ixy="0" ixz="0" iyy="1e-8" iyz="0" izz="1e-8" />
     </inertial>
   </link>
   <link name="index_proximal">
     <inertial>
-      <origin xyz="0.025042500000000002 0 0" rpy="0 0 0" />
-      <mass value="0.015620590471164571" />
-      <inertia ixx="7.0487914501130129e-07" ixy="0" ixz="0" iyy="3.6178032438125247e-06" iyz="0" izz="3.6178032438125247e-06" />
+      <origin xyz="0.0250425 0 0" rpy="0 0 0" />
+      <mass value="0.0156205905" />
+      <inertia ixx="7.0487915e-7" ixy="0" ixz="0" iyy="3.61780324e-6" iyz="0" izz="3.61780324e-6" />
     </inertial>
     <visual name="index_proximal_0_visual">
-      <origin xyz="0.025042500000000002 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0250425 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0094999999999999998" length="0.050085000000000005" />
+        <cylinder radius="0.0095" length="0.050085" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="index_proximal_0">
-      <origin xyz="0.025042500000000002 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0250425 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0094999999999999998" length="0.050085000000000005" />
+        <cylinder radius="0.0095" length="0.050085" />
       </geometry>
     </collision>
   </link>
   <link name="index_middle">
     <inertial>
-      <origin xyz="0.013513499999999999 0 0" rpy="0 0 0" />
-      <mass value="0.0067480493639452081" />
-      <inertia ixx="2.4377328327252069e-07" ixy="0" ixz="0" iyy="5.3265093843764986e-07" iyz="0" izz="5.3265093843764986e-07" />
+      <origin xyz="0.0135135 0 0" rpy="0 0 0" />
+      <mass value="0.00674804936" />
+      <inertia ixx="2.43773283e-7" ixy="0" ixz="0" iyy="5.32650938e-7" iyz="0" izz="5.32650938e-7" />
     </inertial>
     <visual name="index_middle_0_visual">
-      <origin xyz="0.013513499999999999 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0135135 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0085000000000000006" length="0.027026999999999999" />
+        <cylinder radius="0.0085" length="0.027027" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="index_middle_0">
-      <origin xyz="0.013513499999999999 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0135135 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0085000000000000006" length="0.027026999999999999" />
+        <cylinder radius="0.0085" length="0.027027" />
       </geometry>
     </collision>
   </link>
   <link name="index_distal">
     <inertial>
-      <origin xyz="0.009166500000000001 0 0" rpy="0 0 0" />
-      <mass value="0.0035636793710674417" />
-      <inertia ixx="1.0022848231127179e-07" ixy="0" ixz="0" iyy="1.499266309363014e-07" iyz="0" izz="1.499266309363014e-07" />
+      <origin xyz="0.0091665 0 0" rpy="0 0 0" />
+      <mass value="0.00356367937" />
+      <inertia ixx="1.00228482e-7" ixy="0" ixz="0" iyy="1.49926631e-7" iyz="0" izz="1.49926631e-7" />
     </inertial>
     <visual name="index_distal_0_visual">
-      <origin xyz="0.009166500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0091665 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0074999999999999997" length="0.018333000000000002" />
+        <cylinder radius="0.0075" length="0.018333" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="index_distal_0">
-      <origin xyz="0.009166500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0091665 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0074999999999999997" length="0.018333000000000002" />
+        <cylinder radius="0.0075" length="0.018333" />
       </geometry>
     </collision>
   </link>
@@ -243,72 +243,72 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.001" />
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08" />
+      <inertia ixx="1e-8" ixy="0" ixz="0" iyy="1e-8" iyz="0" izz="1e-8" />
     </inertial>
   </link>
   <link name="middle_proximal">
     <inertial>
-      <origin xyz="0.026176500000000002 0 0" rpy="0 0 0" />
-      <mass value="0.017022666848215302" />
-      <inertia ixx="8.0083136187428895e-07" ixy="0" ixz="0" iyy="4.2884447209704074e-06" iyz="0" izz="4.2884447209704074e-06" />
+      <origin xyz="0.0261765 0 0" rpy="0 0 0" />
+      <mass value="0.0170226668" />
+      <inertia ixx="8.0083136e-7" ixy="0" ixz="0" iyy="4.28844472e-6" iyz="0" izz="4.28844472e-6" />
     </inertial>
     <visual name="middle_proximal_0_visual">
-      <origin xyz="0.026176500000000002 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0261765 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0097000000000000003" length="0.052353000000000004" />
+        <cylinder radius="0.0097" length="0.052353" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="middle_proximal_0">
-      <origin xyz="0.026176500000000002 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0261765 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0097000000000000003" length="0.052353000000000004" />
+        <cylinder radius="0.0097" length="0.052353" />
       </geometry>
     </collision>
   </link>
   <link name="middle_middle">
     <inertial>
-      <origin xyz="0.016065000000000003 0 0" rpy="0 0 0" />
-      <mass value="0.008404111170004322" />
-      <inertia ixx="3.1805358722881352e-07" ixy="0" ixz="0" iyy="8.8201629965587648e-07" iyz="0" izz="8.8201629965587648e-07" />
+      <origin xyz="0.016065 0 0" rpy="0 0 0" />
+      <mass value="0.00840411117" />
+      <inertia ixx="3.18053587e-7" ixy="0" ixz="0" iyy="8.820163e-7" iyz="0" izz="8.820163e-7" />
     </inertial>
     <visual name="middle_middle_0_visual">
-      <origin xyz="0.016065000000000003 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.016065 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0086999999999999994" length="0.032130000000000006" />
+        <cylinder radius="0.0087" length="0.03213" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="middle_middle_0">
-      <origin xyz="0.016065000000000003 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.016065 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0086999999999999994" length="0.032130000000000006" />
+        <cylinder radius="0.0087" length="0.03213" />
       </geometry>
     </collision>
   </link>
   <link name="middle_distal">
     <inertial>
       <origin xyz="0.010206 0 0" rpy="0 0 0" />
-      <mass value="0.0041822459363745372" />
-      <inertia ixx="1.2398268078382318e-07" ixy="0" ixz="0" iyy="2.0720231528653585e-07" iyz="0" izz="2.0720231528653585e-07" />
+      <mass value="0.00418224594" />
+      <inertia ixx="1.23982681e-7" ixy="0" ixz="0" iyy="2.07202315e-7" iyz="0" izz="2.07202315e-7" />
     </inertial>
     <visual name="middle_distal_0_visual">
-      <origin xyz="0.010206 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.010206 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0077000000000000002" length="0.020412" />
+        <cylinder radius="0.0077" length="0.020412" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="middle_distal_0">
-      <origin xyz="0.010206 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.010206 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0077000000000000002" length="0.020412" />
+        <cylinder radius="0.0077" length="0.020412" />
       </geometry>
     </collision>
   </link>
@@ -316,72 +316,72 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.001" />
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08" />
+      <inertia ixx="1e-8" ixy="0" ixz="0" iyy="1e-8" iyz="0" izz="1e-8" />
     </inertial>
   </link>
   <link name="ring_proximal">
     <inertial>
-      <origin xyz="0.024475500000000001 0 0" rpy="0 0 0" />
-      <mass value="0.014317915031292809" />
-      <inertia ixx="6.0593416412431176e-07" ixy="0" ixz="0" iyy="3.1620165603511357e-06" iyz="0" izz="3.1620165603511357e-06" />
+      <origin xyz="0.0244755 0 0" rpy="0 0 0" />
+      <mass value="0.014317915" />
+      <inertia ixx="6.0593416e-7" ixy="0" ixz="0" iyy="3.16201656e-6" iyz="0" izz="3.16201656e-6" />
     </inertial>
     <visual name="ring_proximal_0_visual">
-      <origin xyz="0.024475500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0244755 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0091999999999999998" length="0.048951000000000001" />
+        <cylinder radius="0.0092" length="0.048951" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="ring_proximal_0">
-      <origin xyz="0.024475500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0244755 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0091999999999999998" length="0.048951000000000001" />
+        <cylinder radius="0.0092" length="0.048951" />
       </geometry>
     </collision>
   </link>
   <link name="ring_middle">
     <inertial>
       <origin xyz="0.0155925 0 0" rpy="0 0 0" />
-      <mass value="0.0072462950103541523" />
-      <inertia ixx="2.4362043824810665e-07" ixy="0" ixz="0" iyy="7.0906459522120606e-07" iyz="0" izz="7.0906459522120606e-07" />
+      <mass value="0.00724629501" />
+      <inertia ixx="2.43620438e-7" ixy="0" ixz="0" iyy="7.09064595e-7" iyz="0" izz="7.09064595e-7" />
     </inertial>
     <visual name="ring_middle_0_visual">
-      <origin xyz="0.0155925 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0155925 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0082000000000000007" length="0.031185000000000001" />
+        <cylinder radius="0.0082" length="0.031185" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="ring_middle_0">
-      <origin xyz="0.0155925 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0155925 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0082000000000000007" length="0.031185000000000001" />
+        <cylinder radius="0.0082" length="0.031185" />
       </geometry>
     </collision>
   </link>
   <link name="ring_distal">
     <inertial>
-      <origin xyz="0.010111500000000001 0 0" rpy="0 0 0" />
-      <mass value="0.0036228731875897493" />
-      <inertia ixx="9.3904873022326302e-08" ixy="0" ixz="0" iyy="1.7042289198865867e-07" iyz="0" izz="1.7042289198865867e-07" />
+      <origin xyz="0.0101115 0 0" rpy="0 0 0" />
+      <mass value="0.00362287319" />
+      <inertia ixx="9.3904873e-8" ixy="0" ixz="0" iyy="1.70422892e-7" iyz="0" izz="1.70422892e-7" />
     </inertial>
     <visual name="ring_distal_0_visual">
-      <origin xyz="0.010111500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0101115 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0071999999999999998" length="0.020223000000000001" />
+        <cylinder radius="0.0072" length="0.020223" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="ring_distal_0">
-      <origin xyz="0.010111500000000001 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0101115 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0071999999999999998" length="0.020223000000000001" />
+        <cylinder radius="0.0072" length="0.020223" />
       </geometry>
     </collision>
   </link>
@@ -389,220 +389,220 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.001" />
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08" />
+      <inertia ixx="1e-8" ixy="0" ixz="0" iyy="1e-8" iyz="0" izz="1e-8" />
     </inertial>
   </link>
   <link name="little_proximal">
     <inertial>
-      <origin xyz="0.019466999999999998 0 0" rpy="0 0 0" />
-      <mass value="0.0090468895280785173" />
-      <inertia ixx="3.0415642593399983e-07" ixy="0" ixz="0" iyy="1.2948936290643048e-06" iyz="0" izz="1.2948936290643048e-06" />
+      <origin xyz="0.019467 0 0" rpy="0 0 0" />
+      <mass value="0.00904688953" />
+      <inertia ixx="3.0415643e-7" ixy="0" ixz="0" iyy="1.29489363e-6" iyz="0" izz="1.29489363e-6" />
     </inertial>
     <visual name="little_proximal_0_visual">
-      <origin xyz="0.019466999999999998 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.019467 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0082000000000000007" length="0.038933999999999996" />
+        <cylinder radius="0.0082" length="0.038934" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="little_proximal_0">
-      <origin xyz="0.019466999999999998 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.019467 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0082000000000000007" length="0.038933999999999996" />
+        <cylinder radius="0.0082" length="0.038934" />
       </geometry>
     </collision>
   </link>
   <link name="little_middle">
     <inertial>
       <origin xyz="0.0110565 0 0" rpy="0 0 0" />
-      <mass value="0.0041845972299801902" />
-      <inertia ixx="1.1457427215685761e-07" ixy="0" ixz="0" iyy="2.2780416190008741e-07" iyz="0" izz="2.2780416190008741e-07" />
+      <mass value="0.00418459723" />
+      <inertia ixx="1.14574272e-7" ixy="0" ixz="0" iyy="2.27804162e-7" iyz="0" izz="2.27804162e-7" />
     </inertial>
     <visual name="little_middle_0_visual">
-      <origin xyz="0.0110565 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0110565 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0074000000000000003" length="0.022113000000000001" />
+        <cylinder radius="0.0074" length="0.022113" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="little_middle_0">
-      <origin xyz="0.0110565 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0110565 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0074000000000000003" length="0.022113000000000001" />
+        <cylinder radius="0.0074" length="0.022113" />
       </geometry>
     </collision>
   </link>
   <link name="little_distal">
     <inertial>
-      <origin xyz="0.0087884999999999994 0 0" rpy="0 0 0" />
-      <mass value="0.0026459106944410333" />
-      <inertia ixx="5.762793492492571e-08" ixy="0" ixz="0" iyy="9.6935348054012213e-08" iyz="0" izz="9.6935348054012213e-08" />
+      <origin xyz="0.0087885 0 0" rpy="0 0 0" />
+      <mass value="0.00264591069" />
+      <inertia ixx="5.76279349e-8" ixy="0" ixz="0" iyy="9.69353481e-8" iyz="0" izz="9.69353481e-8" />
     </inertial>
     <visual name="little_distal_0_visual">
-      <origin xyz="0.0087884999999999994 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0087885 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0066" length="0.017576999999999999" />
+        <cylinder radius="0.0066" length="0.017577" />
       </geometry>
       <material name="skin">
-        <color rgba="0.84999999999999998 0.65000000000000002 0.55000000000000004 1" />
+        <color rgba="0.85 0.65 0.55 1" />
       </material>
     </visual>
     <collision name="little_distal_0">
-      <origin xyz="0.0087884999999999994 0 0" rpy="0 1.5707963267948966 0" />
+      <origin xyz="0.0087885 0 0" rpy="0 1.570796327 0" />
       <geometry>
-        <cylinder radius="0.0066" length="0.017576999999999999" />
+        <cylinder radius="0.0066" length="0.017577" />
       </geometry>
     </collision>
   </link>
   <joint name="thumb_cmc_flexion" type="revolute">
-    <origin xyz="0.015781499999999997 0.043470000000000002 -0.0108675" rpy="-1.0471975511965976 0.26179938779914941 0.78539816339744828" />
+    <origin xyz="0.0157815 0.04347 -0.0108675" rpy="-1.047197551 0.261799388 0.785398163" />
     <parent link="palm" />
     <child link="thumb_cmc_virtual1" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="0.87266462599716477" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="0.872664626" effort="1" velocity="10" />
   </joint>
   <joint name="thumb_cmc_abduction" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="thumb_cmc_virtual1" />
     <child link="thumb_cmc_virtual2" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.3490658503988659" upper="1.0471975511965976" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.047197551" effort="1" velocity="10" />
   </joint>
   <joint name="thumb_cmc_rotation" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="thumb_cmc_virtual2" />
     <child link="thumb_metacarpal" />
     <axis xyz="1 0 0" />
-    <limit lower="-0.69813170079773179" upper="0.69813170079773179" effort="1" velocity="10" />
+    <limit lower="-0.698131701" upper="0.698131701" effort="1" velocity="10" />
   </joint>
   <joint name="thumb_mcp_flexion" type="revolute">
-    <origin xyz="0.047439000000000002 0 0" rpy="0 0 0" />
+    <origin xyz="0.047439 0 0" rpy="0 0 0" />
     <parent link="thumb_metacarpal" />
     <child link="thumb_proximal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="1.1344640137963142" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.134464014" effort="1" velocity="10" />
   </joint>
   <joint name="thumb_ip_flexion" type="revolute">
-    <origin xyz="0.037044000000000001 0 0" rpy="0 0 0" />
+    <origin xyz="0.037044 0 0" rpy="0 0 0" />
     <parent link="thumb_proximal" />
     <child link="thumb_distal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="1.4835298641951802" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.483529864" effort="1" velocity="10" />
   </joint>
   <joint name="index_mcp_abduction" type="revolute">
-    <origin xyz="0.084293999999999994 0.0326025 0.0018112500000000001" rpy="0 0 0.17453292519943295" />
+    <origin xyz="0.084294 0.0326025 0.00181125" rpy="0 0 0.174532925" />
     <parent link="palm" />
     <child link="index_mcp_virtual" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.3490658503988659" upper="0.3490658503988659" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="0.34906585" effort="1" velocity="10" />
   </joint>
   <joint name="index_mcp_flexion" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="index_mcp_virtual" />
     <child link="index_proximal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.52359877559829882" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.523598776" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="index_pip_flexion" type="revolute">
-    <origin xyz="0.050085000000000005 0 0" rpy="0 0 0" />
+    <origin xyz="0.050085 0 0" rpy="0 0 0" />
     <parent link="index_proximal" />
     <child link="index_middle" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.17453292519943295" upper="1.9198621771937625" effort="1" velocity="10" />
+    <limit lower="-0.174532925" upper="1.919862177" effort="1" velocity="10" />
   </joint>
   <joint name="index_dip_flexion" type="revolute">
-    <origin xyz="0.027026999999999999 0 0" rpy="0 0 0" />
+    <origin xyz="0.027027 0 0" rpy="0 0 0" />
     <parent link="index_middle" />
     <child link="index_distal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="middle_mcp_abduction" type="revolute">
-    <origin xyz="0.084104999999999999 0.0108675 0.0018112500000000001" rpy="0 0 0" />
+    <origin xyz="0.084105 0.0108675 0.00181125" rpy="0 0 0" />
     <parent link="palm" />
     <child link="middle_mcp_virtual" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.3490658503988659" upper="0.3490658503988659" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="0.34906585" effort="1" velocity="10" />
   </joint>
   <joint name="middle_mcp_flexion" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="middle_mcp_virtual" />
     <child link="middle_proximal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.52359877559829882" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.523598776" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="middle_pip_flexion" type="revolute">
-    <origin xyz="0.052353000000000004 0 0" rpy="0 0 0" />
+    <origin xyz="0.052353 0 0" rpy="0 0 0" />
     <parent link="middle_proximal" />
     <child link="middle_middle" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.17453292519943295" upper="1.9198621771937625" effort="1" velocity="10" />
+    <limit lower="-0.174532925" upper="1.919862177" effort="1" velocity="10" />
   </joint>
   <joint name="middle_dip_flexion" type="revolute">
-    <origin xyz="0.032130000000000006 0 0" rpy="0 0 0" />
+    <origin xyz="0.03213 0 0" rpy="0 0 0" />
     <parent link="middle_middle" />
     <child link="middle_distal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="ring_mcp_abduction" type="revolute">
-    <origin xyz="0.077112 -0.0108675 0.0018112500000000001" rpy="0 0 -0.17453292519943295" />
+    <origin xyz="0.077112 -0.0108675 0.00181125" rpy="0 0 -0.174532925" />
     <parent link="palm" />
     <child link="ring_mcp_virtual" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.3490658503988659" upper="0.3490658503988659" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="0.34906585" effort="1" velocity="10" />
   </joint>
   <joint name="ring_mcp_flexion" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="ring_mcp_virtual" />
     <child link="ring_proximal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.52359877559829882" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.523598776" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="ring_pip_flexion" type="revolute">
-    <origin xyz="0.048951000000000001 0 0" rpy="0 0 0" />
+    <origin xyz="0.048951 0 0" rpy="0 0 0" />
     <parent link="ring_proximal" />
     <child link="ring_middle" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.17453292519943295" upper="1.9198621771937625" effort="1" velocity="10" />
+    <limit lower="-0.174532925" upper="1.919862177" effort="1" velocity="10" />
   </joint>
   <joint name="ring_dip_flexion" type="revolute">
-    <origin xyz="0.031185000000000001 0 0" rpy="0 0 0" />
+    <origin xyz="0.031185 0 0" rpy="0 0 0" />
     <parent link="ring_middle" />
     <child link="ring_distal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="little_mcp_abduction" type="revolute">
-    <origin xyz="0.069362999999999994 -0.0326025 0.0018112500000000001" rpy="0 0 -0.3490658503988659" />
+    <origin xyz="0.069363 -0.0326025 0.00181125" rpy="0 0 -0.34906585" />
     <parent link="palm" />
     <child link="little_mcp_virtual" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.3490658503988659" upper="0.3490658503988659" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="0.34906585" effort="1" velocity="10" />
   </joint>
   <joint name="little_mcp_flexion" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="little_mcp_virtual" />
     <child link="little_proximal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.52359877559829882" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.523598776" upper="1.570796327" effort="1" velocity="10" />
   </joint>
   <joint name="little_pip_flexion" type="revolute">
-    <origin xyz="0.038933999999999996 0 0" rpy="0 0 0" />
+    <origin xyz="0.038934 0 0" rpy="0 0 0" />
     <parent link="little_proximal" />
     <child link="little_middle" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.17453292519943295" upper="1.9198621771937625" effort="1" velocity="10" />
+    <limit lower="-0.174532925" upper="1.919862177" effort="1" velocity="10" />
   </joint>
   <joint name="little_dip_flexion" type="revolute">
-    <origin xyz="0.022113000000000001 0 0" rpy="0 0 0" />
+    <origin xyz="0.022113 0 0" rpy="0 0 0" />
     <parent link="little_middle" />
     <child link="little_distal" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3490658503988659" upper="1.5707963267948966" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="1.570796327" effort="1" velocity="10" />
   </joint>
 </robot>
