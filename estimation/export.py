@@ -1,6 +1,6 @@
 """Exports of pose sequences: a CSV joint trajectory for simulators and BVH for animation tools.
 
-**CSV** (DESIGN.md, "Files"): one header line, then one row a frame::
+**CSV** (docs/design.md, "Files"): one header line, then one row a frame::
 
     frame,x,y,z,qx,qy,qz,qw,thumb_cmc_flexion,thumb_cmc_abduction,...,little_dip_flexion
 
@@ -119,7 +119,7 @@ def csv_header(hand: HandModel) -> tuple[str, ...]:
 
 
 def write_csv(path: str | os.PathLike, hand: HandModel, track_or_qs) -> Path:
-    """Write a joint trajectory for simulators (the CSV of DESIGN.md), atomically.
+    """Write a joint trajectory for simulators (the CSV of docs/design.md), atomically.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Accuracy of estimated hand poses against ground truth (DESIGN.md, "Metrics"; the paper's Table 1).
+"""Accuracy of estimated hand poses against ground truth (docs/design.md, "Metrics"; the paper's Table 1).
 
 Per component (segment) and frame the errors are
 

@@ -1,5 +1,5 @@
 """A synthetic capture rig: rendered color and thermal frames of a posed hand, and the pipeline that turns
-them into voxel images (DESIGN.md, "Synthetic path for ground truth"; the integrated system of the paper).
+them into voxel images (docs/design.md, "Data flow"; the integrated system of the paper).
 
 The rendered hand is deliberately **not** the estimator's model. :class:`HandSurface` builds, from the model's
 collision cylinders, 15 finger and thumb *capsules* (a cylinder with hemispherical caps) whose radii are 5 %

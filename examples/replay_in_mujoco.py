@@ -4,7 +4,7 @@ Run from the repository root::
 
     python examples/replay_in_mujoco.py
 
-The script makes a short "wave" sequence, writes it as the CSV of DESIGN.md (``frame, x y z, qx qy qz qw``, then
+The script makes a short "wave" sequence, writes it as the CSV of docs/design.md (``frame, x y z, qx qy qz qw``, then
 one column per URDF joint, radians), and replays the file in MuJoCo the way a simulator user would: each row is
 read with the standard ``csv`` module and put into ``qpos`` by joint name. MuJoCo's free joint stores the palm
 quaternion scalar first (``qw qx qy qz``), the CSV (like Pinocchio) scalar last. After ``mj_kinematics`` each

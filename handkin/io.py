@@ -1,4 +1,4 @@
-"""File formats of the project: voxel images, sequence folders and pose files (DESIGN.md, "Files").
+"""File formats of the project: voxel images, sequence folders and pose files (docs/design.md, "Files").
 
 Every command reads and writes through this module. Three formats:
 
@@ -414,7 +414,7 @@ class PoseTrack:
     """A sequence of hand poses: ground truth, or a tracking result.
 
     Arrays are validated, copied and made read-only on construction; T >= 1 frames, S segments (16 for the
-    hand of DESIGN.md). Per-frame arrays must all have length T.
+    hand of docs/design.md). Per-frame arrays must all have length T.
 
     Parameters
     ----------

@@ -2,7 +2,7 @@
 
 :func:`make_synthetic_sequence` poses the hand along a sequence (:func:`handkin.sequences.make_sequence`, or a
 variant of :mod:`handkin.stress`), fills the hand's 20 cylinders with voxels frame by frame
-(:func:`handkin.voxelize.voxelize`) and writes the sequence folder of DESIGN.md ("Files") through
+(:func:`handkin.voxelize.voxelize`) and writes the sequence folder of docs/design.md ("Files") through
 :class:`handkin.io.SequenceWriter`: ``voxels/NNNNNN.npz``, ``truth.npz`` (a :class:`~handkin.io.PoseTrack` of the
 poses and of the component frames of the hand that made the voxels) and ``meta.json``. 200 frames at 6 mm take
 about a second.

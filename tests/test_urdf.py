@@ -97,7 +97,7 @@ def test_palm_lambda_from_its_five_cylinders(hand, dims):
     R = inertial.origin.rotation
     np.testing.assert_allclose(R @ np.diag(lam) @ R.T, cov, rtol=0, atol=RTOL_FILE * np.trace(cov))
     np.testing.assert_allclose(np.sort(lam), np.linalg.eigvalsh(cov), rtol=RTOL_FILE)
-    # The same from the URDF's own collision solids (what DESIGN.md says Lambda is).
+    # The same from the URDF's own collision solids (what docs/design.md says Lambda is).
     from_file = [(c.radius, c.length, c.origin.xyz, c.origin.rotation[:, 2])
                  for c in read_urdf(handkin.URDF_PATH).link("palm").collisions]
     assert len(from_file) == 5
