@@ -57,11 +57,12 @@ def hand_scale(hand: HandModel) -> float:
     """The size of a hand relative to the default adult hand (:meth:`HandDimensions.adult`), 1 = default.
 
     Read from the length of the middle finger's proximal segment, which every hand of
-    :func:`handkin.urdf.build_description` scales with the others.
+    :func:`handkin.urdf.build_description` scales with the others, to 7 digits (a URDF file keeps lengths to
+    :data:`handkin.urdf.LENGTH_PRECISION`, 1e-9 m, of a segment about 5 cm long).
     """
     default = HandDimensions.adult().lengths["middle_proximal"]
     length = hand.description.link("middle_proximal").collisions[0].length
-    return round(float(length / default), 9)
+    return round(float(length / default), 7)
 
 
 def truth_track(hand: HandModel, qs: np.ndarray) -> PoseTrack:

@@ -523,3 +523,12 @@ def test_limits_cover_the_papers_bending_range():
         assert lo <= -9.0 and hi >= 60.0, f"{name} limits [{lo:.1f}, {hi:.1f}] deg do not include [-9, 60]"
     for name, (lo, hi) in limits.items():
         assert -180.0 < lo < 0.0 < hi < 180.0, name
+
+
+def test_a_written_hand_reads_back_at_its_scale(tmp_path):
+    """The file keeps lengths to 1e-9 m, so the size of a hand read back from one is its scale to 7 digits."""
+    from handkin.synth import hand_scale
+
+    for scale in (0.9, 1.234567):
+        path = write_urdf(build_description(HandDimensions.adult(scale=scale)), tmp_path / f"{scale}.urdf")
+        assert hand_scale(handkin.HandModel(path)) == scale
