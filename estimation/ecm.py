@@ -135,6 +135,7 @@ class ECM:
     ----------
     hand : HandModel
     method : {"joint", "paper"}
+        The joint-space M-step within the joint limits (default), or the paper's M-step and projection.
     projection : {"newton", "ipopt"}
         The paper method's projection step.
     max_iter : int
@@ -156,50 +157,32 @@ class ECM:
         Joint method: a Gaussian prior of this spread on each joint angle around the prior pose handed to
         :meth:`fit` (the tracker passes the previous frame's pose); None for no prior. "auto": 0.2 rad for the
         joint method (it holds the twist of the thumb, which the round cylinders cannot show, and barely biases
-        what the voxels do show; measured without it: fold / fold-turn / wave 3.10 / 2.98 / 4.61 deg against
-        2.09 / 2.03 / 2.86), none for the paper's.
+        what the voxels do show), none for the paper's.
     membership : {"auto", "gaussian", "box"}
         The densities of the E-step's membership weights: the Gaussians themselves, or soft boxes of the same
         second moments (:func:`estimation.gmm.box_log_densities`), which hand the voxels near a joint to the
         segment whose solid holds them. "auto": box for the joint method, Gaussian (the paper's) for the paper's.
     box_beta : float
-        Edge sharpness of the soft boxes (2 is Gaussian-like). 4 measured best on the paper's sequences as a whole:
-        fold / fold-turn / wave 2.09 / 2.03 / 2.86 deg and 0.65 / 0.62 / 0.65 mm, against 3.68 / 3.61 / 2.76 deg and
-        1.6-1.7 mm at 2 and 2.16 / 2.22 / 2.95 deg at 6. (This docstring's figures: the paper's sequences and the
-        stress rows of ``handpose bench --stress``, 200 frames, 6 mm voxels, the default tracker with only the option
-        changed, RMS geodesic deg / distance mm; measured with the finger MCP joints where they are now,
-        :attr:`handkin.HandDimensions.mcp_dorsal_offset`, and the wrist prior at 0.2, before it became 0.5: that
-        moves the rows other than the wrist row by at most 0.03 deg and 0.04 mm, see ``wrist_weight``.)
+        Edge sharpness of the soft boxes (2 is Gaussian-like); 4 fits the paper's sequences best as a whole.
     wrist_weight : float or "auto"
         Prior of a wrist component (a soft box behind the palm that takes the forearm's voxels and is not fitted);
-        "auto": 0.5 with box membership, else 0 (none). On the wrist stress row: 12.9 deg / 7.9 mm and 84 lost
-        frames without it, 5.8 / 2.2 at 0.05, 4.29 / 1.24 at 0.2, 3.45 / 0.74 at 0.5, 3.0 / 0.6 at 0.8. From 0.2 to
-        0.5 the other rows move by at most 0.03 deg and 0.04 mm (fold / fold-turn / wave 2.09 / 2.03 / 2.86 deg
-        either way, 0.65 / 0.62 / 0.65 -> 0.66 / 0.62 / 0.66 mm; artefacts 1.55 -> 1.59 mm; at 2.5 mm voxels 0.72 /
-        0.74 / 0.77 -> 0.71 / 0.73 / 0.72 deg, 0.26 / 0.27 / 0.17 -> 0.27 / 0.29 / 0.18 mm), and the end-to-end demo,
-        whose carved hull carries a wrist, goes from 5.84 deg / 2.21 mm with 4 of 40 frames lost to 5.80 / 2.12
-        with 3; the artefacts row goes to 1.70 mm at 0.8. (0.2 had been chosen as the best of 0.02-0.3, with the
-        MCP joints elsewhere.) The single-view depth path keeps 0.2 (:data:`estimation.depth.WRIST_WEIGHT`): its
-        rendered rows at 0.5 are mixed.
+        "auto": 0.5 with box membership, else 0 (none): it holds a forearm joined to the palm and barely moves
+        the fit of a hand without one. The single-view depth path uses 0.2 (:data:`estimation.depth.WRIST_WEIGHT`).
     locked_joints : tuple of str or "auto"
         Joint method: URDF joints held at their initial value (the previous frame's when tracking), e.g.
-        ``("thumb_cmc_rotation",)`` for the 2-DOF thumb CMC the paper suggests (section 5). "auto": none. Measured:
-        holding the twist helps the paper's sequences, whose thumb never twists (wave 2.86 -> 2.20 deg, fold and
-        fold-turn the same), and costs the fist-and-pinch sequence, whose thumb does (3.19 -> 9.67 deg, 0.76 ->
-        1.77 mm; 68 lost frames with the MCP joints where they were before); the default prior below is kept
-        instead.
+        ``("thumb_cmc_rotation",)`` for the 2-DOF thumb CMC the paper suggests (section 5). "auto": none: holding
+        the twist helps sequences whose thumb never twists and costs those whose thumb does (the fist-and-pinch
+        stress row), so the twist prior of ``joint_prior_sigma`` holds it instead.
     joint_prior_sigma : dict of str -> float, or "auto", radians
         Per-joint spreads of the temporal prior replacing ``prior_sigma`` for those joints. "auto" for the joint
         method: ``{"thumb_cmc_rotation": 0.02}``: the thumb's twist about its own axis, which round cylinders
         show only through the bending plane of the thumb's MCP and IP, may move about a degree a frame, so that
-        it does not drift while the thumb is straight (measured, without -> with: wave 4.33 -> 2.86 deg, fold 2.45
-        -> 2.09, fold-turn 2.36 -> 2.03, the same mm; fist-and-pinch 2.99 -> 3.19 deg, 0.74 -> 0.76 mm).
+        it does not drift while the thumb is straight.
     pose_tol : float, None or "auto", metres
         Joint method: also stop once an M-step moves no centroid (nor, by its rotation, a point 5 cm away) by more
         than this; it saves the E-steps that would only confirm convergence. "auto": a 25th of the voxel size for
-        the joint method (0.24 mm at 6 mm, 0.1 mm at 2.5 mm; measured: at 6 mm 0.1, 0.3 mm and None change
-        nothing on fold and wave; at 2.5 mm on fold, 0.2 mm costs 0.03 deg and 0.03 mm, 0.05 mm or None gain 0.01
-        deg for about a third more time), None (the paper's likelihood rule alone) for the paper's.
+        the joint method (0.24 mm at 6 mm, 0.1 mm at 2.5 mm; tighter gains next to nothing for more time), None
+        (the paper's likelihood rule alone) for the paper's.
     dip_coupling : float or None, radians
         Joint method: a prior ``DIP = dip_ratio * PIP`` of this spread on the four fingers, the anatomical coupling
         of the two joints (the DIP follows about two thirds of the PIP in free motion; Rijpkema and Girard 1991,
@@ -207,18 +190,18 @@ class ECM:
         sequences it would earn accuracy for free, and the PIP-DIP stress sequence shows it cannot; it is for
         data that show the distal segments poorly (single-view depth).
     dip_ratio : float
+        The DIP's share of the PIP in that prior.
     scale_from : {"centroids", "likelihood"}
         How the scale is estimated: weighted least squares of the component centroids about the wrist (default;
-        more robust to ghost voxels on the surface, which widen the segments but barely move their centroids:
-        artefacts row 4.00 / 1.55 against 5.26 / 2.42 deg / mm, the 10% larger and smaller hands the same to
-        0.03 mm), or the closed-form maximum of the expected log-likelihood, spreads included.
+        more robust to ghost voxels on the surface, which widen the segments but barely move their centroids), or
+        the closed-form maximum of the expected log-likelihood, spreads included.
     estimate_scale : bool, optional
         Joint method: also estimate the hand's overall size (uniform scale about the wrist) in closed form after
         each M-step (:meth:`_update_scale`), for hands larger or smaller than the model. Default: on for the joint
-        method (measured, without -> with: the 10% larger hand 10.1 deg / 5.7 mm with 10 lost frames -> 1.9 / 0.8
-        and none, the 10% smaller 17.7 / 7.1 with 134 lost -> 2.5 / 0.6 and none; the price, where the hand is the
-        model's size: fold / fold-turn / wave 2.03 / 1.88 / 2.64 -> 2.09 / 2.03 / 2.86 deg and 0.55 -> 0.65 mm,
-        the artefacts row 3.37 / 1.04 -> 4.00 / 1.55, the wrist row 3.40 / 1.49 -> 4.29 / 1.24).
+        method: a hand 10 % off the model's size is otherwise lost, at a small price where the hand is the
+        model's size.
+
+    The measurements behind these defaults are in ``docs/benchmarks.md`` ("Why the defaults: the ECM options").
     """
 
     def __init__(self, hand: HandModel, *, method: str = "joint", projection: str = "newton", max_iter: int = 20,
