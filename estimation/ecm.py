@@ -318,7 +318,8 @@ class ECM:
 
     # ------------------------------------------------------------------ the loop
 
-    def fit(self, image, q0, *, q_prior=None, scale: float = 1.0, view=None) -> FitResult:
+    def fit(self, image, q0, *, q_prior=None, scale: float = 1.0, view=None,
+            estimate_scale: bool | None = None) -> FitResult:
         """Fit the model to one voxel image, starting from pose ``q0``.
 
         Parameters
@@ -330,6 +331,9 @@ class ECM:
         scale : float
             The hand's size relative to the model (the previous frame's estimate when tracking); re-estimated
             when ``estimate_scale``.
+        estimate_scale : bool, optional
+            Override the estimator's ``estimate_scale`` for this fit (False: fit at exactly ``scale``, as a
+            tracker does once it has settled the hand's size).
         view : optional
             Model-to-data terms of the camera that saw the voxels, e.g. :class:`estimation.depth.DepthView`
             (free space and silhouette of a depth camera): any object whose ``residuals(points, radii)``
@@ -339,9 +343,13 @@ class ECM:
         if view is not None and self.method != "joint":
             raise ValueError("a view needs method='joint' (the paper's M-step has no place for it)")
         with single_thread_blas():
-            return self._fit(image, q0, q_prior, float(scale), view)
+            return self._fit(image, q0, q_prior, float(scale), view, estimate_scale)
 
-    def _fit(self, image, q0, q_prior, scale: float, view=None) -> FitResult:
+    def _fit(self, image, q0, q_prior, scale: float, view=None, estimate_scale: bool | None = None) -> FitResult:
+        if estimate_scale is None:
+            estimate_scale = self.estimate_scale
+        elif estimate_scale and self.method != "joint":
+            raise ValueError("estimate_scale needs method='joint'")
         points = _points_of(image)
         pose_tol = self.pose_tol
         if pose_tol == "voxel":  # a 25th of a voxel (the voxel size of a bare array taken as 6 mm)
@@ -416,7 +424,7 @@ class ECM:
                 matches = (view.correspondences(self.hand, means[:16], R[:16], scale)
                            if view is not None and getattr(view, "points", None) is not None else None)
                 q = self._joint_m_step(q, E, q_prior, scale, view, matches)
-                if self.estimate_scale:
+                if estimate_scale:
                     scale = self._update_scale(q, E)
                 timings["m_step"] += time.perf_counter() - t1
                 if pose_tol and self._moved(q_before, q, scale_before, scale) < pose_tol:

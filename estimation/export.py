@@ -53,8 +53,8 @@ from handkin import ConfigurationError, HandModel
 from handkin.io import PoseTrack, atomic_write
 from handkin.rotations import matrix_to_euler, rotvec_to_matrix
 
-__all__ = ["BVH_UNITS_PER_METRE", "CSV_POSE_COLUMNS", "bvh_joint_names", "csv_header", "read_csv", "write_bvh",
-           "write_csv"]
+__all__ = ["BVH_UNITS_PER_METRE", "CSV_POSE_COLUMNS", "bvh_joint_names", "csv_header", "read_csv", "track_size",
+           "tracked_hand", "write_bvh", "write_csv", "write_trajectory"]
 
 logger = logging.getLogger(__name__)
 
@@ -142,6 +142,10 @@ def write_csv(path: str | os.PathLike, hand: HandModel, track_or_qs) -> Path:
     FileNotFoundError
         The folder of ``path`` does not exist.
     """
+    if isinstance(track_or_qs, PoseTrack) and track_size(track_or_qs) != 1.0:
+        raise ValueError(f"the track is of a hand {track_size(track_or_qs):g} times this one's size, which a CSV "
+                         "cannot hold: write it with write_trajectory (the CSV and the URDF of the tracked hand), or "
+                         "pass tracked_hand(hand, track)")
     qs = _configurations(hand, track_or_qs)
     header = csv_header(hand)
     columns = [hand.joint_index(name) for name in header[len(CSV_POSE_COLUMNS):]]
@@ -152,6 +156,55 @@ def write_csv(path: str | os.PathLike, hand: HandModel, track_or_qs) -> Path:
         writer.writerow([t] + [repr(float(v)) for v in q[:7]] + [repr(float(q[c])) for c in columns])
     logger.info("CSV trajectory: %d frames, %d joints -> %s", len(qs), len(columns), path)
     return _atomic_write_text(path, buffer.getvalue())
+
+
+def track_size(track: PoseTrack) -> float:
+    """The size of a track's hand against the model it was tracked with: its ``extras["scale"]``, 1 without one.
+
+    Raises
+    ------
+    ValueError
+        The size differs between frames (a pose file written with one size per frame): no one URDF replays it.
+    """
+    scale = np.asarray(track.extras.get("scale", [1.0]), float)
+    if scale.size == 0 or not np.all(np.isfinite(scale)) or np.ptp(scale) > 1e-12 * scale.max():
+        raise ValueError(f"the track's hand size varies between frames ({scale.min():g} to {scale.max():g}): no "
+                         "one hand replays it; track it again to get one size")
+    return float(scale[0])
+
+
+def tracked_hand(hand: HandModel, track: PoseTrack) -> HandModel:
+    """The hand ``track`` is of: ``hand`` at the track's size (:func:`track_size`, :meth:`HandModel.scaled`)."""
+    return hand.scaled(track_size(track))
+
+
+def write_trajectory(path: str | os.PathLike, hand: HandModel, track: PoseTrack) -> tuple[Path, Path]:
+    """Write a track as a CSV joint trajectory and, beside it with the suffix ``.urdf``, the URDF of the hand it
+    is of (:func:`tracked_hand`), so that a simulator replaying the CSV on that URDF puts every segment where
+    the pose file has it.
+
+    Parameters
+    ----------
+    path : path-like
+        The CSV; the URDF is ``path`` with its suffix replaced by ``.urdf``.
+    hand : HandModel
+        The hand the track was made with.
+    track : PoseTrack
+
+    Returns
+    -------
+    (csv_path, urdf_path)
+    """
+    from handkin.urdf import write_urdf
+
+    path = Path(path)
+    urdf_path = path.with_suffix(".urdf")
+    if urdf_path == path:
+        raise ValueError(f"{path}: the trajectory's CSV needs another suffix than .urdf (its URDF goes beside it)")
+    own = tracked_hand(hand, track)
+    write_csv(path, own, _configurations(hand, track))  # the joints mapped by name onto hand's (and own's) order
+    write_urdf(own.description, urdf_path)
+    return path, urdf_path
 
 
 def read_csv(path: str | os.PathLike, hand: HandModel) -> np.ndarray:
@@ -362,7 +415,8 @@ def write_bvh(path: str | os.PathLike, hand: HandModel, qs, *, fps: float = 30.0
         Destination; its folder must exist.
     hand : HandModel
     qs : PoseTrack or (T, nq) float
-        Configurations in Pinocchio order.
+        Configurations in Pinocchio order. A PoseTrack's skeleton is that of the hand it is of
+        (:func:`tracked_hand`), since a BVH file holds its skeleton.
     fps : float, frames per second
         Written as ``Frame Time: 1 / fps`` seconds.
 
@@ -384,6 +438,8 @@ def write_bvh(path: str | os.PathLike, hand: HandModel, qs, *, fps: float = 30.0
     fps = float(fps)
     if not (math.isfinite(fps) and fps > 0.0):
         raise ValueError(f"fps must be a positive finite number of frames per second, got {fps}")
+    if isinstance(qs, PoseTrack):
+        hand = tracked_hand(hand, qs)
     qs = _configurations(hand, qs)
     layout = _bvh_layout(hand)
     lines = ["HIERARCHY"]

@@ -28,7 +28,7 @@ from .dimensions import HandDimensions
 from .exceptions import ConfigurationError, HandMismatchError, JointLimitError, UnknownJointError, URDFError
 from .joints import JointSpec, JointType
 from .rotations import chain_angles, euler_to_matrix, matrix_to_euler
-from .urdf import SEGMENT_NAMES, HandDescription, build_description, read_urdf, urdf_string
+from .urdf import SEGMENT_NAMES, HandDescription, build_description, read_urdf, scaled_description, urdf_string
 
 __all__ = ["HandModel", "Solid"]
 
@@ -215,6 +215,11 @@ class HandModel:
     def from_dimensions(cls, dims: HandDimensions) -> HandModel:
         """A model of a hand of the given dimensions (scale, side), built in memory."""
         return cls(description=build_description(dims))
+
+    def scaled(self, factor: float) -> HandModel:
+        """This hand ``factor`` times as large about the palm link's origin (:func:`handkin.urdf.scaled_description`):
+        the hand a tracker that estimated the size ``factor`` has tracked, to replay its joint trajectory on."""
+        return self if factor == 1.0 else HandModel(description=scaled_description(self.description, factor))
 
     @classmethod
     def adult(cls, *, side: str = "right", scale: float = 1.0) -> HandModel:

@@ -5,8 +5,9 @@ import pytest
 
 from estimation.ecm import ECM, FitResult
 from estimation.metrics import evaluate
-from estimation.tracker import FLAG_BITS, Tracker, auto_initial_pose
+from estimation.tracker import FLAG_BITS, MIN_EXPLAINED, Tracker, auto_initial_pose, explained_fraction
 from handkin import HandModel
+from handkin.io import VoxelImage
 from handkin.rotations import geodesic_angle
 from handkin.sequences import make_sequence
 from handkin.voxelize import voxelize
@@ -68,19 +69,18 @@ def test_failed_frame_keeps_the_previous_pose(hand, wave, monkeypatch):
     qs, images = wave
     tracker = Tracker(hand)
     real_fit = tracker.ecm.fit
-    calls = {"n": 0}
 
-    def flaky(image, q0, **kw):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            res = real_fit(image, q0, **kw)
+    def flaky(image, q0, **kw):  # every fit of the third frame fails, the first pass's and the size refit's
+        res = real_fit(image, q0, **kw)
+        if image is images[2]:
             return FitResult(res.q * np.nan, res.means, res.covariances, res.weights, np.array([np.nan]), 0, False,
                              np.nan, {"nan-likelihood"}, res.timings)
-        return real_fit(image, q0, **kw)
+        return res
 
     monkeypatch.setattr(tracker.ecm, "fit", flaky)
     track = tracker.track(images[:5], qs[0])
     assert track.flags[2] & FLAG_BITS["kept-previous"]
+    assert not np.any(track.flags[[0, 1, 3, 4]] & FLAG_BITS["kept-previous"])
     np.testing.assert_array_equal(track.q[2], track.q[1])
     assert np.all(np.isfinite(track.q))
 
@@ -89,3 +89,45 @@ def test_constant_velocity_prediction_tracks(hand, wave):
     qs, images = wave
     track = Tracker(hand, predict="constant-velocity").track(images, qs[0])
     assert _accuracy(hand, track, qs).rms_distance_mm < 1.5
+
+
+def test_the_size_is_one_per_track_and_near_the_hands(hand):
+    """A voxel track estimates one size for the hand, from its first frames: the model's own hand reads within
+    1 % of 1 and a hand 10 % smaller within 1 % of 0.9; with size='fixed' it stays at the model's."""
+    qs = make_sequence("wave", hand, 200)[:30]
+    for true_size in (1.0, 0.9):
+        own = hand if true_size == 1.0 else HandModel.adult(scale=true_size)
+        images = [voxelize(own, q, 0.006) for q in qs]
+        track = Tracker(hand).track(images, qs[0])
+        scale = track.extras["scale"]
+        assert np.ptp(scale) == 0.0
+        assert abs(scale[0] / true_size - 1.0) < 0.01, scale[0]
+    fixed = Tracker(hand, size="fixed").track(images[:3], qs[0])
+    assert "scale" not in fixed.extras
+
+
+def test_a_hand_moved_beyond_reach_is_recovered_or_flagged(hand):
+    """Voxels 10 cm along the palm normal from the start pose: the first fit explains none of them; the tracker
+    re-detects the hand and follows it. Without re-detection the frames are flagged poor-fit, not passed off."""
+    qs = make_sequence("fold", hand, 200)[:4]
+    shift = np.array([0.0, 0.0, 0.1])
+    images = [VoxelImage(voxelize(hand, q, 0.006).points + shift, 0.006) for q in qs]
+    track = Tracker(hand).track(images, qs[0])
+    truth = np.array([hand.segment_frames(q)[0] for q in qs]) + shift
+    assert np.linalg.norm(track.positions - truth, axis=2).max() < 0.005
+    assert track.flags[0] & FLAG_BITS["re-detected"]
+    assert not np.any(track.flags & FLAG_BITS["poor-fit"])
+    assert np.all(track.extras["explained"] > 0.95)
+    lost = Tracker(hand, recover=False).track(images, qs[0])
+    assert np.all(lost.flags & FLAG_BITS["poor-fit"])
+    assert np.all(lost.extras["explained"] < MIN_EXPLAINED)
+
+
+def test_explained_fraction(hand):
+    q = hand.neutral()
+    image = voxelize(hand, q, 0.006)
+    assert explained_fraction(hand, q, image) == 1.0
+    far = VoxelImage(image.points + [0.0, 0.0, 0.05], 0.006)
+    assert explained_fraction(hand, q, far) < 0.1
+    half = VoxelImage(np.vstack([image.points, image.points + [0.0, 0.0, 0.2]]), 0.006)
+    assert abs(explained_fraction(hand, q, half) - 0.5) < 0.02
