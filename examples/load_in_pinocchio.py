@@ -73,7 +73,7 @@ def main() -> None:
     means, covariances = hand.gaussians(q)
     sd = np.sqrt(np.linalg.eigvalsh(covariances[0]))
     print(f"\npalm Gaussian at pose B: centroid {np.round(means[0], 4)} m, standard deviations {np.round(sd, 4)} m")
-    if worst > 1e-12:
+    if worst > 1e-8:  # the URDF keeps lengths to 1e-9 m (handkin.urdf.LENGTH_PRECISION)
         raise SystemExit(f"forward kinematics disagree with the closed form by {worst:.3g} m")
 
 

@@ -89,7 +89,7 @@ def main() -> None:
     print(f"  share of joint space kept: expected {100 * expected_share:.1f} % (product of the range ratios), "
           f"computed {100 * paper[0]:.1f} %")
     print(f"  fingertip workspace kept: {100 * paper[1] / full[1]:.1f} % of the full volume")
-    if abs(straight - expected) > 1e-12 or not monotone:
+    if abs(straight - expected) > 1e-8 or not monotone:  # the URDF keeps lengths to 1e-9 m
         raise SystemExit("the joint-limit sweep does not behave as expected")
 
 
