@@ -23,24 +23,8 @@ finger's full diameter along its middle, less toward its outline), at most ``fil
 :data:`DEFAULT_FILL_BACK`, the palm's thickness). ``d`` is the distance transform of the hand's pixels, cut at
 depth steps so that a digit in front of the palm has its own outline, and ``r`` its local maximum. A constant
 extrusion (``fill="constant"``) fills a finger's edges as deep as its middle, which drags the components away
-from the camera and, behind a digit curled in front of the palm, invents volume between them. Against the rendered
-ground truth of ``bench/bench_depth.py --views off`` (every 10th frame, RMS geodesic deg / mm, frames lost of 20),
-constant 16 mm -> chord:
-
-====================  ===============================  ===============================
-sequence              palm toward the camera           back toward the camera
-====================  ===============================  ===============================
-fold                  4.6 / 3.2, 0 -> 6.2 / 2.2, 0      19.4 / 7.6, 7 -> 16.1 / 6.6, 6
-fold-turn             8.9 / 5.1, 4 -> 6.9 / 3.6, 2      19.4 / 14.5, 10 -> 21.0 / 16.7, 10
-wave                  4.8 / 3.5, 0 -> 5.1 / 1.6, 0      13.3 / 5.8, 11 -> 10.6 / 4.6, 5
-====================  ===============================  ===============================
-
-(32 -> 23 frames lost in all. Before the segmentation fix of fingers held side by side, a constant 12 mm had lost
-31 frames, 8 mm 35, 16 mm 37 and the chord 28; the cap hardly matters, 15 mm 28, 18 mm 27. These comparisons were
-measured with the finger MCP joints at a third of a palm radius toward the back of the hand, before
-:attr:`handkin.HandDimensions.mcp_dorsal_offset` became two thirds, and then a sixth; the rendered hand changes with
-it.)
-``fill_back=0`` keeps the bare surface.
+from the camera and, behind a digit curled in front of the palm, invents volume between them: on rendered frames
+it loses more frames than the chord. ``fill_back=0`` keeps the bare surface.
 
 5. :func:`initial_pose_from_depth` starts a sequence without any ground truth (``--init auto``), and
    :func:`track_depth_sequence` tracks a folder of depth images: per frame a re-detection (fresh candidates
@@ -53,12 +37,9 @@ it.)
 9. :func:`surface_bends` checks a fit's flexion without its word for it: how far each finger's seen surface bends
    at the PIP, to compare with the model's own (:func:`model_surface_bends`).
 
-The SR305 figures in the option docstrings below were measured with the finger MCP joints at 2/3 of a palm radius
-toward the back of the hand, the default until :func:`surface_bends` showed that it read the fingers straighter
-than their surfaces (:attr:`handkin.HandDimensions.mcp_dorsal_offset`, now 1/6, has the figures at both).
-
 Ground truth for all this comes from rendered frames (:func:`estimation.rig.render_depth`,
-``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``).
+``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``); the
+figures behind this module's defaults are in ``docs/benchmarks.md`` ("Depth on rendered hands", "Real depth").
 
 Frames that cannot be used (no valid pixel, no hand, hand outside the user's box) raise
 :class:`DepthFrameError`; :func:`load_depth_sequence` and :func:`track_depth_sequence` catch it per frame,
@@ -144,14 +125,12 @@ DEPTH_FLAG_BITS = {"no-hand": 32}
 OUTLIER_WEIGHT = 0.05
 #: Spread (radians) of the DIP = 2/3 PIP coupling prior on depth data (:class:`estimation.ecm.ECM`
 #: ``dip_coupling``): one view shows the distal segments poorly and, without it, their DIPs stick at the -20 deg
-#: limit. Measured on the SR305 open palm with this module's defaults: finger-frames with PIP and DIP within 15 deg
-#: of straight 2 of 32 without the prior (20 DIPs at the limit), 5 at 0.3 rad, 21 at 0.1, 31 at 0.05; the bent
-#: sequence's PIP median 28-29 deg in all four. (When first chosen, with the constant fill: 16% -> 72%.)
+#: limit. Of 0.3, 0.1 and 0.05 rad, 0.05 holds the most of the real open palm's fingers straight, and none of
+#: them changes the bent fingers' PIPs.
 DIP_COUPLING = 0.05
 #: Prior of the estimator's wrist component on depth data (:class:`estimation.ecm.ECM` ``wrist_weight``; 0.5 on
-#: voxel data). At 0.5 the rendered rows of ``bench/bench_depth.py --views on`` are mixed: palm fold 5.3 -> 4.9
-#: deg, back fold 10.5 -> 13.4 deg with 4 -> 6 frames lost, back fold-turn 17.4 -> 12.9, back wave 9.4 -> 11.0
-#: with 5 -> 6 lost; the SR305 figures do not change at 0.35 or 0.5.
+#: voxel data): the wrist cut of :func:`segment_hand` leaves little forearm, and 0.5 helps some rendered rows and
+#: hurts others.
 WRIST_WEIGHT = 0.2
 #: :func:`track_depth_sequence` ``redetect="on-failure"``: a fit from the previous pose whose visible points lie
 #: further than this from the model's surface on average (metres) is re-detected. Good fits measure 1.4-3.6 mm
@@ -159,22 +138,12 @@ WRIST_WEIGHT = 0.2
 REDETECT_DISTANCE = 0.004
 #: Weight of :class:`DepthView`'s data-to-model term (each visible point on the model's surface), against its
 #: free-space and silhouette terms at the same sigma, in every fit of a frame. Off by default: it helps a palm
-#: facing the camera and hurts a back facing it; :data:`SURFACE_REFINE` takes most of the gain. On the rendered
-#: ground truth (``python bench/bench_depth.py --views on --surface-refine 0 --point-weight 0 1 2``, RMS geodesic
-#: deg / mm, frames lost of 20), palm toward the camera: fold 6.4 / 2.2 -> 4.6 / 1.5 at 1 (4.1
-#: / 1.4 at 2), fold-turn 6.4 / 3.5 -> 5.9 / 3.0 (6.0 / 3.0), wave 4.8 / 1.5 -> 3.1 / 1.1 (2.8 / 1.0), none
-#: lost; back toward the camera, where curled fingers are hidden, 17 -> 23 (23) of 60 frames lost. A frame
-#: takes 1.6-1.9 times as long. On the SR305 frames at 1: the points 0.1-0.4 mm nearer the model's surface,
-#: still 31 of 32 open-palm finger-frames within 15 deg (the ring of frame 2 at 22/16), bent PIP median 29 deg.
+#: facing the camera and hurts a back facing it (where curled fingers are hidden), and a frame takes 1.6-1.9 times
+#: as long; :data:`SURFACE_REFINE` takes most of the gain.
 POINT_WEIGHT = 0.0
 #: :func:`track_depth_sequence` ``surface_refine``: the term's weight in one last fit of each frame whose palm
 #: faces the camera (the side whose shape the model's cylinders follow; the rendered hand's domed back and the
-#: curled fingers hidden behind it are where the term hurts). Measured (``python bench/bench_depth.py --views
-#: on --surface-refine 0`` and without the option, RMS geodesic deg / mm, frames lost of 20), palm toward the
-#: camera, without -> with: fold 6.4 / 2.2 -> 5.3 / 1.5, fold-turn 6.4 / 3.5 -> 6.2 / 3.1, wave 4.8 / 1.5 -> 3.9 /
-#: 1.0, none lost, 2.2-2.4 against 1.8-2.2 s a frame (two benches side by side); the back rows are unchanged.
-#: Refining every frame whatever its facing lost 23 back-facing frames of 60 against 17. SR305 open palm: the
-#: ring of frame 2 at 23/16 deg instead of 27/19, the points 0.1-0.3 mm nearer the model.
+#: curled fingers hidden behind it are where the term hurts).
 SURFACE_REFINE = 1.0
 #: How many of the hand's visible points :meth:`DepthView.from_segmentation` keeps for that term.
 VIEW_POINTS = 1500
@@ -796,26 +765,8 @@ class DepthView:
 
     :class:`estimation.ecm.ECM` adds these residuals to its joint-space M-step (``fit(..., view=...)``) and
     reports their cost as ``FitResult.view_cost``; :func:`initial_pose_from_depth` ranks its candidates by
-    log-likelihood minus that cost. :func:`track_depth_sequence` uses it by default (``free_space``). On the
-    rendered ground truth of ``bench/bench_depth.py`` (20 frames per row, RMS geodesic deg / mm, frames lost,
-    without -> with):
-
-    ==========  ==================================  ==================================
-    sequence    palm toward the camera              back toward the camera
-    ==========  ==================================  ==================================
-    fold        6.2 / 2.2, 0 -> 6.2 / 2.2, 0        16.1 / 6.6, 6 -> 14.7 / 6.1, 7
-    fold-turn   6.9 / 3.6, 2 -> 6.6 / 3.6, 0        21.0 / 16.7, 10 -> 11.8 / 6.1, 8
-    wave        5.1 / 1.6, 0 -> 4.6 / 1.6, 0        10.6 / 4.6, 5 -> 10.1 / 4.4, 5
-    ==========  ==================================  ==================================
-
-    (Measured with the finger MCP joints at a third of a palm radius toward the back of the hand; at two thirds,
-    the default of the fifth to eighth sessions, the "with" column reads 6.3 / 2.2, 0 and 11.8 / 5.3, 5; 6.5 /
-    3.6, 0 and 20.2 / 14.2, 9; 4.7 / 1.5, 0 and 11.3 / 4.4, 6, and with the screened re-detection of
-    :func:`initial_pose_from_depth` as in its docstring.) On the SR305 open palm the view changes nothing in the
-    fingers within 15 deg of straight: 29 of 32 with and without it at a third, 31 of 32 with and without it at two
-    thirds. (It had been off: before the segmentation stopped cutting fingers held side by side off as a
-    "forearm", the view's silhouette excluded those fingers and pushed the model away from them, and the fold got
-    worse with it, 9.8 -> 15.5 deg.)
+    log-likelihood minus that cost. :func:`track_depth_sequence` uses it by default (``free_space``): on rendered
+    frames it helps most where the back of the hand faces the camera.
 
     Parameters
     ----------
@@ -953,9 +904,7 @@ class DepthView:
 
         The camera sees only surfaces that face it. A point whose nearest surface faces away (a point deep inside
         the model, matched to its back) gets a zero normal, so no residual: pulling the model's back onto it
-        would move the model toward the camera, the wrong way. The free-space term pushes the model back instead.
-        On the rendered fold-turn, palm toward the camera, at weight 1 (``bench/bench_depth.py``): 8.1 deg and 2
-        of 20 frames lost with such matches kept (the thumb in the folded frames), 5.9 deg and none without."""
+        would move the model toward the camera, the wrong way. The free-space term pushes the model back instead."""
         if self.points is None:
             return None
         seg, closest, normal, _ = nearest_surface(hand, means, rotations, self.points, scale=scale)
@@ -1367,19 +1316,12 @@ def surface_bends(hand: HandModel, q, points, *, fingers=FINGERS) -> dict[str, f
     (the palm's) and the last 4 mm (the rounded tip). The bend is the angle from the first line to the second,
     positive toward flexion: the surface of a straight finger reads about 0 whichever side the camera sees, and the
     fitted pose's own flexion does not enter. (Leaving out the first 40% of the proximal phalanx as well, where the
-    web between the fingers and the palm's pad are, moves the SR305 open palm's median by 1.5 deg and its mean gap
-    to the fits by 0.2, single finger-frames by up to 12 in frame 0, where the sensor lost much of the fingers,
-    and 5 elsewhere: the pad does not bias the measure.)
+    web between the fingers and the palm's pad are, hardly moves the result: the pad does not bias the measure.)
 
     The same measure on the model's own image at the fitted pose (:func:`model_surface_bends`) says whether the fit
-    bends a finger as much as its surface bends. On rendered hands (:func:`estimation.rig.render_depth`, 1 mm noise;
-    ``tests/test_depth.py``) all four fingers read -1.5 to 2.0 deg straight, -11 to -14 at a PIP of -10 deg, 24-26
-    at 20 and 35-39 at 30 (DIP = 2/3 PIP), whichever side faces the camera: about 1.2 times the PIP. Over the fold,
-    wave and fold-turn sequences (every 10th frame, palm toward the camera, DIP = PIP, so about 1.3 times) it reads
-    5.8 +- 1.1 deg at PIPs of 0-5 deg (mean 4.4), 13.0 +- 6.2 at 5-15 (9.7) and 29.3 +- 6.4 at 15-30 (21.9): a
-    single finger-frame is good to about 6 deg; past about 45 deg the two lines saturate (PIPs of 45-120, mean 53:
-    73 +- 14). The pose's own flexion hardly enters: a finger rendered at PIP 20 reads 20-27 with the pose's PIP
-    anywhere from 0 to 40. A real finger's pads and creases add to the spread.
+    bends a finger as much as its surface bends. On rendered hands it reads about 1.2 times the PIP (DIP = 2/3 PIP),
+    whichever side faces the camera, good to about 6 deg a finger-frame, and saturates past about 45 deg
+    (``docs/benchmarks.md``); a real finger's pads and creases add to the spread.
 
     Parameters
     ----------
@@ -1579,21 +1521,8 @@ def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: Ha
     is returned.
 
     The candidates are screened (successive halving): each runs ``screen_iter`` ECM iterations, and only the
-    ``keep`` best by score are fitted to the end. On the rendered ground truth (``bench/bench_depth.py --views
-    on``, 20 frames per row, RMS geodesic deg / mm, frames lost), every candidate fitted to the end ->
-    screened (5 iterations, 3 kept):
-
-    ==========  ==================================  ==================================
-    sequence    palm toward the camera              back toward the camera
-    ==========  ==================================  ==================================
-    fold        6.3 / 2.2, 0 -> 6.4 / 2.2, 0        11.8 / 5.3, 5 -> 10.5 / 4.8, 4
-    fold-turn   6.5 / 3.6, 0 -> 6.4 / 3.5, 0        20.2 / 14.2, 9 -> 17.4 / 7.1, 8
-    wave        4.7 / 1.5, 0 -> 4.8 / 1.5, 0        11.3 / 4.4, 6 -> 9.4 / 4.1, 5
-    ==========  ==================================  ==================================
-
-    and this function takes 1.1 s a frame instead of 2.8 s (under cProfile, 10 rendered fold-turn frames; the
-    whole default depth path 2.0-2.2 s a frame on the palm rows). The SR305 open palm comes out the same: 31 of
-    32 finger-frames within 15 deg, the same rolls to a degree.
+    ``keep`` best by score are fitted to the end: on rendered frames that is as accurate as fitting every
+    candidate to the end, in about 40% of the time.
 
     Parameters
     ----------
@@ -1769,12 +1698,9 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         20 raw frames apart, the hand moving up to 9 cm a frame). "on-failure", for video: a frame is fitted from
         the previous pose alone and kept if the fit is good (its visible points on average within
         ``redetect_distance`` of the model's surface); only the others are re-detected and digit-searched. On
-        consecutive rendered frames with the palm toward the camera (``bench/bench_depth.py --step 2 --roll-step 2
-        --redetect on-failure always``, 100 frames) it is about eight times faster, 0.22-0.28 against 2.0 s a
-        frame, and nearly as accurate (fold-turn 6.5 / 3.5 against 6.8 / 3.1 deg / mm, wave 5.4 / 1.5 against 4.9 /
-        1.0, fold 6.3 / 2.2 against 6.0 / 1.5, none lost): "always" gives every palm-facing frame the last fit
-        against the surface points (``surface_refine``), "on-failure" only the frames it re-detects. On the SR305
-        set, whose frames are far apart, the roll lags by 12 and 25 deg in two frames.
+        consecutive frames it is about eight times faster and nearly as accurate ("always" gives every
+        palm-facing frame the last fit against the surface points, ``surface_refine``, "on-failure" only the
+        frames it re-detects); on frames far apart, such as the SR305 set's, the roll lags.
     redetect_distance : float, metres
         The "on-failure" test.
     point_weight : float
@@ -1927,12 +1853,8 @@ def fit_finger_lengths(folder: str | os.PathLike, intrinsics: Intrinsics | str |
     the hand along its fingers. An open hand with the fingers apart shows their lengths best. A grid search, since
     each score is a whole track; written here because it is this estimator's own calibration.
 
-    On rendered hands (palm toward the camera, every 25th frame of the wave, 8; scratch measurements) the score
-    peaks one step short of the true factor: for the model's own hand 0.821, 0.831, 0.841, 0.848, 0.854, 0.852,
-    0.843, 0.835 from 0.75 to 1.1 (peak 0.95), for one with fingers 0.85 times as long 0.847, 0.850, 0.847,
-    0.840, 0.832, 0.823, 0.813, 0.801 (peak 0.8); take the answer as good to about 0.05. (On the wave's curled
-    frames alone it can miss by more: the fingers must be seen long.) On the SR305 open palm it peaks at 0.85:
-    median IoU 0.792, 0.803, 0.808, 0.804 and 0.785 at 0.75, 0.8, 0.85, 0.9 and 1.
+    On rendered open hands the score peaks one step (0.05) short of the true factor: take the answer as good to
+    about 0.05, from frames in which the fingers are seen long (``docs/benchmarks.md``).
 
     Parameters
     ----------
