@@ -185,35 +185,13 @@ class HandDimensions:
 
         Anatomy puts the proximal phalanx's axis about a finger radius below the back of the hand (the dorsum runs
         on into the finger's back with no step): for this model's 10.9 mm palm radius and 8.2-9.7 mm proximal
-        radii, 1.2-2.7 mm toward the back, a ninth to a quarter of a palm radius. The value was chosen on real depth
-        frames (SR305 open palm and bent fingers, one subject, ``track_depth_sequence`` defaults) by what the real
-        surfaces show, :func:`estimation.depth.surface_bends`: each finger's seen surface bend at the PIP, which the
-        fitted angles do not enter, against the model's at the fit. Open palm: that gap's mean (RMS) and median
-        size, degrees; PIPs at their -10 deg limit; finger-frames with PIP and DIP within 15 deg of straight; mean
-        distance from the hand's points to the model; the bent sequence's median PIP:
-
-        ======  ============  ======  ============  ==========  ========  ==========
-        offset  fit - seen    median  PIPs at -10   within 15   distance  bent PIP
-        ======  ============  ======  ============  ==========  ========  ==========
-        0       +1.0 (5.9)    3.1     4 of 32       25 of 32    2.10 mm   38.1 deg
-        1/6     -1.4 (6.2)    2.6     5             26          2.10      35.7
-        1/3     -3.6 (8.1)    5.4     8             28          2.14      32.5
-        2/3     -8.2 (10.9)   9.6     14            31          2.29      28.5
-        ======  ============  ======  ============  ==========  ========  ==========
-
-        At 1/6 the fits follow the surfaces to within their measure's own spread (about 6 deg a finger-frame on
-        rendered hands). The finger-frames out of 15 deg are the ring of frames 0-2, whose surfaces bend 27, 19 and
-        18 deg (a PIP of about 15-22: this subject's ring is not quite straight there; the fits over-bend it by
-        8-19 deg, PIP 29, 24 and 31), and the index and middle of frame 2 and the ring of frame 4, over-bent by 8-9
-        deg into a PIP of 16-18. From the fifth to the eighth session the
-        offset was 2/3, chosen by the summed log-likelihood of both sequences' voxels (307,093 / 384,406 at 1/3,
-        307,598 / 385,357 at 2/3, flat to 5/6) and the count within 15 deg. But the voxels' back side is the chord
-        fill's guess, and 2/3 reads the other fingers 10-25 deg straighter than their surfaces, 14 of their PIPs
-        at the hyperextension limit: it hid the ring's bend by biasing every finger straight. With the joints on
-        the mid-plane (0, the first sessions' value) frame 2's fingers and the ring bend into S shapes (MCP
-        hyperextended, PIP flexed) 14-21 deg past their surfaces. One subject is little to go on, and the rendered
-        hands of the benchmarks are built from these same dimensions, so they cannot tell; a subclass overriding
-        this property gives another offset."""
+        radii, 1.2-2.7 mm toward the back, a ninth to a quarter of a palm radius. Offsets from 0 to two thirds of a
+        palm radius were tried on real depth frames against each finger's seen surface bend
+        (:func:`estimation.depth.surface_bends`): at two thirds the fits read the fingers straighter than their
+        surfaces, at 0 they bend some into S shapes, at a sixth they follow the surfaces to within the measure's
+        own spread (``docs/benchmarks.md``). The rendered hands of the
+        benchmarks are built from these same dimensions and cannot tell; a subclass overriding this property
+        gives another offset."""
         return self.palm_radius / 6.0
 
     @property
