@@ -1,6 +1,6 @@
 """Speed of shape-from-silhouette: voxel images per second from 4 cameras of 640x480 over a 30 cm cube.
 
-The issue's targets: at least 100 voxel images per second at 6 mm voxels and 20 per second at 2.5 mm. The
+The targets: at least 100 voxel images per second at 6 mm voxels and 20 per second at 2.5 mm. The
 silhouettes are those of a synthetic hand (``handkin.voxelize`` at 2 mm, re-projected into each camera of
 ``ring_rig``); the worst case, every pixel inside every silhouette, is timed too, and so is the cleanup that
 keeps the largest connected component.

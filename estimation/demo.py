@@ -52,9 +52,8 @@ def _capture_mosaic(color, thermal, masks, truth_masks, scale: float = 0.5) -> n
 
 #: Prior of the ECM's uniform outlier component in the demo's tracker. A visual hull from four views holds
 #: phantom volume the hand does not (between curled fingers and under the palm); without the outlier component
-#: the mixture stretches over it. Measured on the default 40-frame demo: RMS centroid distance 13.1 mm and 22
-#: lost frames with 0 (the ECM's default), 2.3 mm and 5 lost with 0.2 (0.1 and 0.3, measured on sharp thermal
-#: frames: 3.1 mm / 7 lost and 2.35 mm / 5 lost).
+#: the mixture stretches over it, and the default demo's centroids end up several times further off with many more
+#: frames lost (``docs/benchmarks.md``, "The demo"); 0.1 and 0.3 do about as well as 0.2.
 OUTLIER_WEIGHT = 0.2
 
 
