@@ -53,7 +53,7 @@ def _capture_mosaic(color, thermal, masks, truth_masks, scale: float = 0.5) -> n
 #: Prior of the ECM's uniform outlier component in the demo's tracker. A visual hull from four views holds
 #: phantom volume the hand does not (between curled fingers and under the palm); without the outlier component
 #: the mixture stretches over it, and the default demo's centroids end up several times further off with many more
-#: frames lost (``docs/benchmarks.md``, "The demo"); 0.1 and 0.3 do about as well as 0.2.
+#: frames lost (``docs/benchmarks.md``, "The demo"); 0.3 does about as well as 0.2, 0.1 worse.
 OUTLIER_WEIGHT = 0.2
 
 
