@@ -295,6 +295,18 @@ def test_written_numbers_are_rounded_and_inertias_stay_physical(tmp_path, dims):
         eig = np.linalg.eigvalsh(link.inertial.inertia)
         assert eig.min() > 0, link.name
         assert eig[0] + eig[1] >= eig[2], f"{link.name}: principal moments break the triangle rule"
+    import pybullet
+
+    from handkin.loaders import load_mujoco, load_pybullet
+
+    model = load_mujoco(path)  # MuJoCo's compiler refuses inertias that are not physical
+    assert model.nbody == len(read_urdf(path).links) + 1 and np.all(model.body_mass[1:] > 0)
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        body = load_pybullet(client, path)
+        assert pybullet.getNumJoints(body, physicsClientId=client) == 21
+    finally:
+        pybullet.disconnect(physicsClientId=client)
 
 
 @pytest.mark.parametrize(("side", "scale"), [("right", 1.0), ("left", 1.0), ("right", 0.8), ("left", 1.3)])
