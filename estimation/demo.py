@@ -10,7 +10,7 @@ report compares the estimate with the rendered hand's true poses.
 
 The report folder holds ``sequence/`` (the carved voxels, ``truth.npz`` and ``meta.json``, a sequence folder
 that ``handpose track`` reads), ``poses.npz`` (the tracking result), ``poses.csv`` (joint trajectory for
-simulators), ``accuracy.txt`` / ``accuracy.json`` (Table 1 layout against ground truth, plus the pipeline's
+simulators) with ``poses.urdf`` (the hand at its tracked size, to replay it on), ``accuracy.txt`` / ``accuracy.json`` (Table 1 layout against ground truth, plus the pipeline's
 timings and the carved hull's IoU against the rendered solid), ``capture.png`` (the first frame's four color
 and thermal views and their silhouettes) and ``figures/`` (figures like the paper's fig. 3, 6 and 7, and the
 joint angles).
@@ -81,7 +81,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     from handkin.sequences import make_sequence
 
     from .ecm import ECM
-    from .export import write_csv
+    from .export import write_trajectory
     from .figures import make_report_figures
     from .metrics import evaluate_tracks, format_table1
     from .rig import SyntheticRig, run_pipeline
@@ -127,7 +127,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         track = Tracker(hand, ECM(hand, outlier_weight=outlier_weight)).track(images, qs[0],
                                                                              progress=lambda k: bar.update(1))
     save_poses(out / "poses.npz", track)
-    write_csv(out / "poses.csv", hand, track)
+    write_trajectory(out / "poses.csv", hand, track)
     acc = evaluate_tracks(track, truth)
     per_frame = result.per_frame()
     table = format_table1({"wave": acc}, title=f"handpose demo: rendered wave, {frames} frames, "
