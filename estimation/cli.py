@@ -1,8 +1,10 @@
 """The ``handpose`` command line.
 
 Exit codes: 0 success; 1 the job ran but failed (e.g. a tracking run whose frames all failed); 2 bad usage or bad
-input (a missing folder, a malformed file); 130 interrupted. Errors are printed in one line; ``-v`` adds the
-traceback and info logging, ``-vv`` debug logging; ``--quiet`` hides progress bars and summaries.
+input (a missing folder, a malformed or degenerate file, an option given where it does nothing, an output that
+cannot be written or would replace an input), found before the work starts where it can be; 130 interrupted.
+Errors are printed in one line; ``-v`` adds the traceback and info logging, ``-vv`` debug logging; ``--quiet``
+hides progress bars and summaries.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,7 +52,9 @@ def _ecm(hand, method: str, projection: str = "newton"):
 
 def _initial_pose(hand, init: str, sequence=None, *, side: str = "right", scale: float = 1.0, urdf=None):
     """The start pose of ``--init``; a pose file must have been made with the hand of ``--side`` / ``--scale``, or
-    with ``hand`` itself when it is read from ``--urdf``."""
+    with ``hand`` itself when it is read from ``--urdf``. A pose that is not one of this hand is a usage error
+    naming its file."""
+    from handkin import ConfigurationError, HandMismatchError, HandModel
     from handkin.io import load_poses
 
     if init == "auto":
@@ -58,23 +63,163 @@ def _initial_pose(hand, init: str, sequence=None, *, side: str = "right", scale:
         truth = sequence.truth if sequence is not None else None
         if truth is None:
             raise UsageError("--init first-truth needs a truth.npz in the sequence folder; use --init auto or FILE")
-        return truth.q[0]
-    from handkin import HandMismatchError, HandModel
+        label, q0 = f"--init first-truth: {sequence.path / 'truth.npz'}", truth.q[0]
+    else:
+        path = Path(init)
+        if not path.is_file():
+            raise UsageError(f"--init must be first-truth, auto or a pose file; {init!r} is none of these")
+        track = load_poses(path)
+        label, q0 = f"--init {path}", track.q[0]
+        try:  # a start pose of another hand would put the components where this one's are not
+            if urdf is not None:
+                hand.check_track(track)
+            else:
+                HandModel.for_track(track, side=side, scale=scale)
+        except HandMismatchError as exc:
+            hint = (f"give the --urdf it was made with, not {urdf}" if urdf
+                    else "give the --side / --scale (or the --urdf) it was made with")
+            raise UsageError(f"{label}: {exc}; {hint}") from None
+        except ConfigurationError as exc:
+            raise UsageError(f"{label}: not a pose of this hand: {exc}") from None
+    try:
+        return hand.validate(q0)
+    except ConfigurationError as exc:
+        raise UsageError(f"{label}: frame 0 is not a pose of this hand: {exc}") from None
 
-    path = Path(init)
-    if not path.is_file():
-        raise UsageError(f"--init must be first-truth, auto or a pose file; {init!r} is none of these")
-    track = load_poses(path)
-    try:  # a start pose of another hand would put the components where this one's are not
-        if urdf is not None:
-            hand.check_track(track)
-        else:
-            HandModel.for_track(track, side=side, scale=scale)
-    except HandMismatchError as exc:
-        hint = (f"give the --urdf it was made with, not {urdf}" if urdf
-                else "give the --side / --scale (or the --urdf) it was made with")
-        raise UsageError(f"--init {path}: {exc}; {hint}") from None
-    return track.q[0]
+
+def _resolved(path) -> Path:
+    return Path(path).expanduser().resolve()
+
+
+def _input_named(where: Path, inputs: dict[Path, str]) -> str | None:
+    """What ``where`` (resolved) is among the inputs: one of their files, or a file inside one of their folders."""
+    if where in inputs:
+        return inputs[where]
+    for folder in where.parents:
+        if folder in inputs and folder.is_dir():
+            return f"a file inside {inputs[folder]}"
+    return None
+
+
+def _check_folder(option: str, path, folder: Path) -> None:
+    """Refuse an output whose folder cannot be made or written (checked on the nearest folder that exists)."""
+    existing = folder
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"{option} {path}: cannot make a folder there, {existing} is a file")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UsageError(f"{option} {path}: cannot write in {existing} (permission denied)")
+
+
+def _check_outputs(outputs: dict, inputs: dict[Path, str] | None = None) -> None:
+    """Refuse, before any work, output files that cannot be written or would replace an input or each other.
+
+    Parameters
+    ----------
+    outputs : dict of option -> path or None
+        The files the command writes, by the option that names them (None: not asked for).
+    inputs : dict of resolved path -> what it is, optional
+        The files the command reads; a folder among them stands for every file inside it.
+    """
+    inputs = inputs or {}
+    seen: dict[Path, str] = {}
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        where = _resolved(path)
+        what = _input_named(where, inputs)
+        if what is not None:
+            raise UsageError(f"{option} {path} would overwrite {what}: name another file")
+        if where in seen:
+            raise UsageError(f"{seen[where]} and {option} both name {path}: give each its own file")
+        seen[where] = option
+        if where.is_dir():
+            raise UsageError(f"{option} {path} is a folder: give the name of a file")
+        _check_folder(option, path, where.parent)
+
+
+def _check_output_folder(option: str, path, inputs: dict[Path, str] | None = None) -> None:
+    """Refuse, before any work, an output folder that is a file, cannot be made or written, or is an input."""
+    where = _resolved(path)
+    if where.exists() and not where.is_dir():
+        raise UsageError(f"{option} {path} is a file: give a folder (several files are written into it)")
+    if inputs and where in inputs:
+        raise UsageError(f"{option} {path} is {inputs[where]}: give another folder")
+    _check_folder(option, path, where)
+
+
+def _make_folders(outputs: dict) -> None:
+    """Make the missing folders of the output files, once every check has passed."""
+    for path in outputs.values():
+        if path is not None:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+
+
+def _file_inputs(args) -> dict[Path, str]:
+    """The input files named by options (``--init`` pose file, ``--urdf``, ``--intrinsics``), resolved."""
+    named = {"--init": getattr(args, "init", None), "--urdf": getattr(args, "urdf", None),
+             "--intrinsics": getattr(args, "intrinsics", None)}
+    return {_resolved(v): f"the {k} file" for k, v in named.items()
+            if v is not None and Path(v).is_file()}
+
+
+def _sequence_inputs(sequence) -> dict[Path, str]:
+    """The files of a sequence folder that a track reads (its voxels/ folder, truth.npz, meta.json), resolved."""
+    name = sequence.path
+    return {_resolved(name / "voxels"): f"the voxel frames of the sequence {name}",
+            _resolved(name / "truth.npz"): f"the ground truth of the sequence {name}",
+            _resolved(name / "meta.json"): f"the meta.json of the sequence {name}",
+            **{_resolved(sequence.frame_path(k)): f"frame {k} of the sequence {name}" for k in range(len(sequence))}}
+
+
+def _depth_inputs(folder) -> dict[Path, str]:
+    """The depth images of a folder (:func:`estimation.depth.list_depth_images`), resolved."""
+    from .depth import list_depth_images
+
+    return {_resolved(p): f"the depth image {p}" for p in list_depth_images(folder)}
+
+
+def _check_frames(sequence, frames) -> None:
+    """Refuse, before tracking, a frame the estimator cannot fit (too few voxels, no spread), naming its file.
+
+    The estimator's own check (no fit, a few array reductions per frame), run over every frame up front so that
+    a bad frame at the end of a long sequence is found before the work, not after it.
+    """
+    from .ecm import VoxelInputError, _points_of
+
+    for k, image in enumerate(frames):
+        try:
+            _points_of(image)
+        except VoxelInputError as exc:
+            raise UsageError(f"{sequence.frame_path(k)}: {exc}") from None
+
+
+def _frame_list(frames, most: int = 10) -> str:
+    shown = ", ".join(str(int(k)) for k in frames[:most])
+    more = f" and {len(frames) - most} more" if len(frames) > most else ""
+    return f"frame{'s' if len(frames) > 1 else ''} {shown}{more}"
+
+
+def _flag_summary(flags) -> str:
+    """How many frames carry a flag (:data:`estimation.tracker.FLAG_BITS`), and which, by flag; '' if none."""
+    from .tracker import FLAG_BITS
+
+    flags = np.asarray(flags, dtype=int)
+    flagged = int(np.count_nonzero(flags))
+    if not flagged:
+        return ""
+    parts = [f"{name} in {_frame_list(np.flatnonzero(flags & bit))}"
+             for name, bit in FLAG_BITS.items() if np.any(flags & bit)]
+    return (f"{flagged} of {len(flags)} frames flagged: {'; '.join(parts)} (the pose file's 'flags', bits of "
+            "estimation.tracker.FLAG_BITS)")
+
+
+def _voxel_size(args, default: float) -> float:
+    """``--voxel-size``, checked to lie in :data:`handkin.voxelize.HAND_VOXEL_SIZES`, or ``default``."""
+    from handkin.voxelize import check_hand_voxel_size
+
+    return default if args.voxel_size is None else check_hand_voxel_size(args.voxel_size, label="--voxel-size")
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -93,6 +238,10 @@ def cmd_urdf(args) -> int:
     from handkin.urdf import urdf_string
 
     given = _digit_factors(args.digit_lengths) if args.digit_lengths else {}
+    inputs = _file_inputs(args)
+    if args.fit_fingers is not None and Path(args.fit_fingers).is_dir():
+        inputs.update(_depth_inputs(args.fit_fingers))
+    _check_outputs({"--out": args.out}, inputs)
     try:
         dims = HandDimensions.adult(side=args.side, scale=args.scale)
         if given:
@@ -145,32 +294,43 @@ def _fit_fingers(args, dims, given: dict):
 def cmd_synth(args) -> int:
     from handkin.synth import make_synthetic_sequence
 
-    if args.voxel_size <= 0:
-        raise UsageError(f"--voxel-size must be a positive number of metres, got {args.voxel_size}")
-    out = make_synthetic_sequence(args.sequence, args.out, frames=args.frames, voxel_size=args.voxel_size)
+    voxel_size = _voxel_size(args, 0.006)
+    _check_output_folder("--out", args.out)
+    try:
+        out = make_synthetic_sequence(args.sequence, args.out, frames=args.frames, voxel_size=voxel_size,
+                                      overwrite=args.overwrite)
+    except FileExistsError:  # raised before any frame is made
+        raise UsageError(f"--out {args.out} already holds a sequence, or part of one: give --overwrite to replace "
+                         "it") from None
     if not args.quiet:
-        print(f"wrote {args.frames} frames of {args.sequence} at {args.voxel_size * 1000:g} mm to {out}")
+        print(f"wrote {args.frames} frames of {args.sequence} at {voxel_size * 1000:g} mm to {out}")
     return 0
 
 
-def _track_frames(hand, frames, q0, method: str, *, projection="newton", quiet=True, desc="tracking"):
+def _track_frames(hand, frames, q0, method: str, *, projection="newton", quiet=True, desc="tracking",
+                  size: str = "auto"):
     from .tracker import Tracker
 
-    tracker = Tracker(hand, _ecm(hand, method, projection))
+    tracker = Tracker(hand, _ecm(hand, method, projection), size=size)
     with _progress(len(frames), desc, quiet) as bar:
         track = tracker.track(frames, q0, progress=lambda k: bar.update(1))
     return track
 
 
 def _save_track(args, hand, track) -> int:
-    """Write the pose file (and the CSV when asked); return how many frames kept the previous pose."""
+    """Write the pose file (and, when asked, the CSV with the URDF of the tracked hand beside it); return how many
+    frames kept the previous pose."""
     from handkin.io import save_poses
 
     save_poses(args.out, track)
     if args.csv:
-        from .export import write_csv
+        from .export import track_size, write_trajectory
 
-        write_csv(args.csv, hand, track)
+        _, urdf = write_trajectory(args.csv, hand, track)
+        if not args.quiet:
+            size = track_size(track)
+            print(f"joint trajectory in {args.csv}, for the hand in {urdf}"
+                  + (f" (the tracked size, {size:.4f} times the model's)" if size != 1.0 else ""))
     return int(np.count_nonzero(track.flags & 16))
 
 
@@ -229,18 +389,39 @@ def _box(args):
 
 
 def _track_depth(args, hand) -> int:
-    from .depth import MIN_SUPPORT, POINT_WEIGHT, list_depth_images, load_intrinsics, track_depth_sequence
+    from .depth import (
+        DEFAULT_VOXEL_SIZE,
+        MIN_SUPPORT,
+        POINT_WEIGHT,
+        list_depth_images,
+        load_intrinsics,
+        track_depth_sequence,
+    )
 
-    if args.init not in ("auto", "first-truth"):
-        raise UsageError("a depth folder is tracked from --init auto (no truth exists for real depth images)")
+    if args.init not in (None, "auto"):
+        raise UsageError("a depth folder is tracked from --init auto, the default (no truth exists for real depth "
+                         "images)")
+    for option, value in (("--method", args.method), ("--projection", args.projection)):
+        if value is not None:
+            raise UsageError(f"{option} is for voxel sequences: depth images are tracked by the depth fit "
+                             "(estimation.depth) alone")
+    if args.fix_scale:
+        raise UsageError("--fix-scale is for voxel sequences: a depth fit keeps the hand at its --scale always")
+    args.init, args.redetect = "auto", args.redetect or "always"
+    voxel_size = _voxel_size(args, DEFAULT_VOXEL_SIZE)
     weight = POINT_WEIGHT if args.point_weight is None else args.point_weight
     if not (np.isfinite(weight) and weight >= 0):
         raise UsageError(f"--point-weight must be a number >= 0 (0 = off), got {weight}")
     box = _box(args)
     intrinsics = load_intrinsics(args.intrinsics)  # before the progress bar, so that a bad file is one line
     total = len(list_depth_images(args.dir))
+    outputs = {"--out": args.out, "--csv": args.csv}
+    if args.csv is not None:  # the URDF of the tracked hand goes beside the CSV
+        outputs["--csv's URDF"] = args.csv.with_suffix(".urdf")
+    _check_outputs(outputs, {**_depth_inputs(args.dir), **_file_inputs(args)})
+    _make_folders(outputs)
     with _progress(total, "tracking depth", args.quiet) as bar:
-        track, _, flags = track_depth_sequence(args.dir, intrinsics, voxel_size=args.voxel_size, hand=hand,
+        track, _, flags = track_depth_sequence(args.dir, intrinsics, voxel_size=voxel_size, hand=hand,
                                                box=box, redetect=args.redetect, point_weight=weight,
                                                progress=lambda k: bar.update(1))
     kept = _save_track(args, hand, track)
@@ -277,10 +458,16 @@ def cmd_track(args) -> int:
     if args.intrinsics is not None:
         return _track_depth(args, hand)
     _box(args)  # --box without --intrinsics is a usage error
-    if args.redetect != "always":
-        raise UsageError("--redetect is for depth images: give --intrinsics FILE with it")
-    if args.point_weight is not None:
-        raise UsageError("--point-weight is for depth images: give --intrinsics FILE with it")
+    for option, value in (("--redetect", args.redetect), ("--point-weight", args.point_weight),
+                          ("--voxel-size", args.voxel_size)):
+        if value is not None:
+            own = " (a voxel sequence has its own, in meta.json)" if option == "--voxel-size" else ""
+            raise UsageError(f"{option} is for depth images: give --intrinsics FILE with it{own}")
+    if args.projection is not None and args.method != "paper":
+        raise UsageError("--projection goes with --method paper (the joint-space method has no projection step)")
+    if args.fix_scale and args.method == "paper":
+        raise UsageError("--fix-scale goes with the joint method: the paper's method always fits at --scale")
+    args.method, args.projection = args.method or "joint", args.projection or "newton"
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: no such folder")
     if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):
@@ -290,13 +477,24 @@ def cmd_track(args) -> int:
         sequence = open_sequence(args.dir)
     except (ValueError, OSError) as exc:
         raise UsageError(str(exc)) from exc
+    outputs = {"--out": args.out, "--csv": args.csv}
+    if args.csv is not None:  # the URDF of the tracked hand goes beside the CSV
+        outputs["--csv's URDF"] = args.csv.with_suffix(".urdf")
+    _check_outputs(outputs, {**_file_inputs(args), **_sequence_inputs(sequence)})
+    args.init = args.init or "first-truth"
     q0 = _initial_pose(hand, args.init, sequence, side=args.side, scale=args.scale, urdf=args.urdf)
-    frames = list(sequence)
-    track = _track_frames(hand, frames, q0, args.method, projection=args.projection, quiet=args.quiet)
+    frames = list(sequence)  # every file read and checked before the work
+    _check_frames(sequence, frames)
+    _make_folders(outputs)
+    track = _track_frames(hand, frames, q0, args.method, projection=args.projection, quiet=args.quiet,
+                          size="fixed" if args.fix_scale else "auto")
     failed = _save_track(args, hand, track)
     if not args.quiet:
         print(f"tracked {len(frames)} frames at {len(frames) / track.seconds.sum():.0f} frames/s; poses in {args.out}"
               + (f"; {failed} frames kept the previous pose" if failed else ""))
+        flagged = _flag_summary(track.flags)
+        if flagged:
+            print(flagged)
         if sequence.truth is not None:
             acc = evaluate_tracks(track, sequence.truth)
             print(format_table1({sequence.name: acc}, title=f"accuracy against {Path(args.dir) / 'truth.npz'}"))
@@ -348,9 +546,13 @@ def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: s
 def cmd_bench(args) -> int:
     from .metrics import format_comparison, format_table1
 
-    if args.voxel_size <= 0:
-        raise UsageError(f"--voxel-size must be a positive number of metres, got {args.voxel_size}")
+    voxel_size = _voxel_size(args, 0.006)
     methods = ("joint", "paper") if args.method == "both" else (args.method,)
+    if args.projection is not None and "paper" not in methods:
+        raise UsageError("--projection goes with --method paper or both (the joint-space method has no projection "
+                         "step)")
+    args.voxel_size, args.projection = voxel_size, args.projection or "newton"
+    _check_outputs({"--json": args.json})
     t0 = time.perf_counter()
     result = run_benchmark(args.sequences, frames=args.frames, voxel_size=args.voxel_size, methods=methods,
                            init=args.init, quiet=args.quiet, stress=args.stress, projection=args.projection)
@@ -375,11 +577,18 @@ def cmd_bench(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from handkin import HandMismatchError, HandModel
+    from handkin import ConfigurationError, HandMismatchError, HandModel
     from handkin.io import load_poses, open_sequence
 
     from .figures import CAMERA_VIEW, make_report_figures
 
+    if args.depth is None and args.voxel_size is not None:
+        raise UsageError("--voxel-size goes with --depth DIR (a voxel sequence has its own, in meta.json)")
+    if args.depth is not None:
+        args.voxel_size = _voxel_size(args, 0.004)
+    folders = {_resolved(p): f"the {o} folder" for o, p in (("--depth", args.depth), ("--voxels", args.voxels))
+               if p is not None}
+    _check_output_folder("--out", args.out, folders)
     track = load_poses(args.poses)
     try:  # the hand the poses were made with: read back from the file (checked against --side / --scale if
         # given), or the --urdf one, checked against the file
@@ -391,6 +600,8 @@ def cmd_plot(args) -> int:
     except HandMismatchError as exc:
         hint = "" if args.urdf is not None else " (a hand of your own: give its --urdf)"
         raise UsageError(f"{args.poses}: {exc}{hint}") from None
+    except ConfigurationError as exc:
+        raise UsageError(f"{args.poses}: not a pose file of this hand: {exc}") from None
     truth = load_poses(args.truth) if args.truth else None
     if truth is not None and truth.frames != track.frames:
         raise UsageError(f"{args.truth} has {truth.frames} frames but {args.poses} has {track.frames}")
@@ -451,6 +662,7 @@ def cmd_plot(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
+    _check_output_folder("--out", args.out)
     report = run_demo(args.out, frames=args.frames, quiet=args.quiet)
     print(f"report written to {report}")
     return 0
@@ -488,25 +700,30 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", parents=[common], help="make one of the paper's synthetic sequences")
     s.add_argument("sequence", choices=("fold", "fold-turn", "wave"))
     s.add_argument("--frames", type=int, default=200)
-    s.add_argument("--voxel-size", type=float, default=0.006, help="metres (default 0.006)")
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--voxel-size", type=float, help="metres, 0.001 to 0.02 (default 0.006)")
+    s.add_argument("--out", type=Path, required=True, help="the sequence folder to write")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace a sequence (or an interrupted one) already in --out")
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("track", parents=[common], help="track a voxel sequence folder")
     s.add_argument("dir", type=Path)
     s.add_argument("--out", type=Path, required=True, help="pose file to write (.npz)")
-    s.add_argument("--init", default="first-truth",
-                   help="first-truth (default), auto, or a pose file made with the same hand (--side, --scale)")
-    s.add_argument("--csv", type=Path, help="also write the joint trajectory as CSV")
-    s.add_argument("--method", choices=METHODS, default="joint",
-                   help="joint: joint-space ECM (default); paper: the paper's ECM")
-    s.add_argument("--projection", choices=("newton", "ipopt"), default="newton",
-                   help="projection step of --method paper")
+    s.add_argument("--init",
+                   help="first-truth (default for a voxel sequence), auto (default for depth images), or a pose file "
+                        "made with the same hand (--side, --scale)")
+    s.add_argument("--csv", type=Path, help="also write the joint trajectory as CSV, and beside it (suffix .urdf) the "
+                   "URDF of the tracked hand, at its tracked size, to replay it on")
+    s.add_argument("--method", choices=METHODS,
+                   help="voxel sequences: joint, joint-space ECM (default); paper, the paper's ECM")
+    s.add_argument("--projection", choices=("newton", "ipopt"),
+                   help="projection step of --method paper (default newton)")
     s.add_argument("--intrinsics", type=Path,
                    help="DIR is a folder of depth PNGs with these camera intrinsics (JSON, or the SR305 readme)")
-    s.add_argument("--voxel-size", type=float, default=0.004, help="voxel size for depth input, metres")
+    s.add_argument("--voxel-size", type=float,
+                   help="depth input: voxel size, metres, 0.001 to 0.02 (default 0.004)")
     s.add_argument("--box", **BOX_ARGUMENT)
-    s.add_argument("--redetect", choices=("always", "on-failure"), default="always",
+    s.add_argument("--redetect", choices=("always", "on-failure"),
                    help="depth input: re-detect the hand in every frame (default; frames far apart) or only when the "
                         "fit from the previous frame fails (video, about 8x faster)")
     s.add_argument("--point-weight", type=float, default=None,
@@ -514,7 +731,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 0, off; 1 helps a palm facing the camera, see the README)")
     s.add_argument("--side", choices=("right", "left"), help="which hand (default right)")
     s.add_argument("--scale", type=float,
-                   help="size of the hand against the adult model's (default 1; voxel input refines it per frame)")
+                   help="size of the hand against the adult model's (default 1; a voxel track estimates one size "
+                        "for the whole track from its first 10 frames, unless --fix-scale)")
+    s.add_argument("--fix-scale", action="store_true",
+                   help="voxel input: track at exactly --scale (or the --urdf hand's size), without estimating it")
     s.add_argument("--urdf", type=Path, help="track with the hand of this URDF (e.g. from handpose urdf "
                    "--digit-lengths) instead of the adult hand of --side / --scale")
     s.set_defaults(func=cmd_track)
@@ -523,10 +743,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sequences", nargs="+", default=["fold", "fold-turn", "wave"],
                    choices=("fold", "fold-turn", "wave"))
     s.add_argument("--frames", type=int, default=200)
-    s.add_argument("--voxel-size", type=float, default=0.006)
+    s.add_argument("--voxel-size", type=float, help="metres, 0.001 to 0.02 (default 0.006)")
     s.add_argument("--init", choices=("first-truth", "auto"), default="first-truth")
     s.add_argument("--method", choices=("joint", "paper", "both"), default="both")
-    s.add_argument("--projection", choices=("newton", "ipopt"), default="newton")
+    s.add_argument("--projection", choices=("newton", "ipopt"),
+                   help="projection step of the paper's method (default newton)")
     s.add_argument("--stress", action="store_true", help="also run the stress variants")
     s.add_argument("--json", type=Path, help="write the figures as JSON")
     s.set_defaults(func=cmd_bench)
@@ -538,7 +759,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--depth", type=Path, help="folder of the depth images the poses were tracked in (with "
                    "--intrinsics): the model over their points, every frame (fig. 9), seen from the camera")
     s.add_argument("--intrinsics", type=Path, help="camera intrinsics of --depth (JSON, or the SR305 readme)")
-    s.add_argument("--voxel-size", type=float, default=0.004, help="voxel size for --depth, metres")
+    s.add_argument("--voxel-size", type=float, help="voxel size for --depth, metres, 0.001 to 0.02 (default 0.004)")
     s.add_argument("--box", **BOX_ARGUMENT)
     s.add_argument("--every-frame", action="store_true", help="also draw the model over the voxels of every frame")
     s.add_argument("--side", choices=("right", "left"),
@@ -546,7 +767,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scale", type=float, help="check that the poses are of a hand of this size (default: read back)")
     s.add_argument("--urdf", type=Path, help="the hand of this URDF made the poses (a hand of one's own, handpose "
                    "track --urdf); checked against the file")
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--out", type=Path, required=True, help="the folder to write the figures into")
     s.set_defaults(func=cmd_plot)
 
     s = sub.add_parser("demo", parents=[common], help="the whole system on its embedded default")
@@ -570,16 +791,25 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("handpose: interrupted", file=sys.stderr)
         return 130
-    except (UsageError, HandkinError, ValueError, FileNotFoundError) as exc:
+    except (UsageError, HandkinError, ValueError, FileNotFoundError, FileExistsError, IsADirectoryError,
+            NotADirectoryError, PermissionError) as exc:
         if args.verbose:
             raise
-        print(f"handpose {args.command}: error: {exc}", file=sys.stderr)
+        print(f"handpose {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except Exception as exc:  # the command failed for another reason: one line, traceback with -v
         if args.verbose:
             raise
-        print(f"handpose {args.command}: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"handpose {args.command}: failed: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    """An error's message: an ``OSError`` as ``FILE: what went wrong`` (without its errno), others as they are."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        where = f"{exc.filename} -> {exc.filename2}" if exc.filename2 is not None else f"{exc.filename}"
+        return f"{where}: {exc.strerror}"
+    return str(exc)
 
 
 if __name__ == "__main__":

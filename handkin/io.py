@@ -18,6 +18,7 @@ Reads never unpickle (``allow_pickle=False``). Malformed or missing files raise
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -197,27 +198,46 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str | Callable[[IO[
 
 def _atomic_write(path: Path, write: Callable[[IO[bytes]], None], *,
                   missing_folder: type[Exception] = VoxelFileError) -> None:
-    """Write ``path`` through a temporary file in its folder, then ``os.replace`` it into place."""
+    """Write ``path`` through a temporary file in its folder, then ``os.replace`` it into place.
+
+    An ``OSError`` (a folder that cannot be written, a destination that is a folder, a full disk) is raised again
+    naming ``path``, never the temporary file.
+    """
     path = Path(path)
     if not path.parent.is_dir():
         raise missing_folder(f"{path}: folder {str(path.parent)!r} does not exist")
-    while True:
-        tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-        try:  # O_EXCL: never clobber; 0o666 so the umask applies as for any new file
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except FileExistsError:  # pragma: no cover - 48 random bits collided
-            continue
-        break
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
+    try:
+        while True:
+            tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+            try:  # O_EXCL: never clobber; 0o666 so the umask applies as for any new file
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            except FileExistsError:  # pragma: no cover - 48 random bits collided
+                continue
+            break
+    except OSError as exc:
+        raise _naming(exc, path) from exc
     try:
         with os.fdopen(fd, "wb") as stream:
             write(stream)
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise _naming(exc, path) from exc
         raise
     logger.debug("wrote %s", path)
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    """``exc`` again with ``path`` as its file, so that no temporary name shows (``OSError`` picks the built-in
+    subclass of the errno: ``PermissionError``, ``IsADirectoryError``...)."""
+    if exc.errno is None:
+        return exc
+    return OSError(exc.errno, exc.strerror or str(exc), str(path))
 
 
 def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
