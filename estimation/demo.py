@@ -10,8 +10,9 @@ report compares the estimate with the rendered hand's true poses.
 
 The report folder holds ``sequence/`` (the carved voxels, ``truth.npz`` and ``meta.json``, a sequence folder
 that ``handpose track`` reads), ``poses.npz`` (the tracking result), ``poses.csv`` (joint trajectory for
-simulators) with ``poses.urdf`` (the hand at its tracked size, to replay it on), ``accuracy.txt`` / ``accuracy.json`` (Table 1 layout against ground truth, plus the pipeline's
-timings and the carved hull's IoU against the rendered solid), ``capture.png`` (the first frame's four color
+simulators) with ``poses.urdf`` (the hand at its tracked size, to replay it on), ``accuracy.txt`` /
+``accuracy.json`` (Table 1 layout against ground truth, plus the pipeline's timings and the carved hull's IoU
+against the rendered solid), ``capture.png`` (the first frame's four color
 and thermal views and their silhouettes) and ``figures/`` (figures like the paper's fig. 3, 6 and 7, and the
 joint angles).
 """

@@ -278,7 +278,10 @@ class Tracker:
     def _settle_size(self, records: list[dict], images: list[VoxelImage]) -> float:
         """The track's size from the first frames' per-frame estimates; those frames fitted again at it."""
         first = len(records) - len(images)
-        good = [r["scale"] for r in records[first:] if not r["flags"] & {"kept-previous", "poor-fit"}]
+        fitted = [r for r in records[first:] if not r["flags"] & {"kept-previous", "poor-fit"}]
+        # A fit that started far from the voxels or did not settle has let the size take up its pose error.
+        good = [r["scale"] for r in fitted if not r["flags"] & {"far-from-initial", "not-converged"}]
+        good = good or [r["scale"] for r in fitted]
         scale = float(np.median(good)) if good else 1.0
         log.info("the hand's size: %.4f times the model's (median of %d frames' estimates)", scale, len(good))
         for k, image in enumerate(images, start=first):
