@@ -490,7 +490,9 @@ def cmd_track(args) -> int:
                           size="fixed" if args.fix_scale else "auto")
     failed = _save_track(args, hand, track)
     if not args.quiet:
+        size = track.extras.get("scale")
         print(f"tracked {len(frames)} frames at {len(frames) / track.seconds.sum():.0f} frames/s; poses in {args.out}"
+              + (f"; the hand's size {size[0]:.4f} times the model's, estimated" if size is not None else "")
               + (f"; {failed} frames kept the previous pose" if failed else ""))
         flagged = _flag_summary(track.flags)
         if flagged:
