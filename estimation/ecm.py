@@ -149,6 +149,14 @@ class ECM:
         Prior of a uniform outlier component over the voxels' bounding box (0: none).
     paper_step, paper_gradient_tol, paper_gradient_iter :
         The paper's steepest ascent for orientation: step 0.0005, stop at gradient norm 0.25 or 50 iterations.
+    paper_voxel_size : float or None, metres
+        The voxel size that ``paper_step`` and ``paper_gradient_tol`` are meant for (the paper's synthetic 6 mm).
+        The orientation objective is a sum over voxels, so each voxel counts ``(voxel_size / paper_voxel_size)^3``
+        in it: a volume, not a voxel count, and the step turns a component as far at any voxel size (a bare
+        array's voxels count 1). None: the plain sum (with ``paper_safeguard=False``, eq. 4 verbatim).
+    paper_safeguard : bool
+        Refuse an orientation step that lowers the objective and halve that component's step
+        (:func:`estimation.gmm.paper_orientation_step`); False: the paper's fixed step.
     newton_step_tol, newton_max_iter :
         The paper's Newton projection: step norm (mm, rad) below 1 or 10 iterations.
     lm_iter : int
@@ -207,6 +215,7 @@ class ECM:
     def __init__(self, hand: HandModel, *, method: str = "joint", projection: str = "newton", max_iter: int = 20,
                  tol: float = 1.0, update_weights: bool | None = None, outlier_weight: float = 0.0,
                  paper_step: float = 0.0005, paper_gradient_tol: float = 0.25, paper_gradient_iter: int = 50,
+                 paper_voxel_size: float | None = 0.006, paper_safeguard: bool = True,
                  newton_step_tol: float = 1.0, newton_max_iter: int = 10, lm_iter: int = 3,
                  prior_sigma: float | None | str = "auto", far_threshold: float = 0.05, membership: str = "auto",
                  box_beta: float = 4.0, wrist_weight: float | str = "auto", estimate_scale: bool | None = None,
@@ -238,6 +247,11 @@ class ECM:
         self.outlier_weight = float(outlier_weight)
         self.paper_step, self.paper_gradient_tol = float(paper_step), float(paper_gradient_tol)
         self.paper_gradient_iter = int(paper_gradient_iter)
+        if paper_voxel_size is not None and not (isinstance(paper_voxel_size, (int, float))
+                                                 and np.isfinite(paper_voxel_size) and paper_voxel_size > 0):
+            raise ValueError(f"paper_voxel_size must be a positive number of metres or None, got {paper_voxel_size!r}")
+        self.paper_voxel_size = None if paper_voxel_size is None else float(paper_voxel_size)
+        self.paper_safeguard = bool(paper_safeguard)
         self.lm_iter = int(lm_iter)
         self.prior_sigma = prior_sigma
         self.far_threshold = float(far_threshold)
@@ -354,6 +368,9 @@ class ECM:
         pose_tol = self.pose_tol
         if pose_tol == "voxel":  # a 25th of a voxel (the voxel size of a bare array taken as 6 mm)
             pose_tol = 0.04 * (image.voxel_size if isinstance(image, VoxelImage) else 0.006)
+        voxel_weight = 1.0  # the paper's orientation step: each voxel's volume in the paper's voxels
+        if self.paper_voxel_size is not None and isinstance(image, VoxelImage):
+            voxel_weight = (float(image.voxel_size) / self.paper_voxel_size) ** 3
         q = self.hand.validate(q0).copy()
         q_prior = q if q_prior is None else self.hand.validate(q_prior)
         ref = points.mean(axis=0)
@@ -412,7 +429,7 @@ class ECM:
             if self.update_weights:
                 weights = np.maximum(E.counts, 1e-9) / max(E.counts.sum(), 1e-9)
             if self.method == "paper":
-                x, ok = self._paper_step(x, E, timings)
+                x, ok = self._paper_step(x, E, timings, voxel_weight)
                 if not ok:
                     flags.add("projection-failed")
                     break
@@ -476,12 +493,18 @@ class ECM:
 
     # ------------------------------------------------------------------ the paper's M-step and projection
 
-    def _paper_step(self, x: np.ndarray, E, timings: dict) -> tuple[np.ndarray, bool]:
+    def _paper_step(self, x: np.ndarray, E, timings: dict, voxel_weight: float = 1.0) -> tuple[np.ndarray, bool]:
         t1 = time.perf_counter()
         mu = E.means
-        S = E.scatter_about(mu)
+        # Each voxel weighs its volume in units of the paper's voxels (``paper_voxel_size``): the summed gradient,
+        # and so the fixed step, would otherwise grow with the voxel count, (6 / 2.5)^3 = 14 times at 2.5 mm, where
+        # the palm's first step reaches pi radians and lands on the half-turn about a principal axis that leaves
+        # its Gaussian unchanged (the safeguard accepts it, the projection then hangs the fingers on an upside-down
+        # palm).
+        S = voxel_weight * E.scatter_about(mu)
         theta, _ = paper_orientation_step(x[:, 3:], 1.0 / self.lam, S, step=self.paper_step,
-                                          gradient_tol=self.paper_gradient_tol, max_iter=self.paper_gradient_iter)
+                                          gradient_tol=self.paper_gradient_tol, max_iter=self.paper_gradient_iter,
+                                          safeguard=self.paper_safeguard)
         # A component that lost all its voxels keeps its previous place.
         empty = E.counts < 1e-6
         mu = np.where(empty[:, None], x[:, :3], mu)

@@ -302,7 +302,8 @@ def paper_orientation_step(theta: np.ndarray, inv_lambda: np.ndarray, S: np.ndar
     Each component stops on its own when its gradient norm falls below ``gradient_tol`` or after ``max_iter``
     steps. Eq. 4 prints ``theta - 0.0005 grad``, descent on a likelihood; we ascend, which is what maximises it.
     The step (radians per unit of the dimensionless summed gradient) and the tolerance are meaningful at the
-    paper's voxel counts (6 mm voxels, tens to hundreds per segment). The fixed step is stable only while
+    paper's voxel counts (6 mm voxels, tens to hundreds per segment); at other voxel sizes, pass S weighted by each
+    voxel's volume in 6 mm voxels (as :class:`estimation.ecm.ECM` does). The fixed step is stable only while
     ``step * N_s * lambda_max / lambda_min < 2``; our palm at 6 mm (about 540 voxels, lambda ratio about 22)
     breaks that and would oscillate away. With ``safeguard`` (default) a step that lowers L_s is refused and that
     component's step halved, the textbook safeguard of steepest ascent; ``safeguard=False`` is eq. 4 verbatim.

@@ -256,3 +256,24 @@ def test_dip_coupling_prior_rows_and_jacobian(hand):
                            - ecm._residuals(hand.integrate(q, -eps * e), E, C_half, False, None)[-4:]) / (2 * eps)
                           for e in np.eye(hand.nv)])
     np.testing.assert_allclose(J[-4:], fd, atol=1e-5)
+
+
+def test_paper_method_holds_the_wave_at_fine_voxels(hand):
+    # At 2.5 mm the summed orientation gradient is (6 / 2.5)^3 times the paper's: unweighted, the palm's first
+    # step on frame 136 reaches pi radians, a half-turn its Gaussian cannot see, and the track is lost there.
+    from estimation.tracker import Tracker
+
+    qs = make_sequence("wave", hand, 200)[130:137]
+    images = [voxelize(hand, q, 0.0025) for q in qs]
+    track = Tracker(hand, ECM(hand, method="paper")).track(images, qs[0])
+    for k, q in enumerate(qs):
+        mu, R = hand.segment_frames(q)
+        dist = np.linalg.norm(track.positions[k] - mu, axis=1)
+        assert dist.max() < 0.008, f"frame {130 + k}: a centroid {1000 * dist.max():.1f} mm off"
+        assert np.degrees(geodesic_angle(track.rotations[k], R)).max() < 25.0, f"frame {130 + k}"
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.006, float("nan"), "6mm"])
+def test_paper_voxel_size_must_be_positive_metres(hand, bad):
+    with pytest.raises(ValueError, match="paper_voxel_size must be a positive number of metres"):
+        ECM(hand, method="paper", paper_voxel_size=bad)
