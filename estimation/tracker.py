@@ -1,5 +1,12 @@
 """Frame-to-frame tracking: each frame's fit starts from the previous estimate (the paper, section 5).
 
+One loop for every source of frames: voxel folders, the multi-camera pipeline, depth images. A source gives
+:class:`Observation` s (the frame's voxels, with the camera's model-to-data terms when it has them) and
+:class:`FrameHooks` (how a lost hand is found again, how a fit is scored and refined, what diagnostics a frame
+keeps); :class:`VoxelHooks` are those of plain voxel images, :class:`estimation.depth.DepthHooks` those of a depth
+camera. :meth:`Tracker.stream` yields each frame's pose as soon as it is fitted; :meth:`Tracker.track` gathers
+them into a :class:`~handkin.io.PoseTrack`.
+
 Initialisation:
 
 * ``"first-truth"``: the first frame's true pose (the benchmark's stand-in for the paper's manual start);
@@ -8,7 +15,8 @@ Initialisation:
   voxels' principal axes (longest extent along the fingers, shortest along the palm normal); the four sign
   choices of those axes are each fitted and the one of highest log-likelihood kept.
 
-A frame whose fit fails (NaN likelihood, failed projection) is flagged and the previous pose kept.
+A frame whose fit fails (NaN likelihood, failed projection) is flagged and the previous pose kept; a frame without
+a usable hand (``Observation.image`` None) likewise, flagged ``no-hand``.
 """
 
 from __future__ import annotations
@@ -16,7 +24,8 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,7 +34,17 @@ from handkin.model import HandModel
 
 from .ecm import ECM, ConvergenceWarning, FitResult, single_thread_blas
 
-__all__ = ["FLAG_BITS", "MIN_EXPLAINED", "Tracker", "auto_initial_pose", "explained_fraction"]
+__all__ = [
+    "FLAG_BITS",
+    "MIN_EXPLAINED",
+    "FrameHooks",
+    "Observation",
+    "TrackedFrame",
+    "Tracker",
+    "VoxelHooks",
+    "auto_initial_pose",
+    "explained_fraction",
+]
 
 log = logging.getLogger(__name__)
 
@@ -36,20 +55,90 @@ FLAG_BITS = {
     "nan-likelihood": 4,
     "far-from-initial": 8,
     "kept-previous": 16,
-    "poor-fit": 32,
-    "re-detected": 64,
+    "no-hand": 32,
+    "poor-fit": 64,
+    "re-detected": 128,
 }
 
 #: A fit that explains fewer than this fraction of its frame's voxels (:func:`explained_fraction`) has lost the
-#: hand: the tracker re-detects it, and flags the frame ``"poor-fit"`` if that does not help. Clean synthetic fits
-#: explain all of them, noisy rendered and real ones 0.8 and more.
+#: hand: the tracker re-detects it (:class:`VoxelHooks`), and flags the frame ``"poor-fit"`` if that does not
+#: help. Clean synthetic fits explain all of them, noisy rendered and real ones 0.8 and more.
 MIN_EXPLAINED = 0.5
 #: :func:`explained_fraction` looks at no more voxels than this (an even stride through them).
 _EXPLAINED_SAMPLE = 1000
 
 
-def _flag_value(flags: set) -> int:
+def _flag_value(flags) -> int:
     return sum(FLAG_BITS[f] for f in flags if f in FLAG_BITS)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One frame as the tracker sees it.
+
+    Attributes
+    ----------
+    image : VoxelImage or None
+        The frame's voxels; None when the frame holds no usable hand (it keeps the previous pose, flagged
+        ``no-hand``).
+    view : object, optional
+        The camera's model-to-data terms for the joint method's M-step (:class:`estimation.depth.DepthView`).
+    data : object, optional
+        What the source's hooks need besides (a depth frame's :class:`estimation.depth.HandSegmentation`).
+    name : str, optional
+        Where the frame came from (a file), for messages.
+    """
+
+    image: VoxelImage | None
+    view: object | None = None
+    data: object | None = None
+    name: str | None = None
+
+
+@dataclass
+class TrackedFrame:
+    """One fitted frame, as :meth:`Tracker.stream` yields it.
+
+    Attributes
+    ----------
+    index : int
+    q : (nq,) float
+    positions : (16, 3) float, metres
+        Component centroids, at the track's size.
+    rotations : (16, 3, 3) float
+    scale : float
+        The hand's size against the tracker's model.
+    log_likelihood : float
+    iterations : int
+    constraint_residual : float
+    seconds : float
+    flags : frozenset of str
+        Names of :data:`FLAG_BITS`.
+    converged : bool
+    explained : float
+        :func:`explained_fraction` of the frame's voxels (0 without a hand).
+    extras : dict of str to array
+        The source's per-frame diagnostics (:meth:`FrameHooks.extras`).
+    """
+
+    index: int
+    q: np.ndarray
+    positions: np.ndarray
+    rotations: np.ndarray
+    scale: float
+    log_likelihood: float
+    iterations: int
+    constraint_residual: float
+    seconds: float
+    flags: frozenset
+    converged: bool
+    explained: float
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def flag_bits(self) -> int:
+        """The flags as the pose file's bit set."""
+        return _flag_value(self.flags)
 
 
 def explained_fraction(hand: HandModel, q, image: VoxelImage, *, scale: float = 1.0) -> float:
@@ -123,43 +212,121 @@ def auto_initial_pose(hand: HandModel, points: np.ndarray, ecm: ECM | None = Non
     return best.q
 
 
+class FrameHooks:
+    """What tracking does that depends on the source of the frames. Subclass and override.
+
+    Attributes
+    ----------
+    redetect : {"on-failure", "always", "never"}
+        The source's default for :class:`Tracker` ``redetect``.
+    quiet_flags : frozenset of str
+        Fit flags the source does not report (a depth fit that re-detects every frame is often far from where
+        the previous one started).
+    """
+
+    redetect = "on-failure"
+    quiet_flags: frozenset = frozenset()
+
+    def estimator(self, hand: HandModel) -> ECM:
+        """The source's default per-frame estimator."""
+        return ECM(hand)
+
+    def detect(self, hand: HandModel, ecm: ECM, obs: Observation, previous, scale: float) -> np.ndarray:
+        """A start pose for a frame found afresh: the first frame of an ``"auto"`` start, or a frame whose fit from
+        the previous pose (``previous``, else None) was lost."""
+        raise NotImplementedError
+
+    def score(self, hand: HandModel, q, scale: float, obs: Observation) -> float:
+        """How well the pose q (at size ``scale``) explains its frame, higher better (compared between a fit and
+        its re-detection)."""
+        raise NotImplementedError
+
+    def lost(self, score: float) -> bool:
+        """Whether a fit of this score has lost the hand."""
+        raise NotImplementedError
+
+    def refine(self, hand: HandModel, ecm: ECM, obs: Observation, fit: FitResult) -> FitResult:
+        """Per-frame refinements of a fit made from a detected start (default: none)."""
+        return fit
+
+    def extras(self, hand: HandModel, q, obs: Observation) -> dict:
+        """The source's per-frame diagnostics at the frame's final pose, each an array (default: none)."""
+        return {}
+
+    def no_extras(self, hand: HandModel) -> dict:
+        """The diagnostics of a frame without a hand (zeros shaped as :meth:`extras`' arrays)."""
+        return {}
+
+
+class VoxelHooks(FrameHooks):
+    """Voxel images (a sequence folder, the multi-camera pipeline): a fit is scored by the fraction of the voxels it
+    explains and lost below :data:`MIN_EXPLAINED`; a lost hand is found again from the previous pose moved onto
+    the voxels' centroid, then from :func:`auto_initial_pose`."""
+
+    def detect(self, hand, ecm, obs, previous, scale):
+        if previous is not None:
+            mu, _ = hand.segment_frames(previous)
+            moved = previous.copy()
+            moved[:3] += obs.image.points.mean(axis=0) - (previous[:3] + scale * (mu.mean(axis=0) - previous[:3]))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                fit = ecm.fit(obs.image, moved, q_prior=moved, scale=scale, estimate_scale=False)
+            if not fit.failed and not self.lost(explained_fraction(hand, fit.q, obs.image, scale=scale)):
+                return fit.q
+        return auto_initial_pose(hand, obs.image.points)
+
+    def score(self, hand, q, scale, obs):
+        return explained_fraction(hand, q, obs.image, scale=scale)
+
+    def lost(self, score):
+        return score < MIN_EXPLAINED
+
+
 class Tracker:
-    """Track a sequence of voxel images.
+    """Track a sequence of frames: voxel images, or the :class:`Observation` s of a source with its hooks.
 
     Parameters
     ----------
     hand : HandModel
     ecm : ECM, optional
-        The per-frame estimator (default: ``ECM(hand)``, the joint-space method).
+        The per-frame estimator (default: the hooks' :meth:`FrameHooks.estimator`; for voxels ``ECM(hand)``,
+        the joint-space method).
+    hooks : FrameHooks, optional
+        What depends on the source (default :class:`VoxelHooks`).
     predict : {"none", "constant-velocity"}
         The next frame's start: the previous estimate, or extrapolated by the last frame's motion.
     size : {"auto", "estimate", "fixed"}
         The hand's overall size against ``hand``'s. ``"estimate"``: one size for the whole track, the median of
-        the per-frame estimates over the first ``size_frames`` frames (the estimator's ``estimate_scale``), those
-        frames then fitted again at it and the rest tracked at it, so that the track is of one hand,
-        ``hand.scaled(track.extras["scale"][0])``. One size rather than one per frame because a frame's estimate
-        absorbs the pose error of a fit that lags behind fast motion (up to 3 % on a model-sized hand), which the
-        median over frames does not. ``"fixed"``: exactly ``hand``'s size. ``"auto"``: ``"estimate"`` when the
-        estimator estimates the size (the joint method's default), else ``"fixed"``.
+        the per-frame estimates over the first ``size_frames`` frames whose fits settled (the estimator's
+        ``estimate_scale``), those frames then fitted again at it and the rest tracked at it, so that the track is
+        of one hand, ``hand.scaled(track.extras["scale"][0])``. One size rather than one per frame because a
+        frame's estimate takes up the pose error of a fit that lags behind fast motion (up to 3 % on a
+        model-sized hand), which the median over frames does not. ``"fixed"``: exactly ``hand``'s size.
+        ``"auto"``: ``"estimate"`` when the estimator estimates the size (the joint method's default), else
+        ``"fixed"``.
     size_frames : int
         How many frames the size is estimated from.
-    recover : bool
-        When a fit explains fewer than :data:`MIN_EXPLAINED` of the frame's voxels (the hand has moved beyond the
-        estimator's reach, e.g. several centimetres across the palm between frames), fit the frame again from the
-        previous pose moved onto the voxels and from :func:`auto_initial_pose`, and keep the fit that explains
-        most. A frame still below is flagged ``"poor-fit"``.
+    redetect : {"auto", "on-failure", "always", "never"}
+        ``"on-failure"``: each frame is fitted from the previous pose, and found afresh (:meth:`FrameHooks.detect`,
+        then :meth:`FrameHooks.refine`) only when that fit fails or is lost (:meth:`FrameHooks.lost`); the better
+        of the two is kept, flagged ``re-detected`` if it is the new one. ``"always"``: every frame is found
+        afresh (frames far apart). ``"never"``. A frame whose fit is still lost is flagged ``poor-fit``.
+        ``"auto"``: the hooks' default.
     """
 
-    def __init__(self, hand: HandModel, ecm: ECM | None = None, *, predict: str = "none", size: str = "auto",
-                 size_frames: int = 10, recover: bool = True):
+    def __init__(self, hand: HandModel, ecm: ECM | None = None, *, hooks: FrameHooks | None = None,
+                 predict: str = "none", size: str = "auto", size_frames: int = 10, redetect: str = "auto"):
         if predict not in ("none", "constant-velocity"):
             raise ValueError(f"predict must be 'none' or 'constant-velocity', got {predict!r}")
         if size not in ("auto", "estimate", "fixed"):
             raise ValueError(f"size must be 'auto', 'estimate' or 'fixed', got {size!r}")
         if int(size_frames) < 1:
             raise ValueError(f"size_frames must be a positive number of frames, got {size_frames!r}")
+        if redetect not in ("auto", "on-failure", "always", "never"):
+            raise ValueError(f"redetect must be 'auto', 'on-failure', 'always' or 'never', got {redetect!r}")
         self.hand = hand
-        self.ecm = ecm or ECM(hand)
+        self.hooks = hooks if hooks is not None else VoxelHooks()
+        self.ecm = ecm or self.hooks.estimator(hand)
         self.predict = predict
         if size == "auto":
             size = "estimate" if self.ecm.estimate_scale else "fixed"
@@ -167,152 +334,214 @@ class Tracker:
             raise ValueError("size='estimate' needs the joint method (the paper's method fits at the model's size)")
         self.size = size
         self.size_frames = int(size_frames)
-        self.recover = bool(recover)
+        self.redetect = self.hooks.redetect if redetect == "auto" else redetect
 
-    def track(self, frames: Iterable[VoxelImage], q0, *, progress: Callable[[int], None] | None = None
-              ) -> PoseTrack:
+    def track(self, frames: Iterable, q0, *, progress: Callable[[int], None] | None = None) -> PoseTrack:
         """Fit every frame, each from the previous estimate.
 
         Parameters
         ----------
-        frames : iterable of VoxelImage
-        q0 : (nq,) pose for the first frame, or "auto"
-        progress : callable, optional, called with the frame index after each frame
+        frames : iterable of VoxelImage or Observation
+        q0 : (nq,) pose for the first frame with a hand, or "auto"
+        progress : callable, optional, called with the frame index after each frame is fitted
 
         Returns
         -------
         PoseTrack with q, positions, rotations and per frame log_likelihood, iterations,
         constraint_residual, seconds, flags (bits of :data:`FLAG_BITS`) and converged; ``extras["explained"]``
         (T,), the fraction of each frame's voxels within reach of the fitted model (:func:`explained_fraction`),
-        and, when the size was estimated, ``extras["scale"]`` (T,), the track's one size against ``hand``'s.
+        the hooks' :meth:`FrameHooks.extras` stacked, and, when the size was estimated, ``extras["scale"]`` (T,),
+        the track's one size against ``hand``'s.
+
+        Raises
+        ------
+        ValueError
+            No frames, or no frame with a hand.
+        """
+        out = list(self.stream(frames, q0, progress=progress))
+        return self.pose_track(out)
+
+    def stream(self, frames: Iterable, q0, *, progress: Callable[[int], None] | None = None
+               ) -> Iterator[TrackedFrame]:
+        """Fit the frames as they come, yielding each :class:`TrackedFrame` once it is final: a live camera's
+        frames one at a time. While the hand's size is being estimated, the first ``size_frames`` frames are
+        held back and yielded together once it is settled (they are fitted again at it); after that, each frame
+        as soon as it is fitted. Same arguments as :meth:`track`.
         """
         with single_thread_blas():
-            return self._track(frames, q0, progress)
+            yield from self._stream(frames, q0, progress)
 
-    def _track(self, frames, q0, progress) -> PoseTrack:
+    def _stream(self, frames, q0, progress):
         estimating = self.size == "estimate"
         scale = 1.0
-        records: list[dict] = []
-        warm_images: list[VoxelImage] = []
-        for k, image in enumerate(frames):
-            if k == 0:
-                start = auto_initial_pose(self.hand, image.points) if isinstance(q0, str) and q0 == "auto" else q0
-                start = self.hand.validate(start)
+        held: list[tuple[dict, Observation]] = []  # frames not yet final: before the size, or before the first hand
+        history: list[np.ndarray] = []  # the last two frames' poses, for the prediction
+        n = 0
+        for k, frame in enumerate(frames):
+            obs = frame if isinstance(frame, Observation) else Observation(frame)
+            n += 1
+            if obs.image is None:
+                record = self._no_hand(k, history[-1] if history else None, scale)
+            elif not history:  # the first frame with a hand
+                start = None if isinstance(q0, str) and q0 == "auto" else self.hand.validate(q0)
+                record = self._frame(k, obs, start, None, scale, estimate=estimating, detect=True)
+                for r, _ in held:  # frames before it without a hand take its pose
+                    r.update(q=record["q"], scale=record["scale"])
+            elif self.redetect == "always":
+                record = self._frame(k, obs, None, history[-1], scale, estimate=estimating, detect=True)
             else:
-                start = self._start(records)
-            prior = records[-1]["q"] if records else start
-            records.append(self._frame(k, image, start, prior, scale, estimate=estimating))
-            if estimating:
-                warm_images.append(image)
-                if len(warm_images) == self.size_frames:
-                    scale = self._settle_size(records, warm_images)
-                    estimating, warm_images = False, []
-                else:
-                    scale = records[-1]["scale"]
+                record = self._frame(k, obs, self._predict(history), history[-1], scale, estimate=estimating,
+                                     detect=False)
+            if record["q"] is not None:
+                history = (history + [record["q"]])[-2:]
+            held.append((record, obs))
             if progress is not None:
                 progress(k)
-        if not records:
+            if estimating:
+                if sum(1 for _, o in held if o.image is not None) < self.size_frames:
+                    if obs.image is not None and "kept-previous" not in record["flags"]:
+                        scale = record["scale"]
+                    continue
+                scale = self._settle_size(held)
+                estimating = False
+            if not history:
+                continue  # no hand yet
+            yield from (self._final(r, scale) for r, _ in held)
+            held = []
+        if n == 0:
             raise ValueError("no frames to track")
-        if estimating:  # fewer frames than size_frames
-            scale = self._settle_size(records, warm_images)
-        return self._pose_track(records, scale if self.size == "estimate" else None)
+        if not history:
+            raise ValueError(f"none of the {n} frames holds a usable hand")
+        if held:
+            if estimating:
+                scale = self._settle_size(held)
+            yield from (self._final(r, scale) for r, _ in held)
 
-    def _start(self, records) -> np.ndarray:
-        q_prev = records[-1]["q"]
-        if self.predict == "constant-velocity" and len(records) > 1:
-            q_pp = records[-2]["q"]
-            return self.hand.clip_to_limits(self.hand.integrate(q_prev, self.hand.difference(q_pp, q_prev)))
+    def _predict(self, history: list[np.ndarray]) -> np.ndarray:
+        q_prev = history[-1]
+        if self.predict == "constant-velocity" and len(history) > 1:
+            return self.hand.clip_to_limits(self.hand.integrate(q_prev, self.hand.difference(history[-2], q_prev)))
         return q_prev
 
-    def _fit(self, image, start, prior, scale: float, estimate: bool) -> tuple[FitResult, float]:
+    def _fit(self, obs, start, prior, scale: float, estimate: bool) -> tuple[FitResult, float]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            fit = self.ecm.fit(image, start, q_prior=prior, scale=scale, estimate_scale=estimate)
-        explained = np.nan if fit.failed else explained_fraction(self.hand, fit.q, image, scale=fit.scale)
-        return fit, explained
+            fit = self.ecm.fit(obs.image, start, q_prior=prior, scale=scale, estimate_scale=estimate,
+                               view=obs.view)
+        return fit, (-np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs))
 
-    def _frame(self, k: int, image, start, prior, scale: float, *, estimate: bool, seconds: float = 0.0) -> dict:
-        """Fit one frame; a record of what the pose file keeps of it."""
+    def _detected_fit(self, obs, previous, scale: float, estimate: bool, start=None):
+        """The fit of a frame found afresh (or from ``start``), refined by the hooks; and its start."""
+        if start is None:
+            start = self.hooks.detect(self.hand, self.ecm, obs, previous, scale)
+        fit, score = self._fit(obs, start, start, scale, estimate)
+        if not fit.failed:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                fit = self.hooks.refine(self.hand, self.ecm, obs, fit)
+            score = -np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs)
+        return fit, score, start
+
+    def _frame(self, k: int, obs, start, previous, scale: float, *, estimate: bool, detect: bool,
+               seconds: float = 0.0) -> dict:
+        """Fit one frame (found afresh if ``detect``, from ``start`` if given); a record of what the pose file
+        keeps of it."""
         t0 = time.perf_counter()
-        fit, explained = self._fit(image, start, prior, scale, estimate)
-        flags = set(fit.flags)
-        if self.recover and not fit.failed and explained < MIN_EXPLAINED:
-            fit, explained, flags = self._recover(k, image, start, prior, scale, estimate, fit, explained)
-        q = fit.q
+        redetected = False
+        found = detect and start is None  # the start is the hooks' own detection
+        if detect:
+            fit, score, start = self._detected_fit(obs, previous, scale, estimate, start)
+        else:
+            fit, score = self._fit(obs, start, previous, scale, estimate)
+        if not found and self.redetect != "never" and (fit.failed or self.hooks.lost(score)):
+            again, again_score, _ = self._detected_fit(obs, previous if previous is not None else start, scale,
+                                                       estimate)
+            log.info("frame %d: the fit from the previous pose was lost (score %.3g); re-detected: %.3g", k,
+                     score, again_score)
+            if not again.failed and again_score > score:
+                fit, score, redetected = again, again_score, True
+        flags = set(fit.flags) - self.hooks.quiet_flags
+        if redetected:
+            flags.add("re-detected")
+        q, scale_out = fit.q, fit.scale
         residual = fit.constraint_residual
         if fit.failed:
             flags.add("kept-previous")
-            q = prior
+            q, scale_out = (previous if previous is not None else start), scale
             residual = float(np.abs(self.ecm.constraints(self.hand.to_maximal(q))).max())
             log.warning("frame %d: fit failed (%s); keeping the previous pose", k, ", ".join(sorted(fit.flags)))
-        elif explained < MIN_EXPLAINED:
+        elif self.hooks.lost(score):
             flags.add("poor-fit")
-            log.warning("frame %d: the fit explains %.0f %% of the voxels (the hand is lost)", k, 100 * explained)
-        return {"q": q, "scale": scale if fit.failed else fit.scale, "ll": fit.log_likelihood[-1]
-                if len(fit.log_likelihood) else np.nan, "iterations": fit.n_iter, "residual": residual,
-                "flags": flags, "converged": fit.converged, "explained": explained,
-                "seconds": seconds + time.perf_counter() - t0}
+            log.warning("frame %d: the fit is lost (score %.3g)", k, score)
+        return {"index": k, "q": q, "scale": scale_out,
+                "ll": fit.log_likelihood[-1] if len(fit.log_likelihood) else np.nan, "iterations": fit.n_iter,
+                "residual": residual, "flags": flags, "converged": fit.converged,
+                "explained": explained_fraction(self.hand, q, obs.image, scale=scale_out),
+                "extras": self.hooks.extras(self.hand, q, obs), "seconds": seconds + time.perf_counter() - t0}
 
-    def _recover(self, k, image, start, prior, scale, estimate, fit, explained):
-        """Fits of a frame the first fit lost, from the previous pose moved onto the voxels and from the automatic
-        initial pose; the one that explains most of the voxels, with the flags it earns."""
-        best = (fit, explained, set(fit.flags))
-        mu, _ = self.hand.segment_frames(start)
-        moved = start.copy()
-        moved[:3] += image.points.mean(axis=0) - (start[:3] + scale * (mu.mean(axis=0) - start[:3]))
-        candidates = [moved]
-        try:
-            candidates.append(auto_initial_pose(self.hand, image.points))
-        except RuntimeError as exc:
-            log.info("frame %d: automatic initialisation failed: %s", k, exc)
-        for q_start in candidates:
-            f, e = self._fit(image, q_start, q_start, scale, estimate)
-            if not f.failed and e > best[1]:
-                best = (f, e, set(f.flags) | {"re-detected"})
-            if best[1] >= MIN_EXPLAINED:
-                break
-        log.info("frame %d: the fit explained %.0f %% of the voxels; re-detected: %.0f %%", k, 100 * explained,
-                 100 * best[1])
-        return best
+    def _no_hand(self, k: int, q_prev, scale: float) -> dict:
+        """The record of a frame without a hand: the previous pose (filled in later for frames before the first
+        hand)."""
+        residual = 0.0 if q_prev is None else float(np.abs(self.ecm.constraints(self.hand.to_maximal(q_prev))).max())
+        return {"index": k, "q": q_prev, "scale": scale, "ll": np.nan, "iterations": 0, "residual": residual,
+                "flags": {"kept-previous", "no-hand"}, "converged": False, "explained": 0.0,
+                "extras": self.hooks.no_extras(self.hand), "seconds": 0.0}
 
-    def _settle_size(self, records: list[dict], images: list[VoxelImage]) -> float:
-        """The track's size from the first frames' per-frame estimates; those frames fitted again at it."""
-        first = len(records) - len(images)
-        fitted = [r for r in records[first:] if not r["flags"] & {"kept-previous", "poor-fit"}]
+    def _settle_size(self, held: list[tuple[dict, Observation]]) -> float:
+        """The track's size from the held frames' per-frame estimates; those frames fitted again at it."""
+        fitted = [r for r, o in held if o.image is not None and not r["flags"] & {"kept-previous", "poor-fit"}]
         # A fit that started far from the voxels or did not settle has let the size take up its pose error.
         good = [r["scale"] for r in fitted if not r["flags"] & {"far-from-initial", "not-converged"}]
         good = good or [r["scale"] for r in fitted]
         scale = float(np.median(good)) if good else 1.0
         log.info("the hand's size: %.4f times the model's (median of %d frames' estimates)", scale, len(good))
-        for k, image in enumerate(images, start=first):
-            prior = records[k - 1]["q"] if k else records[k]["q"]
-            first_pass = records[k]
-            records[k] = self._frame(k, image, first_pass["q"], prior, scale, estimate=False,
-                                     seconds=first_pass["seconds"])
-            records[k]["flags"] |= first_pass["flags"] & {"re-detected"}
+        previous = None
+        for i, (first_pass, obs) in enumerate(held):
+            if obs.image is None:
+                first_pass.update(q=previous, scale=scale)  # None before the first hand: filled in below
+                continue
+            prior = previous if previous is not None else first_pass["q"]
+            record = self._frame(first_pass["index"], obs, first_pass["q"], prior, scale, estimate=False,
+                                 detect=False, seconds=first_pass["seconds"])
+            record["flags"] |= first_pass["flags"] & {"re-detected"}
+            held[i] = (record, obs)
+            previous = record["q"]
+        first_hand = next((r["q"] for r, _ in held if r["q"] is not None), None)
+        for r, _ in held:
+            if r["q"] is None:
+                r["q"] = first_hand
         return scale
 
-    def _pose_track(self, records: list[dict], scale: float | None) -> PoseTrack:
+    def _final(self, r: dict, scale: float) -> TrackedFrame:
+        """A record made final at the track's size (1 unless it was estimated)."""
+        q = r["q"]
+        mu, R = self.hand.segment_frames(q)
+        if scale != 1.0:
+            mu = q[:3] + scale * (mu - q[:3])
+        ll = r["ll"]
+        return TrackedFrame(index=r["index"], q=q, positions=mu, rotations=R, scale=scale,
+                            log_likelihood=float(ll) if np.isfinite(ll) else 0.0, iterations=int(r["iterations"]),
+                            constraint_residual=float(r["residual"]), seconds=float(r["seconds"]),
+                            flags=frozenset(r["flags"]), converged=bool(r["converged"]),
+                            explained=float(np.nan_to_num(r["explained"])), extras=dict(r["extras"]))
+
+    def pose_track(self, frames: list[TrackedFrame]) -> PoseTrack:
+        """The :class:`~handkin.io.PoseTrack` of streamed frames (what :meth:`track` returns)."""
         hand = self.hand
-        pos, rot = [], []
-        for r in records:
-            mu, R = hand.segment_frames(r["q"])
-            if scale is not None and scale != 1.0:
-                mu = r["q"][:3] + scale * (mu - r["q"][:3])
-            pos.append(mu)
-            rot.append(R)
-        ll = np.array([r["ll"] for r in records], float)
-        ll[~np.isfinite(ll)] = 0.0  # pose files hold finite numbers; the flags say which frames failed
-        explained = np.array([r["explained"] for r in records], float)
-        extras = {"explained": np.nan_to_num(explained, nan=0.0)}
-        if scale is not None:
-            extras["scale"] = np.full(len(records), scale)
+        if not frames:
+            raise ValueError("no frames to track")
+        extras = {"explained": np.array([f.explained for f in frames])}
+        for name in frames[0].extras:
+            extras[name] = np.array([f.extras[name] for f in frames])
+        if self.size == "estimate":
+            extras["scale"] = np.array([f.scale for f in frames])
         return PoseTrack(
-            q=np.array([r["q"] for r in records]), joint_names=np.array(hand.joint_names),
-            segment_names=np.array(hand.segment_names), positions=np.array(pos), rotations=np.array(rot),
-            log_likelihood=ll, iterations=np.array([r["iterations"] for r in records], int),
-            constraint_residual=np.array([r["residual"] for r in records]),
-            seconds=np.array([r["seconds"] for r in records]),
-            flags=np.array([_flag_value(r["flags"]) for r in records], int),
-            converged=np.array([r["converged"] for r in records], bool), extras=extras,
+            q=np.array([f.q for f in frames]), joint_names=np.array(hand.joint_names),
+            segment_names=np.array(hand.segment_names), positions=np.array([f.positions for f in frames]),
+            rotations=np.array([f.rotations for f in frames]),
+            log_likelihood=np.array([f.log_likelihood for f in frames]),
+            iterations=np.array([f.iterations for f in frames], int),
+            constraint_residual=np.array([f.constraint_residual for f in frames]),
+            seconds=np.array([f.seconds for f in frames]), flags=np.array([f.flag_bits for f in frames], int),
+            converged=np.array([f.converged for f in frames], bool), extras=extras,
         )

@@ -118,7 +118,7 @@ def test_a_hand_moved_beyond_reach_is_recovered_or_flagged(hand):
     assert track.flags[0] & FLAG_BITS["re-detected"]
     assert not np.any(track.flags & FLAG_BITS["poor-fit"])
     assert np.all(track.extras["explained"] > 0.95)
-    lost = Tracker(hand, recover=False).track(images, qs[0])
+    lost = Tracker(hand, redetect="never").track(images, qs[0])
     assert np.all(lost.flags & FLAG_BITS["poor-fit"])
     assert np.all(lost.extras["explained"] < MIN_EXPLAINED)
 
@@ -131,3 +131,41 @@ def test_explained_fraction(hand):
     assert explained_fraction(hand, q, far) < 0.1
     half = VoxelImage(np.vstack([image.points, image.points + [0.0, 0.0, 0.2]]), 0.006)
     assert abs(explained_fraction(hand, q, half) - 0.5) < 0.02
+
+
+def test_stream_yields_the_poses_track_returns(hand, wave):
+    """Frames one at a time, as from a live camera: the same poses as the whole-sequence call, each frame once;
+    while the size is estimated the first frames come together once it is settled."""
+    qs, images = wave
+    tracker = Tracker(hand, size_frames=4)
+    seen = []
+    streamed = []
+    for frame in tracker.stream(iter(images[:8]), qs[0], progress=seen.append):
+        streamed.append(frame)
+        if frame.index == 0:
+            assert len(seen) == 4  # yielded once the 4 frames of the size estimate were fitted
+    assert [f.index for f in streamed] == list(range(8))
+    track = tracker.track(images[:8], qs[0])
+    np.testing.assert_allclose(np.array([f.q for f in streamed]), track.q, atol=1e-12)
+    np.testing.assert_array_equal(tracker.pose_track(streamed).flags, track.flags)
+    fixed = Tracker(hand, size="fixed")
+    stream = fixed.stream(iter(images[:3]), qs[0], progress=seen.append)
+    seen.clear()
+    assert next(stream).index == 0 and seen == [0]  # without a size to settle, each frame as soon as it is fitted
+
+
+def test_frames_without_a_hand_keep_the_neighbouring_pose(hand, wave):
+    """An observation without voxels (a depth frame with no hand in it) keeps the previous pose, flagged no-hand;
+    before the first hand, the first hand's pose."""
+    from estimation.tracker import Observation
+
+    qs, images = wave
+    frames = [Observation(None), images[0], images[1], Observation(None), images[2]]
+    track = Tracker(hand).track(frames, qs[0])
+    no_hand = FLAG_BITS["no-hand"] | FLAG_BITS["kept-previous"]
+    assert [int(f & no_hand) for f in track.flags] == [no_hand, 0, 0, no_hand, 0]
+    np.testing.assert_array_equal(track.q[0], track.q[1])
+    np.testing.assert_array_equal(track.q[3], track.q[2])
+    assert track.extras["explained"][0] == 0.0 and track.extras["explained"][1] > 0.95
+    with pytest.raises(ValueError, match="usable hand"):
+        Tracker(hand).track([Observation(None)] * 2, qs[0])
