@@ -11,7 +11,8 @@ import pytest
 
 from estimation.carving import VoxelCarver, mask_iou
 from estimation.metrics import evaluate_tracks
-from estimation.rig import HandSurface, SilhouettePipeline, SyntheticRig, _ray_capsules, _ray_ellipsoid, run_pipeline
+from estimation.render import _ray_capsules, _ray_ellipsoid
+from estimation.rig import HandSurface, SilhouettePipeline, SyntheticRig, run_pipeline
 from estimation.silhouettes import Label, ThermalSilhouette, clean_mask
 from estimation.tracker import Tracker
 from handkin import HandModel
