@@ -1,0 +1,313 @@
+"""The hand's pixels in a depth image: the nearest blob (or what lies in a box), its palm, the forearm cut off.
+
+:func:`segment_hand` keeps the hand: the nearest blob (connected components of the depth image, split at depth
+discontinuities), or a box in metres the user gives; then the palm is found as the widest part of the blob
+(maximum of the distance transform) and the forearm, when visible, is cut off at the wrist. The result is a
+:class:`HandSegmentation`, which keeps the frame's depth; :func:`visible_points` are its seen surface points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .exceptions import DepthError, DepthFrameError
+from .images import _depth_metres, _lift
+from .intrinsics import Intrinsics
+
+__all__ = [
+    "VIEW_POINTS",
+    "HandSegmentation",
+    "segment_hand",
+    "visible_points",
+]
+
+
+#: How many of the hand's visible points :meth:`DepthView.from_segmentation` keeps for its data-to-model
+#: term (:func:`visible_points`).
+VIEW_POINTS = 1500
+
+
+@dataclass(frozen=True)
+class HandSegmentation:
+    """The hand's pixels in a depth image.
+
+    Attributes
+    ----------
+    mask : (H, W) bool
+        The hand (forearm cut off).
+    blob : (H, W) bool
+        The blob the hand was taken from (with the forearm, before the wrist cut).
+    palm_centre : (3,) float, metres
+        Camera-frame point at the centre of the palm (the widest part of the blob).
+    palm_radius : float, metres
+        Radius of the largest disc inside the blob around ``palm_centre`` (about half the palm's width).
+    forearm_direction : (3,) float or None
+        Unit vector from the palm centre toward the forearm, when the forearm is visible.
+    depth : (H, W) float or None, metres
+        The frame's depth (0 = no data), for :class:`DepthView`.
+    finger_direction : (3,) float or None
+        Unit vector from the palm centre toward the digits (the mean direction of the hand's finger-wide parts),
+        when any are seen.
+    """
+
+    mask: np.ndarray
+    blob: np.ndarray
+    palm_centre: np.ndarray
+    palm_radius: float
+    forearm_direction: np.ndarray | None
+    depth: np.ndarray | None = None
+    finger_direction: np.ndarray | None = None
+
+
+def _far_side_of_jumps(z: np.ndarray, jump: float) -> np.ndarray:
+    """Pixels more than ``jump`` metres behind a valid 4-neighbour (the far side of a depth edge)."""
+    valid = z > 0
+    far = np.zeros_like(valid)
+    h, w = z.shape
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        src = (slice(max(dy, 0), h + min(dy, 0)), slice(max(dx, 0), w + min(dx, 0)))
+        dst = (slice(max(-dy, 0), h + min(-dy, 0)), slice(max(-dx, 0), w + min(-dx, 0)))
+        nb = np.zeros_like(z)
+        nb[dst] = z[src]
+        far |= valid & (nb > 0) & (z - nb > jump)
+    return far
+
+
+def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: float = 0.03,
+                 min_area: float = 0.004, palm_band: tuple[float, float] = (0.12, 0.09), reach: float = 0.17,
+                 palm_radius_range: tuple[float, float] = (0.025, 0.06), min_finger_area: float = 0.001,
+                 cut_forearm: bool = True) -> HandSegmentation:
+    """Find the hand in a depth image: the nearest blob (or what lies in a box), the forearm cut at the wrist.
+
+    1. Candidate pixels: the valid ones, or with ``box`` those whose 3D point lies in the box.
+    2. Blobs: 4-connected components of the candidates after removing the far side of every depth jump
+       larger than ``jump`` (so a hand in front of the body is its own blob); blobs whose metric area (the sum
+       of the pixels' footprints, (z/f)^2 each) is below ``min_area`` are noise. So is a blob with a place more
+       than 2 cm wider (in inscribed radius) than ``palm_radius_range`` allows within 4 cm of its palm-wide place
+       (:func:`_find_palm`): a wall or the body, whose palm-wide places are a band along its edge. The blob whose
+       nearest percentile is closest to the camera is the hand (without a box).
+    3. Palm: the maximum of the distance transform of the blob's pixels not far behind its nearest part
+       (the palm is the widest part of hand and forearm); the hand is then the blob's pixels within
+       ``palm_band`` = (in front, behind) metres of the palm's depth and within ``reach`` metres of its centre,
+       connected to it, together with the valid pixels in that band less than 3 cm behind the palm (digits
+       curled toward the camera, which their own depth jump cuts off from the blob).
+    4. Wrist cut (``cut_forearm``): parts wider than a finger outside 1.4 palm radii from the palm centre are
+       the forearm; everything beyond one palm radius from the centre in the forearm's direction is removed.
+
+    Parameters
+    ----------
+    depth : (H, W) uint16 or float
+        Raw depth units.
+    intrinsics : Intrinsics
+    box : (2, 3) float, metres, optional
+        Camera-frame corners (min, max) of a box that holds the hand.
+    jump : float, metres
+    min_area : float, m^2
+    palm_band : (float, float), metres
+    reach : float, metres
+    cut_forearm : bool
+
+    Returns
+    -------
+    HandSegmentation
+
+    Raises
+    ------
+    DepthFrameError
+        ``reason`` "no-valid-pixels" (an empty depth image), "outside-box" (no valid point in ``box``) or
+        "no-hand" (no blob of a hand's size).
+    DepthError
+        The image does not match the intrinsics, or ``box`` is malformed.
+    """
+    import cv2
+
+    z = _depth_metres(depth, intrinsics)
+    valid = z > 0
+    if not valid.any():
+        raise DepthFrameError("the depth image has no valid pixels (all zero)", reason="no-valid-pixels")
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    vv, uu = np.nonzero(valid)
+    points = _lift(uu, vv, z[vv, uu], intrinsics)
+    xyz = np.zeros(z.shape + (3,))
+    xyz[vv, uu] = points
+    candidates = valid.copy()
+    if box is not None:
+        box = np.asarray(box, dtype=float)
+        if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
+            raise DepthError(f"box must be (2, 3) float metres, rows (min, max) with min < max, got {box.tolist()}")
+        inside = np.all((points >= box[0]) & (points <= box[1]), axis=1)
+        candidates[vv[~inside], uu[~inside]] = False
+        if not candidates.any():
+            lo, hi = points.min(axis=0), points.max(axis=0)
+            raise DepthFrameError(
+                f"no valid point lies in the box {np.round(box, 3).tolist()} m (the depth data spans "
+                f"{np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()} m): the hand is outside the box",
+                reason="outside-box")
+    grid = (candidates & ~_far_side_of_jumps(z, jump)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=4)
+    footprint = (z / f) ** 2
+    areas = np.bincount(labels.ravel(), weights=footprint.ravel(), minlength=n)
+    blobs = []  # (has fingers, nearest depth, label, palm)
+    widest = []  # of the hand-sized blobs without a palm
+    for i in range(1, n):
+        if areas[i] < min_area:
+            continue
+        zs = np.sort(z[labels == i])
+        palm = _find_palm(labels == i, z, f, footprint, palm_radius_range)
+        if palm[5] > palm_radius_range[1] + _WIDER_THAN_A_PALM:
+            widest.append(palm[5])  # its palm-wide places are a band along the edge of something wider
+            continue
+        blobs.append((palm[3] < min_finger_area, float(zs[min(len(zs) - 1, 100)]), i, palm[:5]))
+    where = " in the box" if box is not None else ""
+    if not blobs and widest:
+        raise DepthFrameError(
+            f"no blob{where} has a palm: next to each one's palm-wide place (at most "
+            f"{palm_radius_range[1] * 100:g} cm in radius) lies a place over "
+            f"{(palm_radius_range[1] + _WIDER_THAN_A_PALM) * 100:g} cm in radius (the least "
+            f"{min(widest) * 100:.3g} cm): a wall or the body, not a hand", reason="no-hand")
+    if not blobs:
+        raise DepthFrameError(
+            f"no blob of a hand's size (>= {min_area * 1e4:.0f} cm^2; the largest is "
+            f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + where, reason="no-hand")
+    # The nearest blob with fingers (thin parts around a palm-sized place); the nearest one if none has.
+    _, _, best, (pv, pu, palm_radius, _, thin) = min(blobs, key=lambda b: b[:3])
+    blob = labels == best
+    window = (slice(max(pv - 4, 0), pv + 5), slice(max(pu - 4, 0), pu + 5))
+    palm_z = float(np.median(z[window][blob[window]]))
+    centre = xyz[pv, pu] * (palm_z / z[pv, pu])
+    band = (z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1]) & (np.linalg.norm(xyz - centre, axis=-1) < reach)
+    # Digits curled toward the camera are cut off from the blob by their own depth jump; the valid pixels in front
+    # of the palm (or barely behind it, like the palm's far-side ring around such a digit) join them back.
+    hand = _component_at(band & (blob | (candidates & (z < palm_z + 0.03))), pv, pu)
+
+    forearm = None
+    if cut_forearm:
+        hand, forearm = _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach)
+    if np.sum(footprint[hand]) < 0.5 * min_area:
+        raise DepthFrameError(f"the hand blob is too small after the wrist cut ({np.sum(footprint[hand]) * 1e4:.1f}"
+                              " cm^2)", reason="no-hand")
+    # Where the digits point: the mean direction, from the palm centre, of the hand's thin (finger-wide) pixels
+    # beyond the palm, each digit counted by its area. The thumb pulls it by about 15 deg toward its side.
+    fingers = None
+    digits = hand & thin
+    offset = xyz[digits] - centre
+    if np.sum(footprint[digits]) >= min_finger_area and len(offset):
+        unit = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)
+        mean = (footprint[digits][:, None] * unit).sum(axis=0)
+        if np.linalg.norm(mean) > 1e-9:
+            fingers = mean / np.linalg.norm(mean)
+    if forearm is None and fingers is not None and cut_forearm:
+        # No forearm wide enough to see (it leaves the view or recedes along the ray): cut what lies beyond the
+        # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
+        hand = _component_at(hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius), pv, pu)
+    return HandSegmentation(hand, blob, centre, palm_radius, forearm, z, fingers)
+
+
+#: :func:`segment_hand`: a blob with a place this much wider than the largest palm (metres of inscribed radius)
+#: within 4 cm of its palm-wide place is a wall or the body: a palm is the widest place about it. (From the
+#: corner of a wall's palm-wide band, 4 cm inward reaches 2.8 cm wider.)
+_WIDER_THAN_A_PALM = 0.02
+
+
+def _find_palm(blob, z, f, footprint, palm_radius_range):
+    """(row, col, radius m, finger area m^2, thin-parts mask, widest m) of the palm-like place of a blob: a place
+    as wide as a palm with the most thin (finger-like) area within 12 cm; the nearest or widest place alone fails
+    when an arm joins the hand to the body. ``widest`` is the largest inscribed radius within 4 cm of it: about the
+    palm's own for a hand, more for a wall or the body, whose palm-wide places are only a band along their edge.
+    (A blob that fills the whole image has no edge at all: every radius is OpenCV's "infinite".)"""
+    import cv2
+
+    px = f / float(np.median(z[blob]))  # pixels per metre at the blob's depth
+    dist = cv2.distanceTransform(_closed(blob), cv2.DIST_L2, 5) * (z / f)
+    dist[~blob] = 0.0
+    r_open = max(1, int(round(0.015 * px)))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_open + 1, 2 * r_open + 1))
+    thin = blob & ~cv2.morphologyEx(_closed(blob), cv2.MORPH_OPEN, disc).astype(bool)
+    n_thin, thin_labels = cv2.connectedComponents(thin.astype(np.uint8), connectivity=8)
+    thin_area = np.bincount(thin_labels.ravel(), weights=footprint.ravel(), minlength=n_thin)
+    thin_area[0] = 0.0
+    thin = (thin_area >= 3e-4)[thin_labels]  # fingers are >= 3 cm^2; ragged edges of the body are smaller
+    r_ring = max(2, int(round(0.12 * px)))
+    ring = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_ring + 1, 2 * r_ring + 1)).astype(np.float32)
+    score = cv2.filter2D(np.where(thin, footprint, 0.0).astype(np.float32), -1, ring,
+                         borderType=cv2.BORDER_CONSTANT)
+    lo_r, hi_r = palm_radius_range
+    palm_like = (dist >= lo_r) & (dist <= hi_r)
+    if not palm_like.any():
+        palm_like = dist >= min(lo_r, float(dist.max()))
+    score = np.where(palm_like, score + 1e-6 * dist, -1.0)  # dist breaks ties toward the centre
+    pv, pu = np.unravel_index(int(np.argmax(score)), score.shape)
+    fingers = float(score[pv, pu])
+    rows, cols = np.ogrid[:z.shape[0], :z.shape[1]]
+    near = (rows - pv) ** 2 + (cols - pu) ** 2
+    local = np.where(palm_like & (near < (0.03 * px) ** 2), dist, 0.0)
+    widest = float(np.max(np.where(near < (0.04 * px) ** 2, dist, 0.0)))  # a palm is the widest place about it
+    pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
+    return int(pv), int(pu), float(dist[pv, pu]), fingers, thin, widest
+
+
+def _component_at(mask: np.ndarray, row: int, col: int) -> np.ndarray:
+    """The 4-connected component of ``mask`` holding pixel (row, col); ``mask`` itself when that pixel is off."""
+    import cv2
+
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=4)
+    return labels == labels[row, col] if labels[row, col] > 0 else mask
+
+
+def _closed(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+
+
+def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach: float, finger_halfwidth: float = 0.014):
+    """Remove the forearm: the part wider than a finger beyond 1.4 palm radii, cut one radius from the centre.
+
+    Four fingers held together (or curled side by side) are as wide as a forearm; what tells them apart is
+    length. The wide part is the forearm only if, in the whole ``blob``, it runs on beyond ``reach`` from the palm
+    centre (toward the elbow, the body) or out of the image; the digits end within it."""
+    import cv2
+
+    dist = cv2.distanceTransform(_closed(hand), cv2.DIST_L2, 5) * (z / f)
+    offset = xyz - centre
+    r = np.linalg.norm(offset, axis=-1)
+    thick = hand & (dist > finger_halfwidth) & (r > 1.4 * palm_radius)
+    if not thick.any():
+        return hand, None
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(thick.astype(np.uint8), connectivity=8)
+    i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    arm = labels == i
+    if np.sum((z[arm] / f) ** 2) < 5e-4:  # under 5 cm^2: a thick thumb or noise, not a forearm
+        return hand, None
+    wide = blob & (cv2.distanceTransform(_closed(blob), cv2.DIST_L2, 5) * (z / f) > finger_halfwidth)
+    _, wide_labels = cv2.connectedComponents(wide.astype(np.uint8), connectivity=8)
+    part = np.isin(wide_labels, np.unique(wide_labels[arm & wide]))
+    part &= wide_labels > 0
+    border = part[0].any() or part[-1].any() or part[:, 0].any() or part[:, -1].any()
+    if not border and r[part].max(initial=0.0) < reach:
+        return hand, None  # the digits side by side, not an arm
+    direction = offset[arm].mean(axis=0)
+    direction /= np.linalg.norm(direction)
+    return hand & (offset @ direction < palm_radius), direction
+
+
+def visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
+                   max_points: int | None = None) -> np.ndarray:
+    """The hand's seen surface points (its pixels with depth, without the forearm), camera frame, metres: all of
+    them, or at most ``max_points`` evenly taken in pixel order (:class:`DepthView`'s data-to-model term keeps
+    :data:`VIEW_POINTS`). What :func:`surface_bends` and :func:`surface_distance` take for a segmented frame."""
+    z = _segmentation_depth(segmentation)
+    v, u = np.nonzero(segmentation.mask & (z > 0))
+    if max_points is not None:
+        step = max(1, -(-len(u) // max(int(max_points), 1)))
+        u, v = u[::step], v[::step]
+    return _lift(u, v, z[v, u], intrinsics)
+
+
+def _segmentation_depth(segmentation: HandSegmentation) -> np.ndarray:
+    """The frame's depth (metres) that :func:`segment_hand` keeps with its segmentation."""
+    if segmentation.depth is None:
+        raise DepthError("the segmentation holds no depth image (made by an older segment_hand?)")
+    return segmentation.depth

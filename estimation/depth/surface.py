@@ -1,0 +1,165 @@
+"""How well a pose explains the seen points: their distance to the model's solids, the points backing each segment.
+
+:func:`nearest_surface` matches points to the model's 20 cylinders (which solid, where, its normal, how far);
+:func:`surface_distance` is that distance, metres. :func:`segment_support` counts the seen points that back
+each segment of a fit and :func:`unseen_segments` names the segments fewer than :data:`MIN_SUPPORT` back.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from handkin.model import HandModel
+
+from .intrinsics import Intrinsics
+from .segmentation import VIEW_POINTS, HandSegmentation, visible_points
+
+__all__ = [
+    "MIN_SUPPORT",
+    "SUPPORT_TOLERANCE",
+    "nearest_surface",
+    "segment_support",
+    "surface_distance",
+    "unseen_segments",
+]
+
+
+def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, points, *,
+                    scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The nearest point of the hand model's surface to each point: which solid, where, its normal, how far.
+
+    The solids are the model's 20 cylinders (:attr:`HandModel.solids`, flat caps) placed by the component frames
+    ``means`` / ``rotations`` (:meth:`HandModel.segment_frames`), sized by ``scale`` about each component's centre
+    as :class:`~estimation.ecm.ECM` does. A point outside every cylinder is matched to the nearest one (the exact
+    distance to their union); a point inside is matched to the cylinder it is deepest in and gets its depth below
+    that one's surface, negative (exact when a single cylinder holds it). Written here: it is the cylinders'
+    closed-form geometry, which no library used by the project offers.
+
+    Parameters
+    ----------
+    hand : HandModel
+    means : (16, 3) float, rotations : (16, 3, 3) float
+        Component frames, camera frame.
+    points : (N, 3) float, metres
+    scale : float
+
+    Returns
+    -------
+    segment : (N,) int
+        The segment of the matched solid.
+    closest : (N, 3) float
+        The nearest surface point.
+    normal : (N, 3) float
+        The surface's outward unit normal there.
+    signed : (N,) float, metres
+        Distance to the surface, negative inside.
+    """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
+    solids = hand.solids
+    seg = np.array([s.segment for s in solids])
+    radius = scale * np.array([s.radius for s in solids])
+    half = 0.5 * scale * np.array([s.length for s in solids])
+    centre = means[seg] + scale * np.einsum("sij,sj->si", rotations[seg], np.array([s.centre for s in solids]))
+    axis = np.einsum("sij,sj->si", rotations[seg], np.array([s.axis for s in solids]))
+    d = points[:, None, :] - centre[None]  # (N, solids, 3)
+    t = np.einsum("nsi,si->ns", d, axis)
+    radial = d - t[..., None] * axis[None]
+    rho = np.linalg.norm(radial, axis=2)
+    dr, dt = rho - radius, np.abs(t) - half
+    inside = (dr <= 0) & (dt <= 0)
+    signed = np.where(inside, np.maximum(dr, dt), np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0)))
+    j = np.argmin(np.where(inside, signed - 1.0, signed), axis=1)  # inside any solid: the one it is deepest in
+    n = np.arange(len(points))
+    t, radial, rho, dr, dt, inside, signed = (a[n, j] for a in (t, radial, rho, dr, dt, inside, signed))
+    centre, axis, radius, half = centre[j], axis[j], radius[j], half[j]
+    u = radial / np.maximum(rho, 1e-12)[:, None]  # radial unit vector
+    on_side = inside & (dr >= dt)  # inside, nearer the round side than a cap
+    on_cap = inside & ~on_side
+    closest = centre + np.clip(t, -half, half)[:, None] * axis + np.minimum(rho, radius)[:, None] * u
+    closest = np.where(on_side[:, None], centre + t[:, None] * axis + radius[:, None] * u, closest)
+    cap = np.sign(t)[:, None] * axis
+    closest = np.where(on_cap[:, None], centre + half[:, None] * cap + radial, closest)
+    away = points - closest
+    normal = away / np.maximum(np.linalg.norm(away, axis=1), 1e-12)[:, None]
+    normal = np.where(on_side[:, None], u, np.where(on_cap[:, None], cap, normal))
+    return seg[j], closest, normal, signed
+
+
+def surface_distance(hand: HandModel, q, points) -> np.ndarray:
+    """Distance from each point to the surface of the hand model's solids at pose q.
+
+    The solids are the model's 20 cylinders (:attr:`HandModel.solids`, flat caps) placed by
+    :meth:`HandModel.segment_frames`. A point outside every cylinder gets its distance to the nearest one (the
+    exact distance to their union); a point inside gets its depth below the surface of the cylinder it is
+    deepest in (exact when a single cylinder holds it). See :func:`nearest_surface`.
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    points : (N, 3) float, metres
+
+    Returns
+    -------
+    (N,) float, metres
+    """
+    mu, R = hand.segment_frames(q)
+    return np.abs(nearest_surface(hand, mu, R, points)[3])
+
+
+#: :func:`segment_support`: a visible point within this of the model's surface (metres) supports the segment it
+#: lies nearest to.
+SUPPORT_TOLERANCE = 0.006
+#: :func:`track_depth_sequence` reports a segment as unseen in a frame when fewer of the hand's pixels than this
+#: support it: its pose there is the priors' and its neighbours', not the data's.
+MIN_SUPPORT = 20
+
+
+def segment_support(hand: HandModel, q, points, *, tolerance: float = SUPPORT_TOLERANCE) -> np.ndarray:
+    """How many of the seen points back each segment of a fit: the points nearest to the segment's solids
+    (:func:`nearest_surface`) and within ``tolerance`` of their surface.
+
+    A single view sees one side of the hand; a digit curled behind the palm, the thumb's tip past the real one's
+    (the SR305 subject's shorter thumb) or a finger hidden by another has next to no support, and its fitted pose
+    says what the priors and its neighbours put there, not what the data show. :func:`track_depth_sequence`
+    stores these counts with each frame (``extras["support"]``) and ``handpose track`` names the segments below
+    :data:`MIN_SUPPORT`.
+
+    Parameters
+    ----------
+    hand : HandModel
+    q : (nq,) float
+    points : (N, 3) float, metres
+        The seen surface, camera frame (:func:`visible_points`, one point a pixel).
+    tolerance : float, metres
+
+    Returns
+    -------
+    (16,) int
+        Per segment, in ``hand.segment_names`` order.
+    """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
+    if not (math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be positive finite metres, got {tolerance!r}")
+    mu, R = hand.segment_frames(hand.validate(q))
+    segment, _, _, signed = nearest_surface(hand, mu, R, points)
+    return np.bincount(segment[signed < tolerance], minlength=len(hand.segment_names)).astype(int)
+
+
+def unseen_segments(hand: HandModel, support) -> list[list[str]]:
+    """Per frame of a depth track's ``extras["support"]`` (T, 16), the names of the segments fewer than
+    :data:`MIN_SUPPORT` pixels back; none in a frame without a hand (all counts 0: nothing was fitted there)."""
+    return [[] if not row.any() else [n for n, c in zip(hand.segment_names, row, strict=True) if c < MIN_SUPPORT]
+            for row in np.asarray(support)]
+
+
+def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
+                   max_points: int = VIEW_POINTS) -> float:
+    """Mean :func:`surface_distance` of the visible hand points (:func:`visible_points`), metres."""
+    return float(surface_distance(hand, q, visible_points(segmentation, intrinsics, max_points)).mean())

@@ -1,0 +1,248 @@
+"""The camera's view in a depth fit: free space in front of the seen surface, the silhouette, the surface points.
+
+:class:`DepthView` gives :class:`estimation.ecm.ECM` the model-to-data terms of one depth camera (and, when
+asked, its data-to-model point term); ``free_space=True``, the default of
+:func:`~estimation.depth.track_depth_sequence`, fits each frame with it.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+
+from handkin.model import HandModel
+
+from .exceptions import DepthError
+from .intrinsics import Intrinsics
+from .segmentation import VIEW_POINTS, HandSegmentation, _closed, _segmentation_depth, visible_points
+from .surface import nearest_surface
+
+__all__ = [
+    "POINT_WEIGHT",
+    "DepthView",
+]
+
+
+#: Weight of :class:`DepthView`'s data-to-model term (each visible point on the model's surface), against its
+#: free-space and silhouette terms at the same sigma, in every fit of a frame. Off by default: it helps a palm
+#: facing the camera and hurts a back facing it (where curled fingers are hidden), and a frame takes 1.6-1.9 times
+#: as long; :data:`SURFACE_REFINE` takes most of the gain.
+POINT_WEIGHT = 0.0
+
+
+class DepthView:
+    """What one depth camera says about where the hand is *not*: the model-to-data terms of a depth fit.
+
+    The voxels (:func:`depth_to_voxels`) tell the estimator where the hand is; the mixture is blind to the empty
+    space around them. One view leaves that space open in front of the surface: a finger bent toward the camera,
+    or lying beside the hand's pixels, explains nearly the same voxels as the straight finger it is, and stray
+    points in front of the surface pull it there. The camera has seen through that space, so a model there
+    contradicts the data. This class turns that into penalties on points along the model's axes,
+    the two model-to-data terms of articulated ICP on depth data (Tagliasacchi et al. 2015, "Robust
+    articulated-ICP for real-time hand tracking", SGP; their 2D silhouette term and a free-space form of their
+    depth term):
+
+    * **free space**: a segment whose front (its axis point moved a radius toward the camera) lies more than
+      ``margin`` in front of the observed depth at its pixel costs ``(violation / sigma)^2 / 2``;
+    * **silhouette**: an axis point that projects outside the hand's pixels costs ``(d / sigma)^2 / 2`` for its
+      metric distance ``d`` to the nearest hand pixel (distance transform x depth / focal length);
+    * **surface points** (data-to-model, with ``points``): each visible point of the hand costs
+      ``point_weight (d / sigma)^2 / 2`` for its distance ``d`` to the model's surface along the normal at its
+      nearest surface point (:meth:`point_residuals`, point-to-plane ICP), on the surfaces that face the camera
+      (:meth:`correspondences`). The voxels stand in for this term, but their back side is a guess (the chord
+      fill); this one holds the model to what the camera saw. The estimator matches the points to the model in
+      its E-step and holds the matches through the M-step. Off by default (:data:`POINT_WEIGHT`, its figures).
+
+    A segment *behind* the observed surface is occluded, not wrong, and costs nothing. Both costs turn from
+    quadratic to linear beyond ``robust`` sigmas (Huber), so that one segment far off, at a start pose or over a
+    wrong depth reading, does not outweigh the rest of the fit. The hand's pixels (:meth:`from_segmentation`)
+    are the hand with the forearm near it: the blob's pixels within ``band`` of the hand's depths, without the
+    body behind; they are closed over 5 pixels so that sensor holes inside the hand do not count as free space.
+    Projection and its Jacobian are OpenCV's (:func:`cv2.projectPoints`, with the camera's distortion); the
+    penalties themselves are written here, no library provides them.
+
+    :class:`estimation.ecm.ECM` adds these residuals to its joint-space M-step (``fit(..., view=...)``) and
+    reports their cost as ``FitResult.view_cost``; :func:`initial_pose_from_depth` ranks its candidates by
+    log-likelihood minus that cost. :func:`track_depth_sequence` uses it by default (``free_space``): on rendered
+    frames it helps most where the back of the hand faces the camera.
+
+    Parameters
+    ----------
+    depth : (H, W) float, metres
+        The frame's depth, 0 = no data.
+    mask : (H, W) bool
+        The hand's pixels (with the forearm).
+    intrinsics : Intrinsics
+    sigma : float, metres
+        Spread of both penalties.
+    margin : float, metres
+        Free-space tolerance (sensor noise, the model's round sections against a real finger's flatter ones).
+    robust : float
+        Huber threshold in sigmas.
+    points : (N, 3) float, metres, optional
+        The hand's visible surface points (camera frame) for the data-to-model term, see :meth:`point_residuals`;
+        :meth:`from_segmentation` gives those of the hand's pixels, without the forearm.
+    point_weight : float
+        That term's weight, relative to the others at the same ``sigma``; 0 turns it off.
+    """
+
+    def __init__(self, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, *, sigma: float = 0.003,
+                 margin: float = 0.004, robust: float = 3.0, points: np.ndarray | None = None,
+                 point_weight: float = POINT_WEIGHT):
+        import cv2
+
+        depth = np.asarray(depth, dtype=float)
+        mask = np.asarray(mask, dtype=bool)
+        if depth.shape != (intrinsics.height, intrinsics.width) or mask.shape != depth.shape:
+            raise DepthError(f"depth {depth.shape} and mask {mask.shape} must both be the intrinsics' "
+                             f"{(intrinsics.height, intrinsics.width)}")
+        if not (sigma > 0 and margin >= 0 and robust > 0):
+            raise ValueError(f"sigma and robust must be > 0 and margin >= 0, got {sigma!r}, {robust!r}, {margin!r}")
+        self.intrinsics, self.sigma, self.margin, self.robust = intrinsics, float(sigma), float(margin), float(robust)
+        self._set_points(points, point_weight)
+        hand = _closed(mask).astype(bool)
+        self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
+        self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
+        self._dt_du = cv2.Sobel(self._dt, cv2.CV_64F, 1, 0, ksize=3) / 8.0
+        self._dt_dv = cv2.Sobel(self._dt, cv2.CV_64F, 0, 1, ksize=3) / 8.0
+        self._K = intrinsics.camera_matrix
+        self._dist = np.zeros(5) if intrinsics.distortion is None else np.array(intrinsics.distortion)
+        self._f = 0.5 * (intrinsics.fx + intrinsics.fy)
+
+    @classmethod
+    def from_segmentation(cls, segmentation: HandSegmentation, intrinsics: Intrinsics, *, band: float = 0.05,
+                          max_points: int = VIEW_POINTS, **kwargs) -> DepthView:
+        """The view of a segmented frame (:func:`segment_hand` keeps the frame's depth for this): the hand's
+        pixels and those of its blob within ``band`` metres of the hand's depth range (the forearm near the
+        wrist, not the body the arm leads to); for the data-to-model term, at most ``max_points`` of the hand's
+        own surface points (the forearm's left out: the model has none), evenly taken in pixel order."""
+        z = _segmentation_depth(segmentation)
+        near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
+        mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
+        if "points" not in kwargs and kwargs.get("point_weight", POINT_WEIGHT) > 0:
+            kwargs["points"] = visible_points(segmentation, intrinsics, max_points)
+        return cls(z, mask, intrinsics, **kwargs)
+
+    def _set_points(self, points, point_weight: float) -> None:
+        if not (math.isfinite(point_weight) and point_weight >= 0):
+            raise ValueError(f"point_weight must be finite and >= 0, got {point_weight!r}")
+        self.point_weight = float(point_weight)
+        self.points = None  # None: no data-to-model term
+        if points is not None:
+            points = np.asarray(points, dtype=float)
+            if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+                raise DepthError(f"the view's points must be finite (N, 3) metres, got shape {points.shape}")
+            if self.point_weight > 0 and len(points):
+                self.points = points
+
+    def with_points(self, points: np.ndarray | None, point_weight: float) -> DepthView:
+        """A copy of this view with its data-to-model term set to these points and weight; the free space and
+        silhouette (the distance transform) are shared, not computed again."""
+        view = copy.copy(self)
+        view._set_points(points, point_weight)
+        return view
+
+    def residuals(self, points: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The penalties' residuals at axis points of the model and their gradients.
+
+        Parameters
+        ----------
+        points : (n, 3) float, metres
+            Points on the model's axes, camera frame.
+        radii : (n,) float, metres
+            The radius of the solid each point is on.
+
+        Returns
+        -------
+        r : (n, 2) float
+            Per point, the free-space and the silhouette residual (0 where there is no violation); the cost is
+            ``r.ravel() @ r.ravel() / 2``.
+        G : (n, 2, 3) float
+            d r / d point, per metre.
+        """
+        import cv2
+
+        points = np.asarray(points, dtype=float)
+        n = len(points)
+        r, G = np.zeros((n, 2)), np.zeros((n, 2, 3))
+        ahead = points[:, 2] > 1e-3
+        if not ahead.any():
+            return r, G
+        P = points[ahead]
+        uv, jac = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self._K, self._dist)
+        uv = uv.reshape(-1, 2)
+        duv_dP = jac[:, 3:6].reshape(-1, 2, 3)  # d pixel / d tvec = d pixel / d point (rvec = 0)
+        h, w = self._dt.shape
+        iu = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(int)
+        iv = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(int)
+        outside = np.hypot(uv[:, 0] - iu, uv[:, 1] - iv) * ((uv[:, 0] < 0) | (uv[:, 0] > w - 1) |
+                                                            (uv[:, 1] < 0) | (uv[:, 1] > h - 1))
+        idx = np.flatnonzero(ahead)
+        # free space: the segment's front, a radius toward the camera along the ray (same pixel)
+        z_front = P[:, 2] * (1.0 - radii[ahead] / np.linalg.norm(P, axis=1))
+        violation = self._front[iv, iu] - self.margin - z_front
+        hit = np.isfinite(violation) & (violation > 0)
+        r[idx[hit], 0] = violation[hit] / self.sigma
+        G[idx[hit], 0, 2] = -1.0 / self.sigma
+        # silhouette: metric distance to the nearest hand pixel
+        metres_per_px = P[:, 2] / self._f
+        d_px = self._dt[iv, iu] + outside
+        off = d_px > 0
+        r[idx[off], 1] = d_px[off] * metres_per_px[off] / self.sigma
+        grad = np.stack([self._dt_du[iv, iu], self._dt_dv[iv, iu]], axis=1)  # d distance / d pixel
+        G[idx[off], 1] = (metres_per_px[off, None] / self.sigma) * np.einsum("na,nab->nb", grad[off], duv_dP[off])
+        return _huber(r, G, self.robust)
+
+    def correspondences(self, hand: HandModel, means: np.ndarray, rotations: np.ndarray,
+                        scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Match each of the view's :attr:`points` to the model's surface (:func:`nearest_surface`) at the given
+        component frames: (segment (N,), the matched point and the surface normal there in that segment's
+        component frame, unscaled, (N, 3) each); None without points. The estimator calls this in its E-step
+        and holds the matches through the M-step, as ICP does.
+
+        The camera sees only surfaces that face it. A point whose nearest surface faces away (a point deep inside
+        the model, matched to its back) gets a zero normal, so no residual: pulling the model's back onto it
+        would move the model toward the camera, the wrong way. The free-space term pushes the model back instead."""
+        if self.points is None:
+            return None
+        seg, closest, normal, _ = nearest_surface(hand, means, rotations, self.points, scale=scale)
+        away = np.einsum("ni,ni->n", normal, closest) > 0  # the surface faces away from the camera (at the origin)
+        normal = np.where(away[:, None], 0.0, normal)
+        R = rotations[seg]
+        local = np.einsum("nji,nj->ni", R, closest - means[seg]) / scale
+        return seg, local, np.einsum("nji,nj->ni", R, normal)
+
+    def point_residuals(self, closest: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The data-to-model term: each visible point should lie on the model's surface.
+
+        The term of articulated ICP on depth data that the voxels stand in for (Tagliasacchi et al. 2015,
+        point-to-plane form): per point, its distance along the surface normal to its matched surface point,
+        ``sqrt(point_weight) * normal . (point - closest) / sigma``, Huber beyond ``robust``. Points in front of
+        the model and inside it cost alike; a stray point (a neighbour's pixels, a depth edge) costs linearly.
+
+        Parameters
+        ----------
+        closest, normal : (N, 3) float
+            The matched surface points and normals, camera frame, in the order of :attr:`points`.
+
+        Returns
+        -------
+        r : (N,) float
+        G : (N, 3) float
+            d r / d closest, per metre (the normal held fixed, Gauss-Newton).
+        """
+        gain = math.sqrt(self.point_weight) / self.sigma
+        r = gain * np.einsum("ni,ni->n", normal, self.points - closest)
+        return _huber(r, -gain * normal, self.robust)
+
+
+def _huber(r: np.ndarray, G: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber residuals in place: r -> sign(r) sqrt(2 c |r| - c^2) beyond c (cost linear in |r|), and the gradient
+    rows ``G[...]`` (last axis 3) of those residuals scaled by c / |r_new|."""
+    big = np.abs(r) > c
+    r_big = np.sign(r[big]) * np.sqrt(2.0 * c * np.abs(r[big]) - c * c)
+    G[big] *= (c / np.abs(r_big))[:, None]
+    r[big] = r_big
+    return r, G
