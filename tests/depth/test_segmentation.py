@@ -1,0 +1,120 @@
+"""Hand segmentation: the nearest blob or a box, walls refused, digits kept, the seen points.
+
+The real frames live beside the repository in ``../shared/data/sr305_hand_depth`` and are never copied
+into it; those tests skip when the folder is absent. Run with ``pytest -s`` to see the measured figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimation.depth import (
+    SR305_INTRINSICS,
+    DepthError,
+    DepthFrameError,
+    backproject,
+    load_depth_sequence,
+    load_intrinsics,
+    segment_hand,
+    visible_points,
+)
+
+SR305 = Path(__file__).parents[2].parent / "shared" / "data" / "sr305_hand_depth"
+OPEN = SR305 / "20210326-230536"
+BENT = SR305 / "20210326-231615"
+needs_sr305 = pytest.mark.skipif(not SR305.is_dir(), reason=f"SR305 depth frames not found at {SR305}")
+INTR = SR305_INTRINSICS
+
+
+def test_nearest_blob_and_box():
+    v, u = np.mgrid[:INTR.height, :INTR.width]
+    near = (u - 200) ** 2 + (v - 240) ** 2 < 60**2
+    far = (u - 480) ** 2 + (v - 240) ** 2 < 35**2  # 6 cm in radius at 0.8 m, as wide as a palm
+    depth = np.zeros((INTR.height, INTR.width), np.uint16)
+    depth[far] = round(0.8 / INTR.depth_scale)
+    depth[near] = round(0.5 / INTR.depth_scale)
+    seg = segment_hand(depth, INTR, cut_forearm=False)
+    assert (seg.mask == near).all()
+    pts = backproject(depth, INTR, mask=far)
+    box = np.array([pts.min(axis=0) - 0.01, pts.max(axis=0) + 0.01])
+    seg = segment_hand(depth, INTR, box=box, cut_forearm=False)
+    assert (seg.mask == far).all()
+    with pytest.raises(DepthFrameError, match="outside the box") as info:
+        segment_hand(depth, INTR, box=[[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
+    assert info.value.reason == "outside-box"
+
+
+def test_a_wall_is_not_a_hand(hand):
+    """A blob far wider than a palm about its palm-wide places (a wall, the body) is no hand, whether it fills the
+    image or not; a hand in front of the same wall is found."""
+    from estimation.rig import place_before_camera, render_depth
+
+    wall = np.full((INTR.height, INTR.width), round(3.0 / INTR.depth_scale), np.uint16)
+    for depth in (wall, np.where(np.pad(np.ones((280, 440), bool), ((100, 100), (100, 100))), wall // 3, 0)):
+        with pytest.raises(DepthFrameError, match="wall or the body") as info:
+            segment_hand(depth, INTR)
+        assert info.value.reason == "no-hand"
+    q = place_before_camera(hand, [hand.neutral()])[0]
+    rendered = render_depth(hand, q, INTR)
+    seg = segment_hand(np.where(rendered > 0, rendered, round(0.9 / INTR.depth_scale)).astype(np.uint16), INTR)
+    assert (seg.mask & (rendered > 0)).sum() > 0.9 * (rendered > 0).sum() and not seg.mask[rendered == 0].any()
+
+
+def test_segmentation_keeps_a_finger_curled_toward_the_camera(hand):
+    """A digit curled toward the camera is cut off from the palm by its own depth jump; it stays in the hand."""
+    from estimation.rig import place_before_camera, render_depth
+
+    curl = {f"middle_{j}_flexion": 1.0 for j in ("mcp", "pip", "dip")}
+    q = place_before_camera(hand, hand.configuration(joints=curl))[0]
+    depth = render_depth(hand, q, INTR)
+    seg = segment_hand(depth, INTR)
+    z = depth * INTR.depth_scale
+    palm_z = seg.palm_centre[2]
+    finger = (z > 0) & (z < palm_z - 0.04)  # the curled finger: 4 cm and more in front of the palm
+    assert finger.sum() > 100
+    assert seg.mask[finger].mean() > 0.99
+    assert seg.mask.sum() > 0.95 * np.count_nonzero(depth)
+
+
+def test_visible_points_are_the_hands_pixels(hand):
+    import dataclasses
+
+    from estimation.rig import place_before_camera, render_depth
+
+    depth = render_depth(hand, place_before_camera(hand, hand.neutral()[None])[0], INTR)
+    seg = segment_hand(depth, INTR)
+    points = visible_points(seg, INTR)
+    np.testing.assert_array_equal(points, backproject(depth, INTR, mask=seg.mask))
+    assert len(points) > 1000
+    some = visible_points(seg, INTR, max_points=500)
+    assert 250 < len(some) <= 500 and np.isin(some[:, 0], points[:, 0]).all()  # evenly taken of the same points
+    with pytest.raises(DepthError, match="no depth image"):
+        visible_points(dataclasses.replace(seg, depth=None), INTR)
+
+
+def test_segmentation_keeps_fingers_side_by_side(hand):
+    """Four half-curled fingers side by side are as wide as a forearm, but end within reach of the palm: they are
+    not cut off as one (the fold-turn frame that showed it: 38% of the hand's pixels, all four fingers, were)."""
+    from estimation.rig import place_before_camera, render_depth
+    from handkin.sequences import make_sequence
+
+    q = place_before_camera(hand, make_sequence("fold-turn", hand)[::4][:14], roll_step=4.0)[13]
+    depth = render_depth(hand, q, INTR)
+    seg = segment_hand(depth, INTR)
+    assert seg.forearm_direction is None
+    assert seg.mask.sum() > 0.99 * np.count_nonzero(depth)
+
+
+@needs_sr305
+def test_real_segmentation_finds_a_hand_in_every_frame():
+    intr = load_intrinsics(SR305 / "readme.txt")
+    for folder in (OPEN, BENT):
+        for image, seg in load_depth_sequence(folder, intr, with_segmentation=True):
+            assert image is not None
+            area = np.sum((backproject(seg.mask.astype(np.uint16) * 4000, intr, mask=seg.mask)[:, 2] / 476.0) ** 2)
+            assert 0.004 < area < 0.03  # m^2: a hand seen from the front, not the body or a finger
+            assert 0.035 < seg.palm_radius < 0.06
+            extent = np.ptp(image.points, axis=0)
+            assert extent[:2].max() < 0.25
