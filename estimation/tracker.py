@@ -72,6 +72,10 @@ def _flag_value(flags) -> int:
     return sum(FLAG_BITS[f] for f in flags if f in FLAG_BITS)
 
 
+def _add(clock: dict, stage: str, seconds: float) -> None:
+    clock[stage] = clock.get(stage, 0.0) + seconds
+
+
 @dataclass(frozen=True)
 class Observation:
     """One frame as the tracker sees it.
@@ -87,12 +91,15 @@ class Observation:
         What the source's hooks need besides (a depth frame's :class:`estimation.depth.HandSegmentation`).
     name : str, optional
         Where the frame came from (a file), for messages.
+    timings : dict of str to float, optional
+        Seconds the source spent making it, by stage (a depth frame's segmentation, voxels, view).
     """
 
     image: VoxelImage | None
     view: object | None = None
     data: object | None = None
     name: str | None = None
+    timings: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -119,6 +126,10 @@ class TrackedFrame:
         :func:`explained_fraction` of the frame's voxels (0 without a hand).
     extras : dict of str to array
         The source's per-frame diagnostics (:meth:`FrameHooks.extras`).
+    timings : dict of str to float
+        Seconds by stage: the observation's own (:attr:`Observation.timings`), then ``fit`` (fits from the
+        previous pose), ``detect`` (finding the hand afresh), ``refine``, ``score`` (loss tests) and
+        ``diagnostics`` (explained fraction and extras); ``seconds`` is the tracker's part of them.
     """
 
     index: int
@@ -134,6 +145,7 @@ class TrackedFrame:
     converged: bool
     explained: float
     extras: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
 
     @property
     def flag_bits(self) -> int:
@@ -423,39 +435,51 @@ class Tracker:
             return self.hand.clip_to_limits(self.hand.integrate(q_prev, self.hand.difference(history[-2], q_prev)))
         return q_prev
 
-    def _fit(self, obs, start, prior, scale: float, estimate: bool) -> tuple[FitResult, float]:
+    def _fit(self, obs, start, prior, scale: float, estimate: bool, clock: dict, stage: str = "fit"
+             ) -> tuple[FitResult, float]:
+        t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             fit = self.ecm.fit(obs.image, start, q_prior=prior, scale=scale, estimate_scale=estimate,
                                view=obs.view)
-        return fit, (-np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs))
+        t1 = time.perf_counter()
+        score = -np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs)
+        _add(clock, stage, t1 - t0)
+        _add(clock, "score", time.perf_counter() - t1)
+        return fit, score
 
-    def _detected_fit(self, obs, previous, scale: float, estimate: bool, start=None):
+    def _detected_fit(self, obs, previous, scale: float, estimate: bool, clock: dict, start=None):
         """The fit of a frame found afresh (or from ``start``), refined by the hooks; and its start."""
         if start is None:
+            t0 = time.perf_counter()
             start = self.hooks.detect(self.hand, self.ecm, obs, previous, scale)
-        fit, score = self._fit(obs, start, start, scale, estimate)
+            _add(clock, "detect", time.perf_counter() - t0)
+        fit, score = self._fit(obs, start, start, scale, estimate, clock, "detect")
         if not fit.failed:
+            t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 fit = self.hooks.refine(self.hand, self.ecm, obs, fit)
+            t1 = time.perf_counter()
             score = -np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs)
+            _add(clock, "refine", t1 - t0)
+            _add(clock, "score", time.perf_counter() - t1)
         return fit, score, start
 
     def _frame(self, k: int, obs, start, previous, scale: float, *, estimate: bool, detect: bool,
-               seconds: float = 0.0) -> dict:
+               clock: dict | None = None) -> dict:
         """Fit one frame (found afresh if ``detect``, from ``start`` if given); a record of what the pose file
         keeps of it."""
-        t0 = time.perf_counter()
+        clock = {} if clock is None else dict(clock)
         redetected = False
         found = detect and start is None  # the start is the hooks' own detection
         if detect:
-            fit, score, start = self._detected_fit(obs, previous, scale, estimate, start)
+            fit, score, start = self._detected_fit(obs, previous, scale, estimate, clock, start)
         else:
-            fit, score = self._fit(obs, start, previous, scale, estimate)
+            fit, score = self._fit(obs, start, previous, scale, estimate, clock)
         if not found and self.redetect != "never" and (fit.failed or self.hooks.lost(score)):
             again, again_score, _ = self._detected_fit(obs, previous if previous is not None else start, scale,
-                                                       estimate)
+                                                       estimate, clock)
             log.info("frame %d: the fit from the previous pose was lost (score %.3g); re-detected: %.3g", k,
                      score, again_score)
             if not again.failed and again_score > score:
@@ -473,11 +497,14 @@ class Tracker:
         elif self.hooks.lost(score):
             flags.add("poor-fit")
             log.warning("frame %d: the fit is lost (score %.3g)", k, score)
+        t0 = time.perf_counter()
+        explained = explained_fraction(self.hand, q, obs.image, scale=scale_out)
+        extras = self.hooks.extras(self.hand, q, obs)
+        _add(clock, "diagnostics", time.perf_counter() - t0)
         return {"index": k, "q": q, "scale": scale_out,
                 "ll": fit.log_likelihood[-1] if len(fit.log_likelihood) else np.nan, "iterations": fit.n_iter,
-                "residual": residual, "flags": flags, "converged": fit.converged,
-                "explained": explained_fraction(self.hand, q, obs.image, scale=scale_out),
-                "extras": self.hooks.extras(self.hand, q, obs), "seconds": seconds + time.perf_counter() - t0}
+                "residual": residual, "flags": flags, "converged": fit.converged, "explained": explained,
+                "extras": extras, "clock": clock, "source_timings": obs.timings}
 
     def _no_hand(self, k: int, q_prev, scale: float) -> dict:
         """The record of a frame without a hand: the previous pose (filled in later for frames before the first
@@ -485,7 +512,7 @@ class Tracker:
         residual = 0.0 if q_prev is None else float(np.abs(self.ecm.constraints(self.hand.to_maximal(q_prev))).max())
         return {"index": k, "q": q_prev, "scale": scale, "ll": np.nan, "iterations": 0, "residual": residual,
                 "flags": {"kept-previous", "no-hand"}, "converged": False, "explained": 0.0,
-                "extras": self.hooks.no_extras(self.hand), "seconds": 0.0}
+                "extras": self.hooks.no_extras(self.hand), "clock": {}, "source_timings": {}}
 
     def _settle_size(self, held: list[tuple[dict, Observation]]) -> float:
         """The track's size from the held frames' per-frame estimates; those frames fitted again at it."""
@@ -502,7 +529,7 @@ class Tracker:
                 continue
             prior = previous if previous is not None else first_pass["q"]
             record = self._frame(first_pass["index"], obs, first_pass["q"], prior, scale, estimate=False,
-                                 detect=False, seconds=first_pass["seconds"])
+                                 detect=False, clock=first_pass["clock"])
             record["flags"] |= first_pass["flags"] & {"re-detected"}
             held[i] = (record, obs)
             previous = record["q"]
@@ -521,9 +548,10 @@ class Tracker:
         ll = r["ll"]
         return TrackedFrame(index=r["index"], q=q, positions=mu, rotations=R, scale=scale,
                             log_likelihood=float(ll) if np.isfinite(ll) else 0.0, iterations=int(r["iterations"]),
-                            constraint_residual=float(r["residual"]), seconds=float(r["seconds"]),
+                            constraint_residual=float(r["residual"]), seconds=float(sum(r["clock"].values())),
                             flags=frozenset(r["flags"]), converged=bool(r["converged"]),
-                            explained=float(np.nan_to_num(r["explained"])), extras=dict(r["extras"]))
+                            explained=float(np.nan_to_num(r["explained"])), extras=dict(r["extras"]),
+                            timings={**r["source_timings"], **r["clock"]})
 
     def pose_track(self, frames: list[TrackedFrame]) -> PoseTrack:
         """The :class:`~handkin.io.PoseTrack` of streamed frames (what :meth:`track` returns)."""

@@ -14,11 +14,14 @@ Submodules, in the order the data flows:
 - :mod:`~estimation.depth.segmentation`: the hand's pixels (nearest blob or box, palm, wrist cut), its seen points.
 - :mod:`~estimation.depth.voxels`: the hand as a voxel image with its unseen back filled; a folder as voxel images.
 - :mod:`~estimation.depth.view`: :class:`DepthView`, the camera's free space, silhouette and point terms in a fit.
+- :mod:`~estimation.depth.frames`: depth images, from a folder or as they come, as the tracker's observations.
 - :mod:`~estimation.depth.surface`: the points' distance to the model's solids, the points backing each segment.
 - :mod:`~estimation.depth.silhouette`: the model's image against the hand's pixels (IoU).
 - :mod:`~estimation.depth.bends`: how far each finger's seen surface bends at the PIP, against the model's.
 - :mod:`~estimation.depth.detection`: the depth estimator, start poses without ground truth, the digit search.
-- :mod:`~estimation.depth.tracking`: tracking a folder of depth images; fitting the hand's finger lengths.
+- :mod:`~estimation.depth.tracking`: :class:`DepthHooks`, the depth camera's part in the one tracking loop
+  (:class:`estimation.tracker.Tracker`); tracking a folder or a stream of depth images; the fingers' length.
+- :mod:`~estimation.depth.realsense`: Intel RealSense cameras and ``.bag`` recordings as a source (optional).
 
 Ground truth for all this comes from rendered frames (:func:`estimation.render.render_depth`,
 ``bench/bench_depth.py``), the real SR305 frames give plausibility checks (``examples/track_real_depth.py``); the
@@ -38,8 +41,10 @@ from .detection import (
     search_digits,
 )
 from .exceptions import DepthError, DepthFrameError, IntrinsicsError
+from .frames import depth_observation, depth_observations, folder_observations
 from .images import backproject, list_depth_images, read_depth_image
 from .intrinsics import SR305_INTRINSICS, Intrinsics, load_intrinsics, save_intrinsics
+from .realsense import RealSenseSource, realsense_frames
 from .segmentation import VIEW_POINTS, HandSegmentation, segment_hand, visible_points
 from .silhouette import SilhouetteAgreement, model_silhouette, silhouette_agreement
 from .surface import MIN_SUPPORT, SUPPORT_TOLERANCE, nearest_surface, segment_support, surface_distance, unseen_segments
@@ -48,7 +53,9 @@ from .tracking import (
     FINGER_LENGTH_FACTORS,
     REDETECT_DISTANCE,
     SURFACE_REFINE,
+    DepthHooks,
     fit_finger_lengths,
+    stream_depth,
     track_depth_sequence,
 )
 from .view import POINT_WEIGHT, DepthView
@@ -72,16 +79,21 @@ __all__ = [
     "WRIST_WEIGHT",
     "DepthError",
     "DepthFrameError",
+    "DepthHooks",
     "DepthView",
     "HandSegmentation",
     "Intrinsics",
     "IntrinsicsError",
+    "RealSenseSource",
     "SilhouetteAgreement",
     "backproject",
     "chord_thickness",
     "depth_ecm",
+    "depth_observation",
+    "depth_observations",
     "depth_to_voxels",
     "fit_finger_lengths",
+    "folder_observations",
     "initial_pose_from_depth",
     "list_depth_images",
     "load_depth_sequence",
@@ -92,11 +104,13 @@ __all__ = [
     "palm_faces_camera",
     "palm_roll",
     "read_depth_image",
+    "realsense_frames",
     "save_intrinsics",
     "search_digits",
     "segment_hand",
     "segment_support",
     "silhouette_agreement",
+    "stream_depth",
     "surface_bends",
     "surface_distance",
     "track_depth_sequence",

@@ -1,9 +1,14 @@
-"""Tracking a folder of depth images, and fitting the hand's finger lengths to one.
+"""Tracking depth images, and fitting the hand's finger lengths to them.
 
-:func:`track_depth_sequence` tracks a folder of depth images: per frame a re-detection (fresh candidates
-against the previous pose), the fit, and :func:`~estimation.depth.search_digits`, which re-fits each finger
-straight and curled. :func:`fit_finger_lengths` scores tracks of the folder made with longer and shorter
-fingers by the model's image against the hand's pixels.
+A depth camera's frames go through the one tracking loop, :class:`estimation.tracker.Tracker`, with the hooks of
+this source, :class:`DepthHooks`: a lost hand is found again by :func:`~estimation.depth.initial_pose_from_depth`
+(fresh candidates against the previous pose), a fit is scored by how far the seen surface lies from the model,
+a found hand is refined by :func:`~estimation.depth.search_digits` (each finger re-fitted straight and curled) and,
+palm toward the camera, one last fit holding the seen surface on the model's, and each frame keeps the pixels
+that back each segment (:func:`~estimation.depth.segment_support`). :func:`track_depth_sequence` tracks a
+folder, :func:`stream_depth` any iterable of depth images (a live camera), yielding each pose as it is fitted.
+:func:`fit_finger_lengths` scores tracks made with longer and shorter fingers by the model's image against the
+hand's pixels.
 """
 
 from __future__ import annotations
@@ -11,8 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-import time
-import warnings
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -20,101 +24,213 @@ from handkin.dimensions import FINGERS, HandDimensions
 from handkin.io import PoseTrack
 from handkin.model import HandModel
 
+from ..tracker import FLAG_BITS, FrameHooks, Observation, TrackedFrame, Tracker
 from .detection import depth_ecm, initial_pose_from_depth, palm_faces_camera, search_digits
 from .exceptions import DepthError
+from .frames import depth_observations, folder_observations
 from .intrinsics import Intrinsics, load_intrinsics
 from .segmentation import VIEW_POINTS, visible_points
 from .silhouette import silhouette_agreement
 from .surface import _surface_error, segment_support
-from .view import POINT_WEIGHT, DepthView
-from .voxels import DEFAULT_FILL_BACK, DEFAULT_VOXEL_SIZE, load_depth_sequence
+from .view import POINT_WEIGHT
+from .voxels import DEFAULT_FILL_BACK, DEFAULT_VOXEL_SIZE
 
 __all__ = [
     "DEPTH_FLAG_BITS",
     "FINGER_LENGTH_FACTORS",
     "REDETECT_DISTANCE",
     "SURFACE_REFINE",
+    "DepthHooks",
     "fit_finger_lengths",
+    "stream_depth",
     "track_depth_sequence",
 ]
 
 log = logging.getLogger(__name__)
 
 
-#: Flag bits this module adds to a tracking result's ``flags`` (beside :data:`estimation.tracker.FLAG_BITS`).
-DEPTH_FLAG_BITS = {"no-hand": 32}
-#: :func:`track_depth_sequence` ``redetect="on-failure"``: a fit from the previous pose whose visible points lie
-#: further than this from the model's surface on average (metres) is re-detected. Good fits measure 1.4-3.6 mm
+#: The flag a frame without a usable hand gets (one of :data:`estimation.tracker.FLAG_BITS`, kept here by name).
+DEPTH_FLAG_BITS = {"no-hand": FLAG_BITS["no-hand"]}
+#: :class:`DepthHooks`: a fit whose visible points lie further than this from the model's surface on average
+#: (metres) has lost the hand (with ``redetect="on-failure"``, it is re-detected). Good fits measure 1.4-3.6 mm
 #: (rendered frames and the SR305 set).
 REDETECT_DISTANCE = 0.004
-#: :func:`track_depth_sequence` ``surface_refine``: the weight of :class:`~estimation.depth.DepthView`'s
-#: data-to-model term in one last fit of each frame whose palm faces the camera (the side whose shape the model's
+#: :class:`DepthHooks` ``surface_refine``: the weight of :class:`~estimation.depth.DepthView`'s data-to-model
+#: term in one last fit of each found frame whose palm faces the camera (the side whose shape the model's
 #: cylinders follow; the rendered hand's domed back and the curled fingers hidden behind it are where the term
 #: hurts).
 SURFACE_REFINE = 1.0
+
+
+class DepthHooks(FrameHooks):
+    """What tracking depth images needs (:class:`estimation.tracker.FrameHooks`).
+
+    Parameters
+    ----------
+    intrinsics : Intrinsics
+    digit_search : bool
+        Refine each found hand by re-fitting every finger straight and curled (:func:`search_digits`).
+    surface_refine : float
+        Weight of the seen-surface term in one last fit of a found hand whose palm faces the camera; 0: none.
+    redetect_distance : float, metres
+        The loss test: the seen points' mean distance from the model's surface.
+    """
+
+    #: Frames of a depth folder may be far apart (the SR305 set: the hand moves up to 9 cm a frame).
+    redetect = "always"
+    #: Re-detection starts far from the previous pose by design.
+    quiet_flags = frozenset({"far-from-initial"})
+
+    def __init__(self, intrinsics: Intrinsics, *, digit_search: bool = True, surface_refine: float = SURFACE_REFINE,
+                 redetect_distance: float = REDETECT_DISTANCE):
+        if not (math.isfinite(surface_refine) and surface_refine >= 0):
+            raise ValueError(f"surface_refine must be finite and >= 0, got {surface_refine!r}")
+        if not (math.isfinite(redetect_distance) and redetect_distance > 0):
+            raise ValueError(f"redetect_distance must be positive finite metres, got {redetect_distance!r}")
+        self.intrinsics = intrinsics
+        self.digit_search = bool(digit_search)
+        self.surface_refine = float(surface_refine)
+        self.redetect_distance = float(redetect_distance)
+
+    def estimator(self, hand):
+        return depth_ecm(hand)
+
+    def detect(self, hand, ecm, obs, previous, scale):
+        starts = []
+        if previous is not None:  # the previous pose, and moved onto these voxels, compete with fresh candidates
+            moved = previous.copy()
+            mu, _ = hand.segment_frames(moved)
+            moved[:3] += obs.image.points.mean(axis=0) - mu.mean(axis=0)
+            starts = [previous, moved]
+        return initial_pose_from_depth(hand, obs.image, obs.data, starts=starts, view=obs.view)
+
+    def score(self, hand, q, scale, obs):
+        return -_surface_error(hand, q, obs.data, self.intrinsics)
+
+    def lost(self, score):
+        return -score > self.redetect_distance
+
+    def refine(self, hand, ecm, obs, fit):
+        if self.digit_search:
+            fit = search_digits(hand, obs.image, fit, ecm, view=obs.view)
+        view = obs.view
+        if view is not None and self.surface_refine > 0 and not fit.failed and palm_faces_camera(hand, fit.q):
+            points = view.points if view.points is not None else visible_points(obs.data, self.intrinsics,
+                                                                                VIEW_POINTS)
+            refined = ecm.fit(obs.image, fit.q, q_prior=fit.q, view=view.with_points(points, self.surface_refine))
+            if not refined.failed:
+                fit = refined
+        return fit
+
+    def extras(self, hand, q, obs):
+        return {"support": segment_support(hand, q, visible_points(obs.data, self.intrinsics))}
+
+    def no_extras(self, hand):
+        return {"support": np.zeros(len(hand.segment_names), int)}
+
+
+def _tracker(hand, intrinsics, ecm, redetect, digit_search, surface_refine, redetect_distance) -> Tracker:
+    if redetect not in ("always", "on-failure"):
+        raise ValueError(f"redetect must be 'always' or 'on-failure', got {redetect!r}")
+    hooks = DepthHooks(intrinsics, digit_search=digit_search, surface_refine=surface_refine,
+                       redetect_distance=redetect_distance)
+    return Tracker(hand, ecm, hooks=hooks, redetect=redetect)
+
+
+def _check_start(q0) -> None:
+    if isinstance(q0, str) and q0 != "auto":
+        raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
+
+
+def stream_depth(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | str | os.PathLike, *,
+                 hand: HandModel | None = None, q0="auto", ecm=None, redetect: str = "on-failure",
+                 digit_search: bool = True, surface_refine: float = SURFACE_REFINE,
+                 redetect_distance: float = REDETECT_DISTANCE, names=None, progress=None,
+                 **options) -> Iterator[TrackedFrame]:
+    """Track depth images as they come, a live camera's one at a time, yielding each frame's pose as soon as it is
+    fitted (:meth:`estimation.tracker.Tracker.stream`): the loop :func:`track_depth_sequence` runs on a folder.
+
+    Parameters
+    ----------
+    depth_images : iterable of (H, W) array
+        In the camera's depth units.
+    intrinsics : Intrinsics or path-like
+    redetect : {"on-failure", "always"}
+        Video's default, "on-failure"; see :func:`track_depth_sequence`.
+    names : iterable of str, optional
+        Labels of the frames in messages.
+    options :
+        ``voxel_size``, ``box``, ``fill_back``, ``fill``, ``free_space``, ``point_weight`` of
+        :func:`~estimation.depth.depth_observation`.
+    Other parameters as :func:`track_depth_sequence`.
+    """
+    _check_start(q0)
+    if not isinstance(intrinsics, Intrinsics):
+        intrinsics = load_intrinsics(intrinsics)
+    tracker = _tracker(hand or HandModel(), intrinsics, ecm, redetect, digit_search, surface_refine,
+                       redetect_distance)
+    yield from tracker.stream(depth_observations(depth_images, intrinsics, names=names, **options), q0,
+                              progress=progress)
 
 
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
                          voxel_size: float = DEFAULT_VOXEL_SIZE, box=None, hand: HandModel | None = None,
                          fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
                          free_space: bool = True, digit_search: bool = True, redetect: str = "always",
-                         redetect_distance: float = REDETECT_DISTANCE,
-                         point_weight: float = POINT_WEIGHT,
-                         surface_refine: float = SURFACE_REFINE) -> tuple[PoseTrack, list, list[set[str]]]:
+                         redetect_distance: float = REDETECT_DISTANCE, point_weight: float = POINT_WEIGHT,
+                         surface_refine: float = SURFACE_REFINE, observations: list[Observation] | None = None
+                         ) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
     Parameters
     ----------
     folder : path-like
-        Depth PNGs (see :func:`list_depth_images`).
+        Depth PNGs (see :func:`~estimation.depth.list_depth_images`).
     intrinsics : Intrinsics or path-like
-        Or a file for :func:`load_intrinsics`.
+        Or a file for :func:`~estimation.depth.load_intrinsics`.
     voxel_size : float, metres
     box : (2, 3) float, metres, optional
         Camera-frame box holding the hand; default the nearest blob.
     hand : HandModel, optional
         Default the default right hand.
     fill_back : float, metres
-        Back-side extrusion, see :func:`depth_to_voxels`.
+        Back-side extrusion, see :func:`~estimation.depth.depth_to_voxels`.
     fill : {"chord", "constant"}
-        How thick the extrusion is behind each pixel, see :func:`depth_to_voxels`.
+        How thick the extrusion is behind each pixel.
     q0 : "auto" or (nq,) float
         First frame's start: "auto" = :func:`initial_pose_from_depth`.
     ecm : ECM, optional
         Per-frame estimator (default :func:`depth_ecm`).
     progress : callable, optional
-        Called with the index of each tracked (usable) frame.
+        Called with the index of each frame once it is fitted.
     free_space : bool
-        Fit each frame with its :class:`DepthView` (free space in front of the surface, silhouette; the default,
-        see its figures); False fits the voxels alone.
+        Fit each frame with its :class:`~estimation.depth.DepthView` (free space in front of the surface,
+        silhouette; the default); False fits the voxels alone.
     digit_search : bool
-        After each frame's fit, try every finger straight and curled (:func:`search_digits`).
+        After each found hand's fit, try every finger straight and curled (:func:`search_digits`).
     redetect : {"always", "on-failure"}
-        "always" (default): every frame after the first starts from the best of fresh candidates
-        (:func:`initial_pose_from_depth`) and the previous pose, which frames far apart need (the SR305 set is
-        20 raw frames apart, the hand moving up to 9 cm a frame). "on-failure", for video: a frame is fitted from
-        the previous pose alone and kept if the fit is good (its visible points on average within
-        ``redetect_distance`` of the model's surface); only the others are re-detected and digit-searched. On
-        consecutive frames it is about eight times faster and nearly as accurate ("always" gives every
-        palm-facing frame the last fit against the surface points, ``surface_refine``, "on-failure" only the
-        frames it re-detects); on frames far apart, such as the SR305 set's, the roll lags.
+        "always" (default): every frame after the first starts from the best of fresh candidates and the previous
+        pose, which frames far apart need (the SR305 set is 20 raw frames apart). "on-failure", for video: a frame
+        is fitted from the previous pose and re-detected only when that fit fails or is lost (its visible points
+        on average further than ``redetect_distance`` from the model's surface), the better of the two kept.
     redetect_distance : float, metres
-        The "on-failure" test.
+        The loss test.
     point_weight : float
-        Weight of the view's data-to-model term (:meth:`DepthView.point_residuals`) in every fit; 0 leaves the
-        view its free space and silhouette only.
+        Weight of the view's data-to-model term in every fit; 0 leaves the view its free space and silhouette.
     surface_refine : float
-        Weight of that term in one last fit of each re-detected frame whose palm faces the camera
-        (:func:`palm_faces_camera`), from the frame's pose; 0 = no such fit. See :data:`SURFACE_REFINE`. (With
-        ``redetect="on-failure"``, the frames kept from the previous pose are not refined: that path stays fast.)
+        Weight of that term in one last fit of each found hand whose palm faces the camera; 0 = none.
+    observations : list of Observation, optional
+        The folder's frames already read (:func:`~estimation.depth.folder_observations`): tracked instead of
+        reading the folder again (``voxel_size``, ``box``, ``fill_back``, ``fill``, ``free_space`` and
+        ``point_weight`` were theirs).
 
     Returns
     -------
     track : PoseTrack
         One pose per depth image, camera frame. A frame without a usable hand keeps the previous pose (the
-        next one at the start) and has ``flags`` bits ``kept-previous`` (16) and ``no-hand`` (32,
-        :data:`DEPTH_FLAG_BITS`). ``extras["support"]`` (T, 16) int: per frame and segment, how many of the
-        hand's pixels back the fit there (:func:`segment_support`; 0 in frames without a hand).
+        next one at the start) and has ``flags`` bits ``kept-previous`` (16) and ``no-hand`` (32).
+        ``extras["support"]`` (T, 16) int: per frame and segment, how many of the hand's pixels back the fit there
+        (:func:`segment_support`; 0 in frames without a hand); ``extras["explained"]`` (T,).
     images : list of VoxelImage or None
         The voxel images (None for unusable frames).
     flags : list of set of str
@@ -125,111 +241,29 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     DepthError
         No usable frame at all, a missing folder, a bad image; IntrinsicsError for a bad intrinsics file.
     """
-    from ..tracker import FLAG_BITS
-
-    hand = hand or HandModel()
+    _check_start(q0)
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
-    pairs = load_depth_sequence(folder, intrinsics, voxel_size, box=box, fill_back=fill_back, fill=fill,
-                                with_segmentation=True)
-    images = [image for image, _ in pairs]
-    good = [k for k, image in enumerate(images) if image is not None]
-    if not good:
-        raise DepthError(f"{folder}: no frame holds a usable hand ({len(images)} depth images)")
-    if isinstance(q0, str) and q0 != "auto":
-        raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
-    if redetect not in ("always", "on-failure"):
-        raise ValueError(f"redetect must be 'always' or 'on-failure', got {redetect!r}")
-    if not (math.isfinite(surface_refine) and surface_refine >= 0):
-        raise ValueError(f"surface_refine must be finite and >= 0, got {surface_refine!r}")
-    if not (math.isfinite(redetect_distance) and redetect_distance > 0):
-        raise ValueError(f"redetect_distance must be positive finite metres, got {redetect_distance!r}")
-    from ..ecm import ConvergenceWarning
+    tracker = _tracker(hand or HandModel(), intrinsics, ecm, redetect, digit_search, surface_refine,
+                       redetect_distance)
+    if observations is None:
+        observations = folder_observations(folder, intrinsics, voxel_size=voxel_size, box=box, fill_back=fill_back,
+                                           fill=fill, free_space=free_space, point_weight=point_weight)
+    seen: list[Observation] = []
 
-    ecm = ecm or depth_ecm(hand)
-    qs, ll, iters, resid, secs, bits, conv = [], [], [], [], [], [], []
-    for n, k in enumerate(good):
-        t0 = time.perf_counter()
-        image, seg = pairs[k]
-        view = DepthView.from_segmentation(seg, intrinsics, point_weight=point_weight) if free_space else None
-        fit = None
-        if qs and redetect == "on-failure":  # video: the fit from the previous pose, kept unless it fails
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", ConvergenceWarning)
-                fit = ecm.fit(image, qs[-1], q_prior=qs[-1], view=view)
-            distance = _surface_error(hand, fit.q, seg, intrinsics)
-            if fit.failed or distance > redetect_distance:
-                log.info("frame %d: the fit from the previous pose is %.1f mm off the surface; re-detecting", k,
-                         1e3 * distance)
-                fit = None
-        if fit is None:
-            if n == 0 and not isinstance(q0, str):
-                start = hand.validate(q0)
-            else:
-                # Re-detection: the previous pose, and moved onto these voxels, compete with fresh candidates; the
-                # frames of a real capture can be far apart (the SR305 set moves the hand up to 9 cm a frame).
-                starts = []
-                if qs:
-                    moved = qs[-1].copy()
-                    mu, _ = hand.segment_frames(moved)
-                    moved[:3] += image.points.mean(axis=0) - mu.mean(axis=0)
-                    starts = [qs[-1], moved]
-                start = initial_pose_from_depth(hand, image, seg, starts=starts, view=view)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", ConvergenceWarning)
-                fit = ecm.fit(image, start, q_prior=start, view=view)
-                if digit_search and not fit.failed:
-                    fit = search_digits(hand, image, fit, ecm, view=view)
-                if view is not None and surface_refine > 0 and not fit.failed and palm_faces_camera(hand, fit.q):
-                    points = view.points if view.points is not None else visible_points(seg, intrinsics, VIEW_POINTS)
-                    fine = view.with_points(points, surface_refine)
-                    refined = ecm.fit(image, fit.q, q_prior=fit.q, view=fine)
-                    if not refined.failed:
-                        fit = refined
-        f = set(fit.flags) - {"far-from-initial"}
-        q = fit.q
-        if fit.failed:
-            f.add("kept-previous")
-            q = qs[-1] if qs else start
-            log.warning("frame %d: fit failed (%s); keeping the previous pose", k, ", ".join(sorted(fit.flags)))
-        qs.append(q)
-        ll.append(fit.log_likelihood[-1] if len(fit.log_likelihood) else 0.0)
-        iters.append(fit.n_iter)
-        resid.append(fit.constraint_residual)
-        bits.append(sum(FLAG_BITS[name] for name in f if name in FLAG_BITS))
-        conv.append(fit.converged)
-        secs.append(time.perf_counter() - t0)
-        if progress is not None:
-            progress(n)
-    frames = [hand.segment_frames(q) for q in qs]
-    support = np.array([segment_support(hand, q, visible_points(pairs[k][1], intrinsics)) for q, k in zip(qs, good,
-                                                                                                        strict=True)])
-    track = PoseTrack(
-        q=np.array(qs), joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
-        positions=np.array([p for p, _ in frames]), rotations=np.array([r for _, r in frames]),
-        log_likelihood=np.nan_to_num(np.array(ll, float)), iterations=np.array(iters, int),
-        constraint_residual=np.array(resid, float), seconds=np.array(secs), flags=np.array(bits, int),
-        converged=np.array(conv, bool))
-    index = np.searchsorted(good, np.arange(len(images)), side="right") - 1  # the previous usable frame
-    index = np.maximum(index, 0)
-    missing = np.array([image is None for image in images])
-    bits = track.flags[index] if track.flags is not None else np.zeros(len(images), int)
-    bits = np.where(missing, FLAG_BITS["kept-previous"] | DEPTH_FLAG_BITS["no-hand"], bits)
-    names = {**FLAG_BITS, **DEPTH_FLAG_BITS}
-    flags = [{name for name, bit in names.items() if b & bit} for b in bits]
+    def remember(frames):
+        for obs in frames:
+            seen.append(obs)
+            yield obs
 
-    def per_frame(values):
-        return None if values is None else np.asarray(values)[index]
-
-    full = PoseTrack(
-        q=track.q[index], joint_names=track.joint_names, segment_names=track.segment_names,
-        positions=track.positions[index], rotations=track.rotations[index],
-        log_likelihood=per_frame(track.log_likelihood), iterations=per_frame(track.iterations),
-        constraint_residual=per_frame(track.constraint_residual), seconds=per_frame(track.seconds),
-        flags=bits.astype(int), converged=np.where(missing, False, per_frame(track.converged)),
-        extras={"support": np.where(missing[:, None], 0, support[index])},
-    )
-    return full, images, flags
+    try:
+        track = tracker.track(remember(observations), q0, progress=progress)
+    except ValueError as exc:
+        if "usable hand" not in str(exc):
+            raise
+        raise DepthError(f"{folder}: no frame holds a usable hand ({len(seen)} depth images)") from None
+    flags = [{name for name, bit in FLAG_BITS.items() if b & bit} for b in track.flags]
+    return track, [obs.image for obs in seen], flags
 
 
 #: :func:`fit_finger_lengths`: the factors tried on the four fingers' phalanges, against the adult hand's.
@@ -242,7 +276,7 @@ def fit_finger_lengths(folder: str | os.PathLike, intrinsics: Intrinsics | str |
     """How long this hand's fingers are against the model's: the factor on the four fingers' phalanges whose fits
     best cover the hand's pixels.
 
-    The folder is tracked (:func:`track_depth_sequence`, its defaults) once per factor, with
+    The folder is read once and tracked (:func:`track_depth_sequence`, its defaults) once per factor, with
     ``dimensions.with_digit_lengths`` of that factor on every finger, and each track scored by the median over its
     frames of the model's image against the hand's pixels (:func:`silhouette_agreement`'s IoU). A model whose
     fingers are too long hangs past the fingertips; one whose fingers are too short leaves them bare. The points'
@@ -256,7 +290,7 @@ def fit_finger_lengths(folder: str | os.PathLike, intrinsics: Intrinsics | str |
     Parameters
     ----------
     folder : path-like
-        Depth PNGs (see :func:`list_depth_images`).
+        Depth PNGs (see :func:`~estimation.depth.list_depth_images`).
     intrinsics : Intrinsics or path-like
     dimensions : HandDimensions, optional
         The hand whose fingers are scaled (default the adult right hand; its side and size as tracked).
@@ -287,18 +321,19 @@ def fit_finger_lengths(folder: str | os.PathLike, intrinsics: Intrinsics | str |
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
     dimensions = dimensions or HandDimensions.adult()
-    pairs = load_depth_sequence(folder, intrinsics, box=box, fill_back=0.0, with_segmentation=True)
+    observations = list(folder_observations(folder, intrinsics, box=box))
     scores = {}
     for k in factors:
         try:
             hand = HandModel.from_dimensions(dimensions.with_digit_lengths({f: k for f in FINGERS}))
         except DimensionError as exc:
             raise DepthError(str(exc)) from None
-        track, _, _ = track_depth_sequence(folder, intrinsics, hand=hand, box=box)
-        ious = [silhouette_agreement(hand, q, seg, intrinsics).iou
-                for q, (_, seg) in zip(track.q, pairs, strict=True) if seg is not None]
+        track, _, _ = track_depth_sequence(folder, intrinsics, hand=hand, observations=observations)
+        ious = [silhouette_agreement(hand, q, obs.data, intrinsics).iou
+                for q, obs in zip(track.q, observations, strict=True) if obs.data is not None]
         scores[k] = float(np.median(ious))
         log.info("fingers %.3g times as long: median IoU %.3f", k, scores[k])
         if progress is not None:
             progress(k, scores[k])
     return max(scores, key=scores.get), scores
+

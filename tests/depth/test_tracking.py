@@ -118,9 +118,10 @@ def test_video_tracking_redetects_only_on_failure(hand, tmp_path, caplog):
 
     truth = place_before_camera(hand, make_sequence("fold-turn", hand)[20:60:2], roll_step=2.0)
     write_depth_sequence(hand, truth, INTR, tmp_path, noise=0.001)
-    with caplog.at_level(logging.INFO, logger="estimation.depth"):
+    with caplog.at_level(logging.INFO, logger="estimation.tracker"):
         track, _, flags = track_depth_sequence(tmp_path, INTR, hand=hand, redetect="on-failure")
-    redetected = sum("re-detecting" in r.getMessage() for r in caplog.records)
+    redetected = sum("was lost" in r.getMessage() for r in caplog.records)  # re-detection tried
+    assert sum("re-detected" in f for f in flags) <= redetected  # and kept where it fits better
     acc = evaluate_tracks(track, truth_track(hand, truth))
     print(f"\nvideo tracking, fold-turn: {acc.rms_geodesic_deg:.2f} deg geodesic, {acc.rms_distance_mm:.2f} mm, "
           f"{acc.lost_frames} of {len(truth)} lost, {redetected} re-detected")

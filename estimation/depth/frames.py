@@ -1,0 +1,102 @@
+"""Depth images as the tracker's observations, one at a time: from a folder, a live camera or any iterable.
+
+Each depth image is segmented (:func:`~estimation.depth.segment_hand`), turned into voxels with their back side
+filled (:func:`~estimation.depth.depth_to_voxels`) and given its camera's model-to-data terms
+(:class:`~estimation.depth.DepthView`): an :class:`estimation.tracker.Observation` whose ``data`` is the frame's
+:class:`~estimation.depth.HandSegmentation`. A frame without a usable hand becomes an observation without an
+image, which the tracker flags ``no-hand``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+from ..tracker import Observation
+from .exceptions import DepthError, DepthFrameError
+from .images import list_depth_images, read_depth_image
+from .intrinsics import Intrinsics, load_intrinsics
+from .segmentation import segment_hand
+from .view import POINT_WEIGHT, DepthView
+from .voxels import DEFAULT_FILL_BACK, DEFAULT_VOXEL_SIZE, depth_to_voxels
+
+__all__ = ["depth_observation", "depth_observations", "folder_observations"]
+
+log = logging.getLogger(__name__)
+
+
+def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: float = DEFAULT_VOXEL_SIZE,
+                      box=None, fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", free_space: bool = True,
+                      point_weight: float = POINT_WEIGHT, name: str | None = None) -> Observation:
+    """One depth image as an observation.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        In the camera's depth units (``intrinsics.depth_scale`` metres each); 0 = no reading.
+    intrinsics : Intrinsics
+    voxel_size, box, fill_back, fill :
+        As for :func:`~estimation.depth.depth_to_voxels` and :func:`~estimation.depth.segment_hand`.
+    free_space : bool
+        Give the observation its :class:`~estimation.depth.DepthView` (free space, silhouette); False fits the
+        voxels alone.
+    point_weight : float
+        The view's data-to-model term in every fit (0: off).
+    name : str, optional
+        The frame's file, for messages.
+
+    Raises
+    ------
+    DepthError
+        The image does not match the intrinsics (named by ``name``). A frame without a usable hand does not
+        raise: its observation has no image.
+    """
+    t0 = time.perf_counter()
+    timings = {}
+    try:
+        seg = segment_hand(depth, intrinsics, box=box)
+        t1 = time.perf_counter()
+        timings["segmentation"] = t1 - t0
+        image = depth_to_voxels(depth, intrinsics, voxel_size, fill_back=fill_back, segmentation=seg, fill=fill)
+        timings["voxels"] = time.perf_counter() - t1
+    except DepthFrameError as exc:
+        log.warning("%s: frame skipped (%s): %s", name or "depth frame", exc.reason, exc)
+        return Observation(None, name=name, timings={"segmentation": time.perf_counter() - t0})
+    except DepthError as exc:  # not the frame's content but the image against the intrinsics: say which one
+        raise DepthError(f"{name}: {exc}" if name else str(exc)) from None
+    t2 = time.perf_counter()
+    view = DepthView.from_segmentation(seg, intrinsics, point_weight=point_weight) if free_space else None
+    timings["view"] = time.perf_counter() - t2
+    log.debug("%s: %d voxels", name or "depth frame", image.n_points)
+    return Observation(image, view=view, data=seg, name=name, timings=timings)
+
+
+def depth_observations(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | str | os.PathLike, *,
+                       names: Iterable[str] | None = None, **options) -> Iterator[Observation]:
+    """Observations of depth images as they come (a live camera's, one at a time): :func:`depth_observation` of
+    each, with ``options``. ``names`` labels them in messages."""
+    if not isinstance(intrinsics, Intrinsics):
+        intrinsics = load_intrinsics(intrinsics)
+    names = iter(names) if names is not None else None
+    for depth in depth_images:
+        yield depth_observation(depth, intrinsics, name=next(names, None) if names else None, **options)
+
+
+def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,
+                        **options) -> Iterator[Observation]:
+    """Observations of a folder of depth images (:func:`~estimation.depth.list_depth_images`, numeric order),
+    each file read when it is reached.
+
+    Raises
+    ------
+    DepthError
+        The folder is missing or holds no depth image (at once), an image is unreadable or does not match the
+        intrinsics (when it is reached).
+    """
+    paths = list_depth_images(folder)
+    return depth_observations((read_depth_image(p) for p in paths), intrinsics, names=(str(p) for p in paths),
+                              **options)
