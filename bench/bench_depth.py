@@ -9,7 +9,9 @@ with the camera's free space and silhouette (``free_space``). Every ``--step``-t
 (the SR305 data are 20 raw frames apart). The last columns split the segment-frames by their support
 (:func:`estimation.depth.segment_support`, fewer than 20 of the hand's pixels = unseen): how many are unseen,
 their centroids' RMS distance from the truth against the seen ones', and how many of those more than 10 mm off
-are unseen.
+are unseen. Speed is of the whole frame (reading the PNG, segmenting, voxelising, fitting, diagnostics), frames
+streamed one at a time through :func:`estimation.depth.stream_depth` as from a camera, with the time of each stage
+a frame (milliseconds) and the share of frames that re-detected.
 
 Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10] [--views off]``. Prints
 figures; asserts nothing.
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.depth import MIN_SUPPORT, SR305_INTRINSICS, track_depth_sequence
+from estimation.depth import MIN_SUPPORT, SR305_INTRINSICS, list_depth_images, read_depth_image, stream_depth
 from estimation.metrics import evaluate_tracks, wrap_degrees
 from estimation.rig import place_before_camera, write_depth_sequence
 from handkin import HandModel
@@ -42,17 +44,33 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
     model = model or hand
     qs = make_sequence(name, hand)[::step]
     truth = place_before_camera(hand, qs, roll_step=roll_step, palm_toward_camera=palm_toward_camera)
+    reading = []
+
+    def read(paths):
+        for path in paths:
+            t = time.perf_counter()
+            depth = read_depth_image(path)
+            reading.append(time.perf_counter() - t)
+            yield depth
+
     with tempfile.TemporaryDirectory() as tmp:
         write_depth_sequence(hand, truth, SR305_INTRINSICS, tmp, noise=noise)
+        extra = {} if point_weight is None else {"point_weight": point_weight}
+        if surface_refine is not None:
+            extra["surface_refine"] = surface_refine
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            extra = {} if point_weight is None else {"point_weight": point_weight}
-            if surface_refine is not None:
-                extra["surface_refine"] = surface_refine
-            track, _, flags = track_depth_sequence(Path(tmp), SR305_INTRINSICS, hand=model, free_space=free_space,
-                                                    redetect=redetect, **extra)
+            frames = list(stream_depth(read(list_depth_images(Path(tmp))), SR305_INTRINSICS, hand=model,
+                                       free_space=free_space, redetect=redetect, **extra))
         seconds = time.perf_counter() - t0
+    from estimation.tracker import Tracker
+
+    track = Tracker(model).pose_track(frames)
+    flags = [f.flags for f in frames]
+    stages = {"read": 1e3 * float(np.mean(reading))}
+    for name in ("segmentation", "voxels", "view", "fit", "detect", "refine", "score", "diagnostics"):
+        stages[name] = 1e3 * float(np.mean([f.timings.get(name, 0.0) for f in frames]))
     true_track = truth_track(hand, truth)
     acc = evaluate_tracks(track, true_track)
     # the segments the data do not back (segment_support) against the others: how far each is off
@@ -64,6 +82,7 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
     return {"geo": acc.rms_geodesic_deg, "mm": acc.rms_distance_mm, "lost": acc.lost_frames, "frames": len(truth),
             "flex_rms": float(np.sqrt(np.mean(joint_err**2))), "flex_max": float(np.abs(joint_err).max()),
             "s_per_frame": seconds / len(truth), "flagged": sum(bool(f) for f in flags),
+            "redetected": sum("re-detected" in f for f in flags), "stages": stages,
             "unseen": int(unseen.sum()), "unseen_mm": _rms(off[unseen]), "seen_mm": _rms(off[~unseen]),
             "far_unseen": int(np.sum(unseen & (off > 10.0))), "far": int(np.sum(off > 10.0))}
 
@@ -96,8 +115,8 @@ def main() -> None:
     hand = HandModel.adult(scale=args.hand_scale)
     model = hand if args.model_scale is None else HandModel.adult(scale=args.model_scale)
     print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'points':>6s} {'geo deg':>8s} {'mm':>6s} "
-          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'s/frame':>8s}   unseen segments: n, RMS mm (seen), "
-          f"of those >10 mm off")
+          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'frames/s':>8s} {'re-det':>6s}   unseen segments: n, "
+          f"RMS mm (seen), of those >10 mm off")
     for name in args.sequences:
         for palm in (facing == "palm" for facing in args.facings):
             for free_space, redetect, weight in ((v == "on", policy, w) for v in args.views for policy in args.redetect
@@ -108,8 +127,11 @@ def main() -> None:
                 print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} {redetect:10s} "
                       f"{shown:>6s} "
                       f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
-                      f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {r['s_per_frame']:8.2f}   "
+                      f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {1.0 / r['s_per_frame']:8.1f} "
+                      f"{r['redetected'] / r['frames']:6.0%}   "
                       f"{r['unseen']:3d}, {r['unseen_mm']:5.1f} ({r['seen_mm']:4.1f}), {r['far_unseen']} of {r['far']}",
+                      flush=True)
+                print("    ms a frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stages"].items() if v > 0.05),
                       flush=True)
 
 

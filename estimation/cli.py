@@ -428,9 +428,13 @@ def _track_depth(args, hand) -> int:
     if not args.quiet:
         no_hand = [k for k, f in enumerate(flags) if "no-hand" in f]
         failed = [k for k, f in enumerate(flags) if "kept-previous" in f and "no-hand" not in f]
-        print(f"tracked {track.frames} depth frames; poses in {args.out} (camera frame)"
+        print(f"tracked {track.frames} depth frames at {track.frames / max(track.seconds.sum(), 1e-9):.1f} frames/s "
+              f"(fits only); poses in {args.out} (camera frame)"
               + (f"; frames {no_hand} had no usable hand and kept the previous pose" if no_hand else "")
               + (f"; the fits of frames {failed} failed and kept the previous pose" if failed else ""))
+        flagged = _flag_summary(track.flags)
+        if flagged:
+            print(flagged)
         unseen = _unseen_by_segment(hand, track)
         if unseen:
             print(f"segments backed by fewer than {MIN_SUPPORT} of the hand's pixels (their poses are the priors', "

@@ -5,14 +5,11 @@ into it; those tests skip when the folder is absent. Run with ``pytest -s`` to s
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
+from _sr305 import SR305, needs_sr305
 
 from estimation.depth import SR305_INTRINSICS, IntrinsicsError, load_intrinsics
 
-SR305 = Path(__file__).parents[2].parent / "shared" / "data" / "sr305_hand_depth"
-needs_sr305 = pytest.mark.skipif(not SR305.is_dir(), reason=f"SR305 depth frames not found at {SR305}")
 INTR = SR305_INTRINSICS
 
 

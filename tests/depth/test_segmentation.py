@@ -5,10 +5,9 @@ into it; those tests skip when the folder is absent. Run with ``pytest -s`` to s
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from _sr305 import BENT, OPEN, SR305, needs_sr305
 
 from estimation.depth import (
     SR305_INTRINSICS,
@@ -21,10 +20,6 @@ from estimation.depth import (
     visible_points,
 )
 
-SR305 = Path(__file__).parents[2].parent / "shared" / "data" / "sr305_hand_depth"
-OPEN = SR305 / "20210326-230536"
-BENT = SR305 / "20210326-231615"
-needs_sr305 = pytest.mark.skipif(not SR305.is_dir(), reason=f"SR305 depth frames not found at {SR305}")
 INTR = SR305_INTRINSICS
 
 
