@@ -497,6 +497,14 @@ class Tracker:
         elif self.hooks.lost(score):
             flags.add("poor-fit")
             log.warning("frame %d: the fit is lost (score %.3g)", k, score)
+            t0 = time.perf_counter()
+            if previous is not None and self.hooks.score(self.hand, previous, scale, obs) > score:
+                # the fit has left the hand that the previous pose still explains better: a jump, not a motion
+                q, scale_out = previous, scale
+                flags.add("kept-previous")
+                residual = float(np.abs(self.ecm.constraints(self.hand.to_maximal(q))).max())
+                log.warning("frame %d: the previous pose explains the frame better; keeping it", k)
+            _add(clock, "score", time.perf_counter() - t0)
         t0 = time.perf_counter()
         explained = explained_fraction(self.hand, q, obs.image, scale=scale_out)
         extras = self.hooks.extras(self.hand, q, obs)

@@ -169,3 +169,29 @@ def test_frames_without_a_hand_keep_the_neighbouring_pose(hand, wave):
     assert track.extras["explained"][0] == 0.0 and track.extras["explained"][1] > 0.95
     with pytest.raises(ValueError, match="usable hand"):
         Tracker(hand).track([Observation(None)] * 2, qs[0])
+
+
+def test_a_fit_that_jumps_off_the_data_keeps_the_previous_pose(hand, wave, monkeypatch):
+    """A fit that leaves the hand while the voxels stay (here every fit of the fourth frame lands 30 cm away, as a
+    palm fitted to a wall behind the hand would) is a lost frame: the previous pose, which explains the frame
+    better, is kept and the frame flagged, not passed off as a motion."""
+    import dataclasses
+
+    qs, images = wave
+    tracker = Tracker(hand, size="fixed")
+    real_fit = tracker.ecm.fit
+
+    def jumpy(image, q0, **kw):
+        res = real_fit(image, q0, **kw)
+        if image is images[3]:
+            far = res.q.copy()
+            far[2] += 0.3
+            return dataclasses.replace(res, q=far)
+        return res
+
+    monkeypatch.setattr(tracker.ecm, "fit", jumpy)
+    track = tracker.track(images[:6], qs[0])
+    assert track.flags[3] & FLAG_BITS["kept-previous"] and track.flags[3] & FLAG_BITS["poor-fit"]
+    np.testing.assert_array_equal(track.q[3], track.q[2])
+    assert not np.any(track.flags[[0, 1, 2, 4, 5]] & (FLAG_BITS["kept-previous"] | FLAG_BITS["poor-fit"]))
+    assert _accuracy(hand, track, qs[:6]).lost_frames == 0
