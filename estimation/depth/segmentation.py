@@ -65,14 +65,37 @@ def _far_side_of_jumps(z: np.ndarray, jump: float) -> np.ndarray:
     """Pixels more than ``jump`` metres behind a valid 4-neighbour (the far side of a depth edge)."""
     valid = z > 0
     far = np.zeros_like(valid)
-    h, w = z.shape
-    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-        src = (slice(max(dy, 0), h + min(dy, 0)), slice(max(dx, 0), w + min(dx, 0)))
-        dst = (slice(max(-dy, 0), h + min(-dy, 0)), slice(max(-dx, 0), w + min(-dx, 0)))
-        nb = np.zeros_like(z)
-        nb[dst] = z[src]
-        far |= valid & (nb > 0) & (z - nb > jump)
+    pairs = (((slice(None, -1),), (slice(1, None),)),  # vertical neighbours, then horizontal ones
+             ((slice(None), slice(None, -1)), (slice(None), slice(1, None))))
+    for first, second in pairs:  # each pair once, its step both ways (a - b is exactly -(b - a))
+        both = valid[first] & valid[second]
+        step = z[second] - z[first]
+        far[second] |= both & (step > jump)
+        far[first] |= both & (-step > jump)
     return far
+
+
+#: Pixels around a blob's bounding box in which :func:`segment_hand` works instead of the whole image: the
+#: closing's 5x5 square (2 pixels) and the 5x5 mask of the distance transform (2 more) then meet the same zeros
+#: around the blob as in the whole image, so the results are the whole image's.
+_MARGIN = 5
+#: The windows' columns start and end at multiples of this: OpenCV's vectorised distance transform rounds a pixel
+#: by its lane (column modulo the vector width); so aligned, each pixel's distance is the whole image's to the bit.
+_ALIGN = 16
+
+
+def _window(top: int, left: int, bottom: int, right: int, shape) -> tuple[slice, slice]:
+    """Rows ``top..bottom`` and columns ``left..right`` (inclusive) widened by :data:`_MARGIN`, within the image,
+    the columns to multiples of :data:`_ALIGN` (or the image's last)."""
+    left = max(left - _MARGIN, 0) // _ALIGN * _ALIGN
+    right = min(-(-(right + 1 + _MARGIN) // _ALIGN) * _ALIGN, shape[1])
+    return slice(max(top - _MARGIN, 0), min(bottom + 1 + _MARGIN, shape[0])), slice(left, right)
+
+
+def _bounds(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(top, left, bottom, right), inclusive, of a non-empty mask's pixels."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(cols[0]), int(rows[-1]), int(cols[-1])
 
 
 def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: float = 0.03,
@@ -95,6 +118,9 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
        curled toward the camera, which their own depth jump cuts off from the blob).
     4. Wrist cut (``cut_forearm``): parts wider than a finger outside 1.4 palm radii from the palm centre are
        the forearm; everything beyond one palm radius from the centre in the forearm's direction is removed.
+
+    Only the blob labelling sees the whole image; each blob's palm search, and the hand's extraction and wrist
+    cut, work on the bounding box of what they look at (:data:`_MARGIN`), which gives the same pixels.
 
     Parameters
     ----------
@@ -128,16 +154,15 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     if not valid.any():
         raise DepthFrameError("the depth image has no valid pixels (all zero)", reason="no-valid-pixels")
     f = 0.5 * (intrinsics.fx + intrinsics.fy)
-    vv, uu = np.nonzero(valid)
-    points = _lift(uu, vv, z[vv, uu], intrinsics)
-    xyz = np.zeros(z.shape + (3,))
-    xyz[vv, uu] = points
-    candidates = valid.copy()
+    candidates = valid
     if box is not None:
         box = np.asarray(box, dtype=float)
         if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
             raise DepthError(f"box must be (2, 3) float metres, rows (min, max) with min < max, got {box.tolist()}")
+        vv, uu = np.nonzero(valid)
+        points = _lift(uu, vv, z[vv, uu], intrinsics)
         inside = np.all((points >= box[0]) & (points <= box[1]), axis=1)
+        candidates = valid.copy()
         candidates[vv[~inside], uu[~inside]] = False
         if not candidates.any():
             lo, hi = points.min(axis=0), points.max(axis=0)
@@ -149,17 +174,22 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=4)
     footprint = (z / f) ** 2
     areas = np.bincount(labels.ravel(), weights=footprint.ravel(), minlength=n)
-    blobs = []  # (has fingers, nearest depth, label, palm)
+    blobs = []  # (has fingers, nearest depth, label, (window, palm))
     widest = []  # of the hand-sized blobs without a palm
     for i in range(1, n):
         if areas[i] < min_area:
             continue
-        zs = np.sort(z[labels == i])
-        palm = _find_palm(labels == i, z, f, footprint, palm_radius_range)
+        left, top, width, height = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
+                                                               cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        win = _window(top, left, top + height - 1, left + width - 1, z.shape)
+        own = labels[win] == i
+        zs = z[win][own]
+        nearest = float(np.partition(zs, min(len(zs) - 1, 100))[min(len(zs) - 1, 100)])
+        palm = _find_palm(own, z[win], f, footprint[win], palm_radius_range)
         if palm[5] > palm_radius_range[1] + _WIDER_THAN_A_PALM:
             widest.append(palm[5])  # its palm-wide places are a band along the edge of something wider
             continue
-        blobs.append((palm[3] < min_finger_area, float(zs[min(len(zs) - 1, 100)]), i, palm[:5]))
+        blobs.append((palm[3] < min_finger_area, nearest, i, (win, own, palm)))
     where = " in the box" if box is not None else ""
     if not blobs and widest:
         raise DepthFrameError(
@@ -172,26 +202,51 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
             f"no blob of a hand's size (>= {min_area * 1e4:.0f} cm^2; the largest is "
             f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + where, reason="no-hand")
     # The nearest blob with fingers (thin parts around a palm-sized place); the nearest one if none has.
-    _, _, best, (pv, pu, palm_radius, _, thin) = min(blobs, key=lambda b: b[:3])
-    blob = labels == best
+    _, _, best, (bwin, own, (pv, pu, palm_radius, _, thin, _, blob_dist)) = min(blobs, key=lambda b: b[:3])
+    pv, pu = pv + bwin[0].start, pu + bwin[1].start
+    blob = np.zeros(z.shape, dtype=bool)
+    blob[bwin] = own
     window = (slice(max(pv - 4, 0), pv + 5), slice(max(pu - 4, 0), pu + 5))
     palm_z = float(np.median(z[window][blob[window]]))
-    centre = xyz[pv, pu] * (palm_z / z[pv, pu])
-    band = (z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1]) & (np.linalg.norm(xyz - centre, axis=-1) < reach)
+    centre = _lift(np.array([pu]), np.array([pv]), z[pv:pv + 1, pu], intrinsics)[0] * (palm_z / z[pv, pu])
     # Digits curled toward the camera are cut off from the blob by their own depth jump; the valid pixels in front
     # of the palm (or barely behind it, like the palm's far-side ring around such a digit) join them back.
-    hand = _component_at(band & (blob | (candidates & (z < palm_z + 0.03))), pv, pu)
+    joinable = ((z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1])
+                & (blob | (candidates & (z < palm_z + 0.03))))
+    # From here on, all in the window around the blob and the pixels that may join it.
+    top, left, bottom, right = _bounds(blob)
+    if joinable.any():
+        jt, jl, jb, jr = _bounds(joinable)
+        top, left, bottom, right = min(top, jt), min(left, jl), max(bottom, jb), max(right, jr)
+    win = _window(top, left, bottom, right, z.shape)
+    r0, c0 = win[0].start, win[1].start
+    zw, joinable, blob_w = z[win], joinable[win], blob[win]
+    xyz = np.zeros(zw.shape + (3,))  # the camera-frame points of the blob's and the joinable pixels, 0 elsewhere
+    vv, uu = np.nonzero(blob_w | joinable)
+    points = _lift(uu + c0, vv + r0, zw[vv, uu], intrinsics)
+    xyz[vv, uu] = points
+    band = np.zeros_like(joinable)
+    band[vv, uu] = np.linalg.norm(points - centre, axis=-1) < reach
+    band &= joinable
+    hand = _component_at(band, pv - r0, pu - c0)
+    sub = (slice(bwin[0].start - r0, bwin[0].stop - r0), slice(bwin[1].start - c0, bwin[1].stop - c0))
+    thin_w = np.zeros_like(blob_w)
+    thin_w[sub] = thin
 
     forearm = None
     if cut_forearm:
-        hand, forearm = _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach)
+        dist_w = np.zeros(zw.shape, dtype=blob_dist.dtype)
+        dist_w[sub] = blob_dist
+        edges = (win[0].start == 0, win[0].stop == z.shape[0], win[1].start == 0, win[1].stop == z.shape[1])
+        hand, forearm = _cut_forearm(hand, xyz, zw, f, centre, palm_radius, dist_w, edges, reach)
+    footprint = footprint[win]
     if np.sum(footprint[hand]) < 0.5 * min_area:
         raise DepthFrameError(f"the hand blob is too small after the wrist cut ({np.sum(footprint[hand]) * 1e4:.1f}"
                               " cm^2)", reason="no-hand")
     # Where the digits point: the mean direction, from the palm centre, of the hand's thin (finger-wide) pixels
     # beyond the palm, each digit counted by its area. The thumb pulls it by about 15 deg toward its side.
     fingers = None
-    digits = hand & thin
+    digits = hand & thin_w
     offset = xyz[digits] - centre
     if np.sum(footprint[digits]) >= min_finger_area and len(offset):
         unit = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)
@@ -201,8 +256,10 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     if forearm is None and fingers is not None and cut_forearm:
         # No forearm wide enough to see (it leaves the view or recedes along the ray): cut what lies beyond the
         # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
-        hand = _component_at(hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius), pv, pu)
-    return HandSegmentation(hand, blob, centre, palm_radius, forearm, z, fingers)
+        hand = _component_at(hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius), pv - r0, pu - c0)
+    mask = np.zeros(z.shape, dtype=bool)
+    mask[win] = hand
+    return HandSegmentation(mask, blob, centre, palm_radius, forearm, z, fingers)
 
 
 #: :func:`segment_hand`: a blob with a place this much wider than the largest palm (metres of inscribed radius)
@@ -212,19 +269,22 @@ _WIDER_THAN_A_PALM = 0.02
 
 
 def _find_palm(blob, z, f, footprint, palm_radius_range):
-    """(row, col, radius m, finger area m^2, thin-parts mask, widest m) of the palm-like place of a blob: a place
-    as wide as a palm with the most thin (finger-like) area within 12 cm; the nearest or widest place alone fails
-    when an arm joins the hand to the body. ``widest`` is the largest inscribed radius within 4 cm of it: about the
-    palm's own for a hand, more for a wall or the body, whose palm-wide places are only a band along their edge.
-    (A blob that fills the whole image has no edge at all: every radius is OpenCV's "infinite".)"""
+    """(row, col, radius m, finger area m^2, thin-parts mask, widest m, inscribed radius m) of the palm-like place
+    of a blob: a place as wide as a palm with the most thin (finger-like) area within 12 cm; the nearest or widest
+    place alone fails when an arm joins the hand to the body. ``widest`` is the largest inscribed radius within
+    4 cm of it: about the palm's own for a hand, more for a wall or the body, whose palm-wide places are only a band
+    along their edge. (A blob that fills the whole image has no edge at all: every radius is OpenCV's "infinite".)
+    The last is the inscribed radius of every pixel (0 outside the blob). The arrays are the blob's window of the
+    image (:data:`_MARGIN`) or the whole image; rows and columns are the window's."""
     import cv2
 
     px = f / float(np.median(z[blob]))  # pixels per metre at the blob's depth
-    dist = cv2.distanceTransform(_closed(blob), cv2.DIST_L2, 5) * (z / f)
+    closed = _closed(blob)
+    dist = cv2.distanceTransform(closed, cv2.DIST_L2, 5) * (z / f)
     dist[~blob] = 0.0
     r_open = max(1, int(round(0.015 * px)))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_open + 1, 2 * r_open + 1))
-    thin = blob & ~cv2.morphologyEx(_closed(blob), cv2.MORPH_OPEN, disc).astype(bool)
+    thin = blob & ~cv2.morphologyEx(closed, cv2.MORPH_OPEN, disc).astype(bool)
     n_thin, thin_labels = cv2.connectedComponents(thin.astype(np.uint8), connectivity=8)
     thin_area = np.bincount(thin_labels.ravel(), weights=footprint.ravel(), minlength=n_thin)
     thin_area[0] = 0.0
@@ -245,7 +305,7 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     local = np.where(palm_like & (near < (0.03 * px) ** 2), dist, 0.0)
     widest = float(np.max(np.where(near < (0.04 * px) ** 2, dist, 0.0)))  # a palm is the widest place about it
     pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
-    return int(pv), int(pu), float(dist[pv, pu]), fingers, thin, widest
+    return int(pv), int(pu), float(dist[pv, pu]), fingers, thin, widest, dist
 
 
 def _component_at(mask: np.ndarray, row: int, col: int) -> np.ndarray:
@@ -262,12 +322,16 @@ def _closed(mask: np.ndarray) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
 
 
-def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach: float, finger_halfwidth: float = 0.014):
+def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: float,
+                 finger_halfwidth: float = 0.014):
     """Remove the forearm: the part wider than a finger beyond 1.4 palm radii, cut one radius from the centre.
 
     Four fingers held together (or curled side by side) are as wide as a forearm; what tells them apart is
-    length. The wide part is the forearm only if, in the whole ``blob``, it runs on beyond ``reach`` from the palm
-    centre (toward the elbow, the body) or out of the image; the digits end within it."""
+    length. The wide part is the forearm only if, in the whole blob, it runs on beyond ``reach`` from the palm
+    centre (toward the elbow, the body) or out of the image; the digits end within it. The arrays are a window
+    of the image around the blob (:data:`_MARGIN`); ``blob_dist`` is the blob's inscribed radius per pixel, metres
+    (0 outside it, :func:`_find_palm`), and ``edges`` says which of the window's sides (top, bottom, left, right)
+    are the image's."""
     import cv2
 
     dist = cv2.distanceTransform(_closed(hand), cv2.DIST_L2, 5) * (z / f)
@@ -281,11 +345,12 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob, reach: float, finge
     arm = labels == i
     if np.sum((z[arm] / f) ** 2) < 5e-4:  # under 5 cm^2: a thick thumb or noise, not a forearm
         return hand, None
-    wide = blob & (cv2.distanceTransform(_closed(blob), cv2.DIST_L2, 5) * (z / f) > finger_halfwidth)
+    wide = blob_dist > finger_halfwidth
     _, wide_labels = cv2.connectedComponents(wide.astype(np.uint8), connectivity=8)
     part = np.isin(wide_labels, np.unique(wide_labels[arm & wide]))
     part &= wide_labels > 0
-    border = part[0].any() or part[-1].any() or part[:, 0].any() or part[:, -1].any()
+    border = any(edge and side.any() for edge, side in zip(edges, (part[0], part[-1], part[:, 0], part[:, -1]),
+                                                           strict=True))
     if not border and r[part].max(initial=0.0) < reach:
         return hand, None  # the digits side by side, not an arm
     direction = offset[arm].mean(axis=0)
