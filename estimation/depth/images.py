@@ -55,6 +55,11 @@ def read_depth_image(path: str | os.PathLike) -> np.ndarray:
 
 def _depth_metres(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     """(H, W) float depth in metres, 0 where there is no data; checked against the intrinsics."""
+    return _metres(_checked_depth(depth, intrinsics), intrinsics)
+
+
+def _checked_depth(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """The raw depth image as an array, checked against the intrinsics (its size) and for a number dtype."""
     if not isinstance(intrinsics, Intrinsics):
         raise TypeError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
     depth = np.asarray(depth)
@@ -63,6 +68,11 @@ def _depth_metres(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     if depth.shape != (intrinsics.height, intrinsics.width):
         raise DepthError(f"depth image is {depth.shape[1]}x{depth.shape[0]} but the intrinsics are for "
                          f"{intrinsics.width}x{intrinsics.height} (wrong intrinsics file?)")
+    return depth
+
+
+def _metres(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Raw depth units (any part of a checked image) as float metres, 0 where there is no data."""
     z = depth.astype(np.float64) * intrinsics.depth_scale
     z[~np.isfinite(z) | (z <= 0)] = 0.0
     return z

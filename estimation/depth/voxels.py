@@ -31,9 +31,9 @@ from handkin.io import VoxelImage
 from handkin.voxelize import unique_keys
 
 from .exceptions import DepthError, DepthFrameError
-from .images import _depth_metres, _lift, list_depth_images, read_depth_image
+from .images import _checked_depth, _depth_metres, _lift, _metres, list_depth_images, read_depth_image
 from .intrinsics import Intrinsics, load_intrinsics
-from .segmentation import HandSegmentation, segment_hand
+from .segmentation import HandSegmentation, _bounds, _window, segment_hand
 
 __all__ = [
     "DEFAULT_FILL_BACK",
@@ -56,12 +56,26 @@ DEFAULT_FILL_BACK = 0.022
 _RIDGE_WINDOW = 0.0135
 #: Depth step, metres, at which :func:`chord_thickness` separates parts (a digit in front of the palm).
 _PART_STEP = 0.008
+#: Largest occupancy grid (cells) :func:`_voxelise` allocates, as :func:`handkin.voxelize.unique_keys` does.
+_MAX_GRID_CELLS = 1 << 26
 
 
-def _voxelise(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Centres of the lattice voxels (edge ``voxel_size``, a voxel centred on the origin) the points fall in."""
-    keys = unique_keys(np.floor(points / voxel_size + 0.5).astype(np.int64))
-    return keys * voxel_size
+def _voxelise(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Centres of the lattice voxels (edge ``voxel_size``, a voxel centred on the origin) that the points
+    (x, y, z), metres, fall in, sorted as :func:`handkin.voxelize.unique_keys` sorts them.
+
+    The keys are marked in an occupancy grid over their bounding box by flat index and read back in C order (the
+    same sorted order ``unique_keys`` gives), from one contiguous array per coordinate: the minimum and maximum of
+    an (N, 3) array over its rows, as ``unique_keys`` takes them, cost more than the rest together."""
+    keys = [np.floor(c / voxel_size + 0.5).astype(np.int64) for c in (x, y, z)]
+    lo = np.array([k.min() for k in keys])
+    span = np.array([k.max() for k in keys]) - lo + 1
+    if float(np.prod(span.astype(float))) > _MAX_GRID_CELLS:
+        return unique_keys(np.column_stack(keys)) * voxel_size
+    flat = ((keys[0] - lo[0]) * span[1] + (keys[1] - lo[1])) * span[2] + (keys[2] - lo[2])
+    grid = np.zeros(int(np.prod(span)), dtype=bool)
+    grid[flat] = True
+    return (np.column_stack(np.unravel_index(np.flatnonzero(grid), tuple(span))) + lo) * voxel_size
 
 
 def chord_thickness(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, *,
@@ -98,6 +112,19 @@ def chord_thickness(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
 
 def _chord_thickness(z: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, max_thickness: float) -> np.ndarray:
     """:func:`chord_thickness` of metric depth ``z`` (checked) and the hand's pixels that have depth."""
+    out = np.zeros(z.shape)
+    if mask.any():
+        window = _window(*_bounds(mask), z.shape)
+        out[window] = _chord(z[window], mask[window], intrinsics, max_thickness)
+    return out
+
+
+def _chord(z: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, max_thickness: float) -> np.ndarray:
+    """The chord fill's thickness of the pixels of ``mask`` (0 elsewhere), in a window of the image around it.
+
+    The window (:func:`~estimation.depth.segmentation._window`: a margin of pixels off the mask, the columns
+    aligned) gives the whole image's distances and dilation at the mask's pixels, to the bit, for a fraction of
+    the cost."""
     import cv2
 
     step = np.zeros_like(mask)
@@ -159,27 +186,31 @@ def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float
     if fill not in ("chord", "constant"):
         raise DepthError(f"fill must be 'chord' or 'constant', got {fill!r}")
     seg = segmentation if segmentation is not None else segment_hand(depth, intrinsics, box=box)
-    z = _depth_metres(depth, intrinsics)  # once: the surface and its thickness
+    depth = _checked_depth(depth, intrinsics)
     mask = np.asarray(seg.mask, dtype=bool)
-    if mask.shape != z.shape:
-        raise DepthError(f"the segmentation's mask {mask.shape} and depth {z.shape} differ in size")
-    mask = mask & (z > 0)
-    v, u = np.nonzero(mask)
-    surface = _lift(u, v, z[v, u], intrinsics)  # backproject's points, in its order
-    if len(surface) == 0:
+    if mask.shape != depth.shape:
+        raise DepthError(f"the segmentation's mask {mask.shape} and depth {depth.shape} differ in size")
+    if not mask.any():
         raise DepthFrameError("no hand pixel", reason="no-hand")
-    if fill_back > 0:
-        if fill == "chord":
-            thickness = _chord_thickness(z, mask, intrinsics, fill_back)[v, u]
-        else:
-            thickness = np.full(len(surface), fill_back)
-        spacing = 0.5 * voxel_size
-        counts = np.floor(thickness / spacing + 1e-9).astype(int) + 1  # samples at 0, spacing, ... <= thickness
-        which = np.repeat(np.arange(len(surface)), counts)
-        first = np.repeat(np.cumsum(counts) - counts, counts)
-        behind = (np.arange(len(which)) - first) * spacing
-        surface = surface[which] * (1.0 + behind / surface[which, 2])[:, None]  # along the ray: p (z + s) / z
-    return VoxelImage(_voxelise(surface, voxel_size), voxel_size)
+    window = _window(*_bounds(mask), depth.shape)  # all the hand's pixels, with the chord fill's margin
+    z = _metres(depth[window], intrinsics)  # once: the surface and its thickness
+    mask = mask[window] & (z > 0)
+    v, u = np.nonzero(mask)
+    if len(v) == 0:
+        raise DepthFrameError("no hand pixel", reason="no-hand")
+    surface = _lift(u + window[1].start, v + window[0].start, z[v, u], intrinsics)  # backproject's, in its order
+    if fill_back == 0:
+        return VoxelImage(_voxelise(*surface.T, voxel_size), voxel_size)
+    if fill == "chord":
+        thickness = _chord(z, mask, intrinsics, fill_back)[v, u]
+    else:
+        thickness = np.full(len(surface), fill_back)
+    spacing = 0.5 * voxel_size
+    counts = np.floor(thickness / spacing + 1e-9).astype(int) + 1  # samples at 0, spacing, ... <= thickness
+    which = np.repeat(np.arange(len(surface)), counts)
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    along = 1.0 + (np.arange(len(which)) - first) * spacing / surface[which, 2]  # along the ray: p (z + s) / z
+    return VoxelImage(_voxelise(*(surface[which, k] * along for k in range(3)), voxel_size), voxel_size)
 
 
 def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,
