@@ -35,7 +35,9 @@ def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, p
     as :class:`~estimation.ecm.ECM` does. A point outside every cylinder is matched to the nearest one (the exact
     distance to their union); a point inside is matched to the cylinder it is deepest in and gets its depth below
     that one's surface, negative (exact when a single cylinder holds it). Written here: it is the cylinders'
-    closed-form geometry, which no library used by the project offers.
+    closed-form geometry, which no library used by the project offers. The cylinder is picked from matrix products
+    over all point-cylinder pairs (:func:`_nearest_solid`, fast), which pick the one the pairs' own differences do
+    but where two tie to within a few nanometres; the geometry is then the point's own against that cylinder.
 
     Parameters
     ----------
@@ -59,23 +61,9 @@ def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, p
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
-    solids = hand.solids
-    seg = np.array([s.segment for s in solids])
-    radius = scale * np.array([s.radius for s in solids])
-    half = 0.5 * scale * np.array([s.length for s in solids])
-    centre = means[seg] + scale * np.einsum("sij,sj->si", rotations[seg], np.array([s.centre for s in solids]))
-    axis = np.einsum("sij,sj->si", rotations[seg], np.array([s.axis for s in solids]))
-    d = points[:, None, :] - centre[None]  # (N, solids, 3)
-    t = np.einsum("nsi,si->ns", d, axis)
-    radial = d - t[..., None] * axis[None]
-    rho = np.linalg.norm(radial, axis=2)
-    dr, dt = rho - radius, np.abs(t) - half
-    inside = (dr <= 0) & (dt <= 0)
-    signed = np.where(inside, np.maximum(dr, dt), np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0)))
-    j = np.argmin(np.where(inside, signed - 1.0, signed), axis=1)  # inside any solid: the one it is deepest in
-    n = np.arange(len(points))
-    t, radial, rho, dr, dt, inside, signed = (a[n, j] for a in (t, radial, rho, dr, dt, inside, signed))
-    centre, axis, radius, half = centre[j], axis[j], radius[j], half[j]
+    solids = _placed_solids(hand, means, rotations, scale)
+    seg, j, (t, radial, rho, dr, dt, inside, signed) = _match(points, *solids)
+    _, radius, half, centre, axis = (a[j] for a in solids)
     u = radial / np.maximum(rho, 1e-12)[:, None]  # radial unit vector
     on_side = inside & (dr >= dt)  # inside, nearer the round side than a cap
     on_cap = inside & ~on_side
@@ -86,7 +74,86 @@ def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, p
     away = points - closest
     normal = away / np.maximum(np.linalg.norm(away, axis=1), 1e-12)[:, None]
     normal = np.where(on_side[:, None], u, np.where(on_cap[:, None], cap, normal))
-    return seg[j], closest, normal, signed
+    return seg, closest, normal, signed
+
+
+def _placed_solids(hand: HandModel, means: np.ndarray, rotations: np.ndarray, scale: float):
+    """The model's cylinders at the component frames: (segment (S,), radius (S,), half length (S,), centre (S, 3),
+    unit axis (S, 3)), camera frame, sized by ``scale`` about each component's centre."""
+    solids = hand.solids
+    seg = np.array([s.segment for s in solids])
+    radius = scale * np.array([s.radius for s in solids])
+    half = 0.5 * scale * np.array([s.length for s in solids])
+    centre = means[seg] + scale * np.einsum("sij,sj->si", rotations[seg], np.array([s.centre for s in solids]))
+    axis = np.einsum("sij,sj->si", rotations[seg], np.array([s.axis for s in solids]))
+    return seg, radius, half, centre, axis
+
+
+def _match(points, seg, radius, half, centre, axis):
+    """Each point's solid (the one it is deepest in, else the nearest) and its geometry against that solid.
+
+    Returns
+    -------
+    segment : (N,) int
+    j : (N,) int
+        The solid's index.
+    (t, radial, rho, dr, dt, inside, signed)
+        Along the axis from the centre (N,), the radial offset (N, 3), its length (N,), the distances outside the
+        round side and outside the caps (N,), inside the solid (N,) bool, and the signed distance to its surface
+        (N,), negative inside: the distance outside, the depth below the nearer of side and caps inside.
+    """
+    j = _nearest_solid(points, radius, half, centre, axis)
+    d = points - centre[j]
+    a = axis[j]
+    t = np.einsum("ni,ni->n", d, a)
+    radial = d - t[:, None] * a
+    rho = np.linalg.norm(radial, axis=1)
+    dr, dt = rho - radius[j], np.abs(t) - half[j]
+    inside = (dr <= 0) & (dt <= 0)
+    signed = np.where(inside, np.maximum(dr, dt), np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0)))
+    return seg[j], j, (t, radial, rho, dr, dt, inside, signed)
+
+
+#: Points per block in :func:`_nearest_solid`: its (solids, block) arrays stay in the processor's cache.
+_BLOCK = 4096
+
+
+def _nearest_solid(points, radius, half, centre, axis) -> np.ndarray:
+    """(N,) index of the solid each point is deepest in, or else nearest to: the solid :func:`_match` takes.
+
+    Written for speed (the direct form, an (N, S, 3) array of differences and einsums over it, took 20-40 ms for
+    the 15,000 pixels of a hand): the coordinate along every axis, ``a . p - a . c``, and the squared distance to
+    every centre, ``|p|^2 - 2 c . p + |c|^2``, are matrix products (BLAS) over (solids, points) arrays, in blocks
+    of :data:`_BLOCK` points; the radial distance is the root of their difference, and the solid the one of least
+    depth inside (negative), else of least squared distance outside. Points and centres are taken about the
+    centres' mean, so the squared distances are good to about 1e-17 m^2: a point near a solid's axis, where the
+    root magnifies that most, has its radial distance good to a few nanometres. So a point goes to another solid
+    than the direct differences would give only where two solids tie to within that; :func:`_match` then
+    computes its distance to the chosen solid from the point's own difference, as exactly as before.
+    """
+    origin = centre.mean(axis=0)
+    c = centre - origin
+    along = np.column_stack([axis, -np.einsum("si,si->s", c, axis)])  # t = along @ [p; 1]
+    square = np.column_stack([-2.0 * c, np.einsum("si,si->s", c, c)])  # |p - c|^2 - |p|^2 = square @ [p; 1]
+    lifted = np.ones((4, len(points)))
+    lifted[:3] = (points - origin).T
+    j = np.empty(len(points), dtype=np.intp)
+    for k in range(0, len(points), _BLOCK):
+        p = lifted[:, k:k + _BLOCK]
+        t = along @ p
+        d2 = square @ p
+        d2 += np.einsum("in,in->n", p[:3], p[:3])
+        d2 -= np.square(t)  # the radial distance, squared
+        dr = np.sqrt(np.maximum(d2, 0.0, out=d2), out=d2)
+        dr -= radius[:, None]
+        dt = np.abs(t, out=t)
+        dt -= half[:, None]
+        deep = np.minimum(np.maximum(dr, dt), 0.0)  # below the surface, inside (<= 0); 0 outside
+        key = np.square(np.maximum(dr, 0.0, out=dr), out=dr)
+        key += np.square(np.maximum(dt, 0.0, out=dt), out=dt)  # the squared distance outside; 0 inside
+        key += deep
+        j[k:k + _BLOCK] = np.argmin(key, axis=0)
+    return j
 
 
 def surface_distance(hand: HandModel, q, points) -> np.ndarray:
@@ -107,8 +174,11 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     -------
     (N,) float, metres
     """
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
     mu, R = hand.segment_frames(q)
-    return np.abs(nearest_surface(hand, mu, R, points)[3])
+    return np.abs(_match(points, *_placed_solids(hand, mu, R, 1.0))[2][6])
 
 
 #: :func:`segment_support`: a visible point within this of the model's surface (metres) supports the segment it
@@ -148,7 +218,7 @@ def segment_support(hand: HandModel, q, points, *, tolerance: float = SUPPORT_TO
     if not (math.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be positive finite metres, got {tolerance!r}")
     mu, R = hand.segment_frames(hand.validate(q))
-    segment, _, _, signed = nearest_surface(hand, mu, R, points)
+    segment, _, (*_, signed) = _match(points, *_placed_solids(hand, mu, R, 1.0))
     return np.bincount(segment[signed < tolerance], minlength=len(hand.segment_names)).astype(int)
 
 

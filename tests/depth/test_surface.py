@@ -77,3 +77,48 @@ def test_nearest_surface_points_normals_and_signs(hand):
     assert d2[0] == pytest.approx((p - c2) @ tip_side - 1.1 * 0.5 * solid.length, abs=1e-9)
     with pytest.raises(ValueError, match="points"):
         nearest_surface(hand, mu, R, np.zeros(3))
+
+
+def _nearest_surface_direct(hand, mu, R, points):
+    """Reference for nearest_surface's choice: each point against each cylinder from their own difference."""
+    keys, signed, segment = [], [], []
+    for s in hand.solids:
+        c, a = mu[s.segment] + R[s.segment] @ s.centre, R[s.segment] @ s.axis
+        d = points - c
+        t = d @ a
+        dr = np.linalg.norm(d - t[:, None] * a, axis=1) - s.radius
+        dt = np.abs(t) - 0.5 * s.length
+        inside = (dr <= 0) & (dt <= 0)
+        dist = np.where(inside, np.maximum(dr, dt), np.hypot(np.maximum(dr, 0.0), np.maximum(dt, 0.0)))
+        keys.append(np.where(inside, dist - 1.0, dist))
+        signed.append(dist)
+        segment.append(s.segment)
+    keys, signed = np.array(keys), np.array(signed)
+    j = np.argmin(keys, axis=0)
+    n = np.arange(len(points))
+    ranked = np.sort(keys, axis=0)
+    return np.array(segment)[j], signed[j, n], ranked[1] - ranked[0]
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.5, 3.0])
+def test_nearest_surface_picks_the_cylinder_of_the_direct_differences(hand, offset):
+    """The cylinder each point is matched to comes from matrix products over all point-cylinder pairs; it is the
+    one the pairs' own differences give (nearest outside, deepest inside), and the distance the same to 1e-12 m,
+    for points around a hand at the origin and half a metre or 3 m away (camera frames), on and off the axes."""
+    rng = np.random.default_rng(11)
+    q = hand.random_configuration(rng)
+    q[:3] += offset * np.array([0.2, -0.1, 1.0])
+    mu, R = hand.segment_frames(q)
+    near = mu[rng.integers(0, 16, 3000)] + rng.normal(0.0, 0.012, (3000, 3))
+    axes = [mu[s.segment] + (s.centre + rng.uniform(-0.6, 0.6, (200, 1)) * s.length * s.axis) @ R[s.segment].T
+            for s in hand.solids]  # on each cylinder's axis, in and past its caps
+    points = np.vstack([near, *axes, mu[0] + rng.normal(0.0, 0.2, (500, 3))])
+    segment, signed, margin = _nearest_surface_direct(hand, mu, R, points)
+    seg, _, _, d = nearest_surface(hand, mu, R, points)
+    clear = margin > 1e-8  # not a tie between two cylinders
+    assert clear.mean() > 0.99
+    np.testing.assert_array_equal(seg[clear], segment[clear])
+    np.testing.assert_allclose(d, signed, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(surface_distance(hand, q, points), np.abs(signed), rtol=0, atol=1e-12)
+    counts = segment_support(hand, q, points)
+    np.testing.assert_array_equal(counts, np.bincount(segment[signed < 0.006], minlength=16))
