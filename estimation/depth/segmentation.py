@@ -71,7 +71,7 @@ def _far_side_of_jumps(z: np.ndarray, jump: float) -> np.ndarray:
         both = valid[first] & valid[second]
         step = z[second] - z[first]
         far[second] |= both & (step > jump)
-        far[first] |= both & (-step > jump)
+        far[first] |= both & (step < -jump)
     return far
 
 
@@ -172,20 +172,23 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
                 reason="outside-box")
     grid = (candidates & ~_far_side_of_jumps(z, jump)).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=4)
-    footprint = (z / f) ** 2
-    areas = np.bincount(labels.ravel(), weights=footprint.ravel(), minlength=n)
+    # A blob's metric area is the sum of its pixels' footprints; one whose pixel count times the largest footprint
+    # in the image is under min_area cannot reach it, and the others' areas are summed in their own windows (each
+    # window's bincount adds the blob's footprints in the whole image's order, so the sums are the same).
+    most = (float(z.max()) / f) ** 2
     blobs = []  # (has fingers, nearest depth, label, (window, palm))
     widest = []  # of the hand-sized blobs without a palm
-    for i in range(1, n):
-        if areas[i] < min_area:
-            continue
+    for i in np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] * most >= min_area) + 1:
         left, top, width, height = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                                cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
         win = _window(top, left, top + height - 1, left + width - 1, z.shape)
         own = labels[win] == i
+        footprint = (z[win] / f) ** 2
+        if np.bincount(own.ravel(), weights=footprint.ravel(), minlength=2)[1] < min_area:
+            continue
         zs = z[win][own]
         nearest = float(np.partition(zs, min(len(zs) - 1, 100))[min(len(zs) - 1, 100)])
-        palm = _find_palm(own, z[win], f, footprint[win], palm_radius_range)
+        palm = _find_palm(own, z[win], f, footprint, palm_radius_range)
         if palm[5] > palm_radius_range[1] + _WIDER_THAN_A_PALM:
             widest.append(palm[5])  # its palm-wide places are a band along the edge of something wider
             continue
@@ -198,6 +201,7 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
             f"{(palm_radius_range[1] + _WIDER_THAN_A_PALM) * 100:g} cm in radius (the least "
             f"{min(widest) * 100:.3g} cm): a wall or the body, not a hand", reason="no-hand")
     if not blobs:
+        areas = np.bincount(labels.ravel(), weights=((z / f) ** 2).ravel(), minlength=n)
         raise DepthFrameError(
             f"no blob of a hand's size (>= {min_area * 1e4:.0f} cm^2; the largest is "
             f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + where, reason="no-hand")
@@ -239,7 +243,7 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
         dist_w[sub] = blob_dist
         edges = (win[0].start == 0, win[0].stop == z.shape[0], win[1].start == 0, win[1].stop == z.shape[1])
         hand, forearm = _cut_forearm(hand, xyz, zw, f, centre, palm_radius, dist_w, edges, reach)
-    footprint = footprint[win]
+    footprint = (zw / f) ** 2
     if np.sum(footprint[hand]) < 0.5 * min_area:
         raise DepthFrameError(f"the hand blob is too small after the wrist cut ({np.sum(footprint[hand]) * 1e4:.1f}"
                               " cm^2)", reason="no-hand")
@@ -364,7 +368,12 @@ def visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
     them, or at most ``max_points`` evenly taken in pixel order (:class:`DepthView`'s data-to-model term keeps
     :data:`VIEW_POINTS`). What :func:`surface_bends` and :func:`surface_distance` take for a segmented frame."""
     z = _segmentation_depth(segmentation)
-    v, u = np.nonzero(segmentation.mask & (z > 0))
+    mask = np.asarray(segmentation.mask, dtype=bool)
+    if not mask.any():
+        return np.zeros((0, 3))
+    window = _window(*_bounds(mask), mask.shape)  # the same pixels in the same order, found in the hand's window
+    v, u = np.nonzero(mask[window] & (z[window] > 0))
+    v, u = v + window[0].start, u + window[1].start
     if max_points is not None:
         step = max(1, -(-len(u) // max(int(max_points), 1)))
         u, v = u[::step], v[::step]
