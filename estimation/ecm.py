@@ -23,8 +23,10 @@ Non-convergence is a :class:`ConvergenceWarning`, never an exception.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -43,17 +45,30 @@ __all__ = ["ECM", "ConvergenceWarning", "FitResult", "VoxelInputError"]
 log = logging.getLogger(__name__)
 
 
+_blas = threading.local()
+
+
+@contextmanager
 def single_thread_blas():
     """A context in which BLAS runs on one thread.
 
     Every product here is tall and thin ((N, 3) @ (3, 48), (N, 48) @ (48, 16), (16, N) @ (N, 10)): on the
     2-core machines this project runs on, OpenBLAS's threads cost more to wake than they save, and with another
     process on the other core they make such products ten times slower (measured: 0.7 ms on one thread against
-    8 ms on two for 15,000 voxels).
+    8 ms on two for 15,000 voxels). Nested uses cost nothing: threadpoolctl's limit takes about 2 ms to set, as
+    much as a whole fit of a small voxel image, so only the outermost one sets it.
     """
+    if getattr(_blas, "held", False):
+        yield
+        return
     from threadpoolctl import threadpool_limits
 
-    return threadpool_limits(limits=1, user_api="blas")
+    _blas.held = True
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        _blas.held = False
 
 
 class ConvergenceWarning(UserWarning):
