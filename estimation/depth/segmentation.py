@@ -293,23 +293,36 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     thin_area = np.bincount(thin_labels.ravel(), weights=footprint.ravel(), minlength=n_thin)
     thin_area[0] = 0.0
     thin = (thin_area >= 3e-4)[thin_labels]  # fingers are >= 3 cm^2; ragged edges of the body are smaller
-    r_ring = max(2, int(round(0.12 * px)))
-    ring = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_ring + 1, 2 * r_ring + 1)).astype(np.float32)
-    score = cv2.filter2D(np.where(thin, footprint, 0.0).astype(np.float32), -1, ring,
-                         borderType=cv2.BORDER_CONSTANT)
     lo_r, hi_r = palm_radius_range
     palm_like = (dist >= lo_r) & (dist <= hi_r)
     if not palm_like.any():
         palm_like = dist >= min(lo_r, float(dist.max()))
-    score = np.where(palm_like, score + 1e-6 * dist, -1.0)  # dist breaks ties toward the centre
-    pv, pu = np.unravel_index(int(np.argmax(score)), score.shape)
-    fingers = float(score[pv, pu])
+    # The thin parts' area within 12 cm (an OpenCV elliptic disc) of each palm-like pixel: a disc sum at those
+    # pixels only, row by row from running sums (compiled: :mod:`._kernels` says why).
+    from ._kernels import ring_sums
+
+    cumulative = np.zeros((blob.shape[0], blob.shape[1] + 1))
+    np.cumsum(np.where(thin, footprint, 0.0), axis=1, out=cumulative[:, 1:])
+    rows, cols = np.nonzero(palm_like)
+    score = ring_sums(cumulative, rows, cols, *_disc_runs(max(2, int(round(0.12 * px))))) + 1e-6 * dist[rows, cols]
+    best = int(np.argmax(score))  # the first in pixel order of the most; dist breaks ties toward the centre
+    pv, pu, fingers = int(rows[best]), int(cols[best]), float(score[best])
     rows, cols = np.ogrid[:z.shape[0], :z.shape[1]]
     near = (rows - pv) ** 2 + (cols - pu) ** 2
     local = np.where(palm_like & (near < (0.03 * px) ** 2), dist, 0.0)
     widest = float(np.max(np.where(near < (0.04 * px) ** 2, dist, 0.0)))  # a palm is the widest place about it
     pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
     return int(pv), int(pu), float(dist[pv, pu]), fingers, thin, widest, dist
+
+
+def _disc_runs(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's elliptic disc of a radius (``cv2.MORPH_ELLIPSE``, 2 radius + 1 pixels wide) as one run of columns
+    per row: per row offset -radius..radius, the first and last column offsets (inclusive)."""
+    import cv2
+
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)).astype(bool)
+    first, last = np.argmax(disc, axis=1), 2 * radius - np.argmax(disc[:, ::-1], axis=1)  # every row has a run
+    return first - radius, last - radius
 
 
 def _component_at(mask: np.ndarray, row: int, col: int) -> np.ndarray:

@@ -60,18 +60,18 @@ _PART_STEP = 0.008
 _MAX_GRID_CELLS = 1 << 26
 
 
-def _voxelise(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Centres of the lattice voxels (edge ``voxel_size``, a voxel centred on the origin) that the points
-    (x, y, z), metres, fall in, sorted as :func:`handkin.voxelize.unique_keys` sorts them.
+def _voxelise(keys: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Centres of the lattice voxels (edge ``voxel_size``, a voxel centred on the origin) of the keys (3, N) int64,
+    ``floor(coordinate / voxel_size + 0.5)`` of the points, sorted as :func:`handkin.voxelize.unique_keys` sorts
+    them.
 
     The keys are marked in an occupancy grid over their bounding box by flat index and read back in C order (the
-    same sorted order ``unique_keys`` gives), from one contiguous array per coordinate: the minimum and maximum of
+    same sorted order ``unique_keys`` gives), from one contiguous row per coordinate: the minimum and maximum of
     an (N, 3) array over its rows, as ``unique_keys`` takes them, cost more than the rest together."""
-    keys = [np.floor(c / voxel_size + 0.5).astype(np.int64) for c in (x, y, z)]
-    lo = np.array([k.min() for k in keys])
-    span = np.array([k.max() for k in keys]) - lo + 1
+    lo, hi = keys.min(axis=1), keys.max(axis=1)
+    span = hi - lo + 1
     if float(np.prod(span.astype(float))) > _MAX_GRID_CELLS:
-        return unique_keys(np.column_stack(keys)) * voxel_size
+        return unique_keys(keys.T) * voxel_size
     flat = ((keys[0] - lo[0]) * span[1] + (keys[1] - lo[1])) * span[2] + (keys[2] - lo[2])
     grid = np.zeros(int(np.prod(span)), dtype=bool)
     grid[flat] = True
@@ -200,17 +200,18 @@ def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float
         raise DepthFrameError("no hand pixel", reason="no-hand")
     surface = _lift(u + window[1].start, v + window[0].start, z[v, u], intrinsics)  # backproject's, in its order
     if fill_back == 0:
-        return VoxelImage(_voxelise(*surface.T, voxel_size), voxel_size)
-    if fill == "chord":
+        thickness = np.zeros(len(surface))
+    elif fill == "chord":
         thickness = _chord(z, mask, intrinsics, fill_back)[v, u]
     else:
         thickness = np.full(len(surface), fill_back)
+    # Each point extruded along its ray, p (z + s) / z, at s = 0, spacing, ... <= its thickness (compiled:
+    # :mod:`._kernels` says why).
+    from ._kernels import extruded_keys
+
     spacing = 0.5 * voxel_size
-    counts = np.floor(thickness / spacing + 1e-9).astype(int) + 1  # samples at 0, spacing, ... <= thickness
-    which = np.repeat(np.arange(len(surface)), counts)
-    first = np.repeat(np.cumsum(counts) - counts, counts)
-    along = 1.0 + (np.arange(len(which)) - first) * spacing / surface[which, 2]  # along the ray: p (z + s) / z
-    return VoxelImage(_voxelise(*(surface[which, k] * along for k in range(3)), voxel_size), voxel_size)
+    counts = np.floor(thickness / spacing + 1e-9).astype(np.int64) + 1
+    return VoxelImage(_voxelise(extruded_keys(surface, counts, spacing, voxel_size), voxel_size), voxel_size)
 
 
 def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,

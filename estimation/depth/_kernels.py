@@ -1,0 +1,85 @@
+"""Compiled loops (numba) for the two per-frame image steps whose whole-array NumPy or OpenCV form costs most.
+
+* :func:`ring_sums`, for :func:`~estimation.depth.segmentation.segment_hand`'s palm search: the finger area within
+  12 cm of each palm-wide pixel. The sum over a 24 cm disc is wanted only at those pixels (a few thousand), but
+  OpenCV's ``filter2D`` computes it at every pixel of the blob's window through a DFT larger than the window (the
+  disc is wider than the hand): about 6 of the 25 ms a frame took, 1.5 ms here.
+* :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
+  back-side fill, written point by point instead of through (10^5, 3) arrays of repeated points, offsets and
+  coordinates: 1.4 ms against 8.
+
+Both are the plain loops of what their callers document, in IEEE arithmetic (no fast-math, so no reordered sums
+and no fused multiply-adds). They are imported by the functions that use them, not with the package: numba's
+import and the first call's compilation (a few seconds, cached on disk after that) come with the first frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["extruded_keys", "ring_sums"]
+
+
+@numba.njit(cache=True)
+def ring_sums(cumulative, rows, cols, lo, hi):  # pragma: no cover - compiled
+    """Sums of an image over a disc (any shape of one run of columns per row) centred at given pixels.
+
+    Parameters
+    ----------
+    cumulative : (H, W + 1) float
+        The image's running sum along each row, a 0 column first: ``cumulative[y, x]`` is the sum of ``image[y, :x]``.
+    rows, cols : (K,) int
+        The pixels.
+    lo, hi : (2 r + 1,) int
+        Per row offset ``dy = i - r`` of the disc, its first and last column offsets (inclusive).
+
+    Returns
+    -------
+    (K,) float
+        Per pixel, the sum of the image's values over the disc about it (0 outside the image).
+    """
+    height, width = cumulative.shape[0], cumulative.shape[1] - 1
+    r = len(lo) // 2
+    out = np.zeros(len(rows))
+    for k in range(len(rows)):
+        total = 0.0
+        for i in range(len(lo)):
+            y = rows[k] + i - r
+            if y < 0 or y >= height:
+                continue
+            a = max(cols[k] + lo[i], 0)
+            b = min(cols[k] + hi[i] + 1, width)
+            if a < b:
+                total += cumulative[y, b] - cumulative[y, a]
+        out[k] = total
+    return out
+
+
+@numba.njit(cache=True)
+def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - compiled
+    """Lattice keys of the surface points extruded along their rays: point p, sample i < counts[n], at
+    ``p (1 + i spacing / z)``, key ``floor(x / voxel_size + 0.5)`` per coordinate, in the order point by point.
+
+    Parameters
+    ----------
+    surface : (N, 3) float, metres
+    counts : (N,) int
+    spacing, voxel_size : float, metres
+
+    Returns
+    -------
+    (3, sum(counts)) int64
+    """
+    keys = np.empty((3, counts.sum()), np.int64)
+    k = 0
+    for n in range(len(surface)):
+        z = surface[n, 2]
+        for i in range(counts[n]):
+            along = 1.0 + (i * spacing) / z
+            for c in range(3):
+                keys[c, k] = np.int64(math.floor(surface[n, c] * along / voxel_size + 0.5))
+            k += 1
+    return keys

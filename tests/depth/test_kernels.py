@@ -1,0 +1,45 @@
+"""The compiled loops of the depth path against the whole-array forms they replace."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from estimation.depth._kernels import extruded_keys, ring_sums
+from estimation.depth.segmentation import _disc_runs
+
+
+@pytest.mark.parametrize("radius", [2, 7, 40, 117])
+def test_ring_sums_are_the_disc_sums_of_opencvs_ellipse(radius):
+    """Per pixel, the image's sum over OpenCV's elliptic disc about it (0 outside the image), to 1e-12 of the
+    direct sum, at pixels inside the image and next to its edges."""
+    rng = np.random.default_rng(radius)
+    image = np.where(rng.random((90, 130)) < 0.3, rng.random((90, 130)) * 1e-3, 0.0)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)).astype(bool)
+    lo, hi = _disc_runs(radius)
+    for row, (a, b) in enumerate(zip(lo, hi, strict=True)):  # the runs are the disc's rows
+        assert disc[row, a + radius:b + radius + 1].all() and disc[row].sum() == b - a + 1
+    cumulative = np.zeros((90, 131))
+    np.cumsum(image, axis=1, out=cumulative[:, 1:])
+    rows = np.concatenate([rng.integers(0, 90, 200), [0, 89, 0, 89]])
+    cols = np.concatenate([rng.integers(0, 130, 200), [0, 129, 129, 0]])
+    padded = np.pad(image, radius)
+    direct = [padded[r:r + 2 * radius + 1, c:c + 2 * radius + 1][disc].sum() for r, c in zip(rows, cols, strict=True)]
+    np.testing.assert_allclose(ring_sums(cumulative, rows, cols, lo, hi), direct, rtol=0, atol=1e-12)
+
+
+def test_extruded_keys_are_the_lattice_keys_of_the_extruded_points():
+    """Each surface point p, sample i < its count, at p (1 + i spacing / z): the lattice key of every sample, in
+    order, as the whole-array form gives them (where a coordinate is not within 1e-9 of a voxel boundary)."""
+    rng = np.random.default_rng(3)
+    surface = np.column_stack([rng.uniform(-0.1, 0.1, (500, 2)), rng.uniform(0.3, 0.7, 500)])
+    counts = rng.integers(1, 13, 500)
+    keys = extruded_keys(surface, counts, 0.002, 0.004)
+    which = np.repeat(np.arange(500), counts)
+    step = np.arange(len(which)) - np.repeat(np.cumsum(counts) - counts, counts)
+    points = surface[which] * (1.0 + step * 0.002 / surface[which, 2])[:, None]
+    scaled = points / 0.004 + 0.5
+    clear = np.all(np.abs(scaled - np.round(scaled)) > 1e-9, axis=1)
+    assert keys.shape == (3, counts.sum()) and clear.mean() > 0.99
+    np.testing.assert_array_equal(keys.T[clear], np.floor(scaled[clear]).astype(np.int64))
