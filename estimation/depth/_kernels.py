@@ -1,14 +1,18 @@
-"""Compiled loops (numba) for the two per-frame image steps whose whole-array NumPy or OpenCV form costs most.
+"""Compiled loops (numba) for the per-frame steps of the depth path whose whole-array NumPy or OpenCV form costs
+most.
 
 * :func:`ring_sums`, for :func:`~estimation.depth.segmentation.segment_hand`'s palm search: the finger area within
   12 cm of each palm-wide pixel. The sum over a 24 cm disc is wanted only at those pixels (a few thousand), but
   OpenCV's ``filter2D`` computes it at every pixel of the blob's window through a DFT larger than the window (the
   disc is wider than the hand): about 6 of the 25 ms a frame took, 1.5 ms here.
+* :func:`nearest_solid`, for :func:`~estimation.depth.segment_support` and the other matches of seen points to
+  the model's 20 cylinders: each of a hand's 15,000 points against each cylinder, where the whole-array form
+  made (N, 20, 3) arrays of differences and reduced them with einsums: 20-40 ms, 3 here.
 * :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
   back-side fill, written point by point instead of through (10^5, 3) arrays of repeated points, offsets and
   coordinates: 1.4 ms against 8.
 
-Both are the plain loops of what their callers document, in IEEE arithmetic (no fast-math, so no reordered sums
+All are the plain loops of what their callers document, in IEEE arithmetic (no fast-math, so no reordered sums
 and no fused multiply-adds). They are imported by the functions that use them, not with the package: numba's
 import and the first call's compilation (a few seconds, cached on disk after that) come with the first frame.
 """
@@ -20,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["extruded_keys", "ring_sums"]
+__all__ = ["extruded_keys", "nearest_solid", "ring_sums"]
 
 
 @numba.njit(cache=True)
@@ -83,3 +87,48 @@ def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - c
                 keys[c, k] = np.int64(math.floor(surface[n, c] * along / voxel_size + 0.5))
             k += 1
     return keys
+
+
+@numba.njit(cache=True)
+def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - compiled
+    """Per point, the cylinder it is deepest in, or else the nearest one (the first of equals).
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres
+    radius, half : (S,) float, metres
+        The cylinders' radii and half lengths.
+    centre, axis : (S, 3) float
+        Their centres (metres) and unit axes.
+
+    Returns
+    -------
+    (N,) int
+        From each point's difference to each centre ``d``: ``t = d . axis``, the radial distance ``|d - t axis|``,
+        ``dr`` and ``dt`` its excess over the radius and that of ``|t|`` over the half length; inside (both <= 0)
+        the key is ``max(dr, dt)`` (the depth, negative), outside ``max(dr, 0)^2 + max(dt, 0)^2`` (the squared
+        distance); the least key.
+    """
+    out = np.empty(len(points), np.intp)
+    for n in range(len(points)):
+        best = np.inf
+        j = 0
+        for s in range(len(radius)):
+            d0 = points[n, 0] - centre[s, 0]
+            d1 = points[n, 1] - centre[s, 1]
+            d2 = points[n, 2] - centre[s, 2]
+            t = d0 * axis[s, 0] + d1 * axis[s, 1] + d2 * axis[s, 2]
+            r0 = d0 - t * axis[s, 0]
+            r1 = d1 - t * axis[s, 1]
+            r2 = d2 - t * axis[s, 2]
+            dr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - radius[s]
+            dt = abs(t) - half[s]
+            if dr <= 0.0 and dt <= 0.0:
+                key = max(dr, dt)
+            else:
+                key = max(dr, 0.0) ** 2 + max(dt, 0.0) ** 2
+            if key < best:
+                best = key
+                j = s
+        out[n] = j
+    return out

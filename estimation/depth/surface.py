@@ -35,9 +35,8 @@ def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, p
     as :class:`~estimation.ecm.ECM` does. A point outside every cylinder is matched to the nearest one (the exact
     distance to their union); a point inside is matched to the cylinder it is deepest in and gets its depth below
     that one's surface, negative (exact when a single cylinder holds it). Written here: it is the cylinders'
-    closed-form geometry, which no library used by the project offers. The cylinder is picked from matrix products
-    over all point-cylinder pairs (:func:`_nearest_solid`, fast), which pick the one the pairs' own differences do
-    but where two tie to within a few nanometres; the geometry is then the point's own against that cylinder.
+    closed-form geometry, which no library used by the project offers. The cylinder is picked by a compiled loop
+    over all point-cylinder pairs (:func:`_nearest_solid`); the geometry is then the point's against that one.
 
     Parameters
     ----------
@@ -114,46 +113,17 @@ def _match(points, seg, radius, half, centre, axis):
     return seg[j], j, (t, radial, rho, dr, dt, inside, signed)
 
 
-#: Points per block in :func:`_nearest_solid`: its (solids, block) arrays stay in the processor's cache.
-_BLOCK = 4096
-
-
 def _nearest_solid(points, radius, half, centre, axis) -> np.ndarray:
     """(N,) index of the solid each point is deepest in, or else nearest to: the solid :func:`_match` takes.
 
-    Written for speed (the direct form, an (N, S, 3) array of differences and einsums over it, took 20-40 ms for
-    the 15,000 pixels of a hand): the coordinate along every axis, ``a . p - a . c``, and the squared distance to
-    every centre, ``|p|^2 - 2 c . p + |c|^2``, are matrix products (BLAS) over (solids, points) arrays, in blocks
-    of :data:`_BLOCK` points; the radial distance is the root of their difference, and the solid the one of least
-    depth inside (negative), else of least squared distance outside. Points and centres are taken about the
-    centres' mean, so the squared distances are good to about 1e-17 m^2: a point near a solid's axis, where the
-    root magnifies that most, has its radial distance good to a few nanometres. So a point goes to another solid
-    than the direct differences would give only where two solids tie to within that; :func:`_match` then
-    computes its distance to the chosen solid from the point's own difference, as exactly as before.
+    Every point against every solid from their own difference, ``p - c``: along the axis ``t``, the radial
+    distance, the depth inside (the deeper of side and caps) or the squared distance outside; the least depth
+    inside, else the least squared distance. A compiled loop (:mod:`._kernels`): the whole-array form, (N, S, 3)
+    differences and einsums over them, took 20-40 ms for the 15,000 pixels of a hand; this takes about 3.
     """
-    origin = centre.mean(axis=0)
-    c = centre - origin
-    along = np.column_stack([axis, -np.einsum("si,si->s", c, axis)])  # t = along @ [p; 1]
-    square = np.column_stack([-2.0 * c, np.einsum("si,si->s", c, c)])  # |p - c|^2 - |p|^2 = square @ [p; 1]
-    lifted = np.ones((4, len(points)))
-    lifted[:3] = (points - origin).T
-    j = np.empty(len(points), dtype=np.intp)
-    for k in range(0, len(points), _BLOCK):
-        p = lifted[:, k:k + _BLOCK]
-        t = along @ p
-        d2 = square @ p
-        d2 += np.einsum("in,in->n", p[:3], p[:3])
-        d2 -= np.square(t)  # the radial distance, squared
-        dr = np.sqrt(np.maximum(d2, 0.0, out=d2), out=d2)
-        dr -= radius[:, None]
-        dt = np.abs(t, out=t)
-        dt -= half[:, None]
-        deep = np.minimum(np.maximum(dr, dt), 0.0)  # below the surface, inside (<= 0); 0 outside
-        key = np.square(np.maximum(dr, 0.0, out=dr), out=dr)
-        key += np.square(np.maximum(dt, 0.0, out=dt), out=dt)  # the squared distance outside; 0 inside
-        key += deep
-        j[k:k + _BLOCK] = np.argmin(key, axis=0)
-    return j
+    from ._kernels import nearest_solid
+
+    return nearest_solid(np.ascontiguousarray(points, dtype=float), radius, half, centre, axis)
 
 
 def surface_distance(hand: HandModel, q, points) -> np.ndarray:

@@ -102,9 +102,9 @@ def _nearest_surface_direct(hand, mu, R, points):
 
 @pytest.mark.parametrize("offset", [0.0, 0.5, 3.0])
 def test_nearest_surface_picks_the_cylinder_of_the_direct_differences(hand, offset):
-    """The cylinder each point is matched to comes from matrix products over all point-cylinder pairs; it is the
-    one the pairs' own differences give (nearest outside, deepest inside), and the distance the same to 1e-12 m,
-    for points around a hand at the origin and half a metre or 3 m away (camera frames), on and off the axes."""
+    """The cylinder each point is matched to (a compiled loop over all point-cylinder pairs) is the one the
+    whole-array differences give (nearest outside, deepest inside), and the distance the same to 1e-12 m, for
+    points around a hand at the origin and half a metre or 3 m away (camera frames), on and off the axes."""
     rng = np.random.default_rng(11)
     q = hand.random_configuration(rng)
     q[:3] += offset * np.array([0.2, -0.1, 1.0])
