@@ -8,6 +8,8 @@ most.
 * :func:`nearest_solid`, for :func:`~estimation.depth.segment_support` and the other matches of seen points to
   the model's 20 cylinders: each of a hand's 15,000 points against each cylinder, where the whole-array form
   made (N, 20, 3) arrays of differences and reduced them with einsums: 20-40 ms, 3 here.
+* :func:`far_side`, for :func:`~estimation.depth.segmentation.segment_hand`'s blobs: the pixels behind a depth
+  jump, one pass over the whole image instead of eight whole-image array operations: 0.5 ms against 4.
 * :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
   back-side fill, written point by point instead of through (10^5, 3) arrays of repeated points, offsets and
   coordinates: 1.4 ms against 8.
@@ -24,7 +26,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["extruded_keys", "nearest_solid", "ring_sums"]
+__all__ = ["extruded_keys", "far_side", "nearest_solid", "ring_sums"]
 
 
 @numba.njit(cache=True)
@@ -132,3 +134,28 @@ def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - com
                 j = s
         out[n] = j
     return out
+
+
+@numba.njit(cache=True)
+def far_side(z, jump):  # pragma: no cover - compiled
+    """(H, W) bool: the valid pixels (z > 0) more than ``jump`` behind a valid 4-neighbour, ``z - z_nb > jump``.
+
+    Parameters
+    ----------
+    z : (H, W) float, metres
+        0 where there is no data.
+    jump : float, metres
+    """
+    height, width = z.shape
+    far = np.zeros((height, width), np.bool_)
+    for y in range(height):
+        for x in range(width):
+            here = z[y, x]
+            if here <= 0.0:
+                continue
+            for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                v, u = y + dy, x + dx
+                if 0 <= v < height and 0 <= u < width and z[v, u] > 0.0 and here - z[v, u] > jump:
+                    far[y, x] = True
+                    break
+    return far

@@ -62,17 +62,11 @@ class HandSegmentation:
 
 
 def _far_side_of_jumps(z: np.ndarray, jump: float) -> np.ndarray:
-    """Pixels more than ``jump`` metres behind a valid 4-neighbour (the far side of a depth edge)."""
-    valid = z > 0
-    far = np.zeros_like(valid)
-    pairs = (((slice(None, -1),), (slice(1, None),)),  # vertical neighbours, then horizontal ones
-             ((slice(None), slice(None, -1)), (slice(None), slice(1, None))))
-    for first, second in pairs:  # each pair once, its step both ways (a - b is exactly -(b - a))
-        both = valid[first] & valid[second]
-        step = z[second] - z[first]
-        far[second] |= both & (step > jump)
-        far[first] |= both & (step < -jump)
-    return far
+    """Pixels more than ``jump`` metres behind a valid 4-neighbour (the far side of a depth edge); a compiled pass
+    over the image (:mod:`._kernels` says why)."""
+    from ._kernels import far_side
+
+    return far_side(np.ascontiguousarray(z, dtype=np.float64), float(jump))
 
 
 #: Pixels around a blob's bounding box in which :func:`segment_hand` works instead of the whole image: the

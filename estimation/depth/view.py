@@ -105,8 +105,9 @@ class DepthView:
         hand = _closed(mask).astype(bool)
         self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
         self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
-        self._dt_du = cv2.Sobel(self._dt, cv2.CV_64F, 1, 0, ksize=3) / 8.0
-        self._dt_dv = cv2.Sobel(self._dt, cv2.CV_64F, 0, 1, ksize=3) / 8.0
+        # the central differences (Sobel / 8); the scale applied inside the filter, exact as a power of 2
+        self._dt_du = cv2.Sobel(self._dt, cv2.CV_64F, 1, 0, ksize=3, scale=0.125)
+        self._dt_dv = cv2.Sobel(self._dt, cv2.CV_64F, 0, 1, ksize=3, scale=0.125)
         self._K = intrinsics.camera_matrix
         self._dist = np.zeros(5) if intrinsics.distortion is None else np.array(intrinsics.distortion)
         self._f = 0.5 * (intrinsics.fx + intrinsics.fy)

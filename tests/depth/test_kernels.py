@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.depth._kernels import extruded_keys, ring_sums
+from estimation.depth._kernels import extruded_keys, far_side, ring_sums
 from estimation.depth.segmentation import _disc_runs
 
 
@@ -43,3 +43,20 @@ def test_extruded_keys_are_the_lattice_keys_of_the_extruded_points():
     clear = np.all(np.abs(scaled - np.round(scaled)) > 1e-9, axis=1)
     assert keys.shape == (3, counts.sum()) and clear.mean() > 0.99
     np.testing.assert_array_equal(keys.T[clear], np.floor(scaled[clear]).astype(np.int64))
+
+
+def test_far_side_is_behind_a_valid_neighbour():
+    """The valid pixels more than the jump behind one of their valid 4-neighbours, as the whole-array shifts of
+    the image give them (depths on a 1/1024 m grid, so no step is within rounding of the jump)."""
+    rng = np.random.default_rng(4)
+    z = np.round(rng.uniform(0.3, 0.5, (60, 80)) * 1024) / 1024
+    z[rng.random((60, 80)) < 0.2] = 0.0
+    z[20:40, 30:50] -= 100 / 1024  # a nearer block: its outer ring is jumped from
+    z[z < 0.25] = 0.0
+    expected = np.zeros(z.shape, bool)
+    padded = np.pad(z, 1)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        nb = padded[1 + dy:61 + dy, 1 + dx:81 + dx]
+        expected |= (z > 0) & (nb > 0) & (z - nb > 0.03)
+    assert expected.sum() > 50
+    np.testing.assert_array_equal(far_side(z, 0.03), expected)
