@@ -281,8 +281,7 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     dist = cv2.distanceTransform(closed, cv2.DIST_L2, 5) * (z / f)
     dist[~blob] = 0.0
     r_open = max(1, int(round(0.015 * px)))
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_open + 1, 2 * r_open + 1))
-    thin = blob & ~cv2.morphologyEx(closed, cv2.MORPH_OPEN, disc).astype(bool)
+    thin = blob & ~_disc_filter(_disc_filter(closed, r_open, dilate=False), r_open, dilate=True).astype(bool)
     n_thin, thin_labels = cv2.connectedComponents(thin.astype(np.uint8), connectivity=8)
     thin_area = np.bincount(thin_labels.ravel(), weights=footprint.ravel(), minlength=n_thin)
     thin_area[0] = 0.0
@@ -317,6 +316,27 @@ def _disc_runs(radius: int) -> tuple[np.ndarray, np.ndarray]:
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)).astype(bool)
     first, last = np.argmax(disc, axis=1), 2 * radius - np.argmax(disc[:, ::-1], axis=1)  # every row has a run
     return first - radius, last - radius
+
+
+def _disc_filter(image: np.ndarray, radius: int, *, dilate: bool) -> np.ndarray:
+    """Dilation (or erosion) of an image by OpenCV's elliptic disc of a radius, the same as ``cv2.dilate``
+    (``cv2.erode``) with ``cv2.MORPH_ELLIPSE`` to the bit: the disc is one run of columns per row, so the result is
+    the maximum (minimum) over its rows of the row-shifted image filtered by that row's run, a rectangle OpenCV
+    filters fast; at a radius of 15 pixels (a finger's at half a metre) 1.2 ms against 2 on a hand's window.
+    Pixels beyond the image are ignored, as OpenCV's default border does."""
+    import cv2
+
+    op, combine = (cv2.dilate, np.maximum) if dilate else (cv2.erode, np.minimum)
+    if radius < 8:  # a small disc: OpenCV's own filter is the faster
+        return op(image, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
+    _, last = _disc_runs(radius)  # the disc is symmetric: row offsets dy and -dy have the run -last..last
+    runs = {h: op(image, np.ones((1, 2 * h + 1), np.uint8)) for h in set(last.tolist())}
+    out = runs[int(last[radius])].copy()  # the middle row
+    for dy in range(1, min(radius, image.shape[0] - 1) + 1):
+        run = runs[int(last[radius + dy])]
+        combine(out[:-dy], run[dy:], out=out[:-dy])  # the row dy below each pixel
+        combine(out[dy:], run[:-dy], out=out[dy:])  # and the one dy above
+    return out
 
 
 def _component_at(mask: np.ndarray, row: int, col: int) -> np.ndarray:

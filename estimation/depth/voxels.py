@@ -33,7 +33,7 @@ from handkin.voxelize import unique_keys
 from .exceptions import DepthError, DepthFrameError
 from .images import _checked_depth, _depth_metres, _lift, _metres, list_depth_images, read_depth_image
 from .intrinsics import Intrinsics, load_intrinsics
-from .segmentation import HandSegmentation, _bounds, _window, segment_hand
+from .segmentation import HandSegmentation, _bounds, _disc_filter, _window, segment_hand
 
 __all__ = [
     "DEFAULT_FILL_BACK",
@@ -137,7 +137,7 @@ def _chord(z: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, max_thicknes
     f = 0.5 * (intrinsics.fx + intrinsics.fy)
     zs = z[mask]
     w = max(1, int(np.ceil(_RIDGE_WINDOW * f / (np.median(zs) if zs.size else 1.0))))
-    ridge = cv2.dilate(inside, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * w + 1, 2 * w + 1)))
+    ridge = _disc_filter(inside, w, dilate=True)  # cv2.dilate by the elliptic disc, faster
     d, r = inside * z / f, ridge * z / f
     thickness = 2.0 * np.sqrt(np.clip(d * (2.0 * r - d), 0.0, None))
     return np.where(mask, np.minimum(thickness, max_thickness), 0.0)

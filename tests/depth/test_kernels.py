@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from estimation.depth._kernels import extruded_keys, far_side, ring_sums
-from estimation.depth.segmentation import _disc_runs
+from estimation.depth.segmentation import _disc_filter, _disc_runs
 
 
 @pytest.mark.parametrize("radius", [2, 7, 40, 117])
@@ -60,3 +60,16 @@ def test_far_side_is_behind_a_valid_neighbour():
         expected |= (z > 0) & (nb > 0) & (z - nb > 0.03)
     assert expected.sum() > 50
     np.testing.assert_array_equal(far_side(z, 0.03), expected)
+
+
+@pytest.mark.parametrize("radius", [3, 13, 15, 40])
+def test_disc_filter_is_opencvs_dilation_and_erosion_by_the_ellipse(radius):
+    """The disc's dilation and erosion, built from its rows' runs, are OpenCV's (max and min: no rounding)."""
+    rng = np.random.default_rng(radius)
+    values = rng.random((70, 90)).astype(np.float32)
+    mask = (rng.random((70, 90)) < 0.7).astype(np.uint8)
+    mask[:, :5] = 1  # runs into the image's edge
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    for image in (values, mask):
+        np.testing.assert_array_equal(_disc_filter(image, radius, dilate=True), cv2.dilate(image, disc))
+        np.testing.assert_array_equal(_disc_filter(image, radius, dilate=False), cv2.erode(image, disc))
