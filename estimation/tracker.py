@@ -44,6 +44,7 @@ __all__ = [
     "VoxelHooks",
     "auto_initial_pose",
     "explained_fraction",
+    "moved_onto",
 ]
 
 log = logging.getLogger(__name__)
@@ -169,23 +170,23 @@ def explained_fraction(hand: HandModel, q, image: VoxelImage, *, scale: float = 
     mu, R = hand.segment_frames(q)
     if scale != 1.0:
         mu = q[:3] + scale * (mu - q[:3])
-    seg, radius, half, centre, axis = _solid_arrays(hand)
+    _, radius, half, c, a = hand.placed_solids(mu, R, scale)
     reach = max(image.voxel_size, 0.006)
-    c = mu[seg] + scale * np.einsum("sij,sj->si", R[seg], centre)
-    a = np.einsum("sij,sj->si", R[seg], axis)
     t = points @ a.T - np.sum(c * a, axis=1)  # (N, solids): along each axis from its centre
     dist2 = np.sum(points**2, axis=1)[:, None] - 2.0 * points @ c.T + np.sum(c**2, axis=1)
     rho2 = dist2 - t * t  # squared distance from each axis
-    near = (np.abs(t) <= scale * half + reach) & (rho2 <= (scale * radius + reach) ** 2)
+    near = (np.abs(t) <= half + reach) & (rho2 <= (radius + reach) ** 2)
     return float(np.mean(near.any(axis=1)))
 
 
-def _solid_arrays(hand: HandModel):
-    """The model's solids as arrays: segment, radius, half length, centre and axis in the component frame."""
-    solids = hand.solids
-    return (np.array([s.segment for s in solids]), np.array([s.radius for s in solids]),
-            0.5 * np.array([s.length for s in solids]), np.array([s.centre for s in solids]),
-            np.array([s.axis for s in solids]))
+def moved_onto(hand: HandModel, q, points, scale: float = 1.0) -> np.ndarray:
+    """Pose q translated so that the model's component centroids (at size ``scale``) are centred on ``points``:
+    where a lost hand is looked for first, its joints as they were."""
+    mu, _ = hand.segment_frames(q)
+    centre = mu.mean(axis=0) if scale == 1.0 else q[:3] + scale * (mu.mean(axis=0) - q[:3])
+    moved = np.array(q, dtype=float)
+    moved[:3] += np.asarray(points).mean(axis=0) - centre
+    return moved
 
 
 def auto_initial_pose(hand: HandModel, points: np.ndarray, ecm: ECM | None = None) -> np.ndarray:
@@ -277,9 +278,7 @@ class VoxelHooks(FrameHooks):
 
     def detect(self, hand, ecm, obs, previous, scale):
         if previous is not None:
-            mu, _ = hand.segment_frames(previous)
-            moved = previous.copy()
-            moved[:3] += obs.image.points.mean(axis=0) - (previous[:3] + scale * (mu.mean(axis=0) - previous[:3]))
+            moved = moved_onto(hand, previous, obs.image.points, scale)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 fit = ecm.fit(obs.image, moved, q_prior=moved, scale=scale, estimate_scale=False)
@@ -388,10 +387,9 @@ class Tracker:
         scale = 1.0
         held: list[tuple[dict, Observation]] = []  # frames not yet final: before the size, or before the first hand
         history: list[np.ndarray] = []  # the last two frames' poses, for the prediction
-        n = 0
-        for k, frame in enumerate(frames):
+        k = -1
+        for k, frame in enumerate(frames):  # k after the loop: the last frame's index
             obs = frame if isinstance(frame, Observation) else Observation(frame)
-            n += 1
             if obs.image is None:
                 record = self._no_hand(k, history[-1] if history else None, scale)
             elif not history:  # the first frame with a hand
@@ -420,10 +418,10 @@ class Tracker:
                 continue  # no hand yet
             yield from (self._final(r, scale) for r, _ in held)
             held = []
-        if n == 0:
+        if k < 0:
             raise ValueError("no frames to track")
         if not history:
-            raise ValueError(f"none of the {n} frames holds a usable hand")
+            raise ValueError(f"none of the {k + 1} frames holds a usable hand")
         if held:
             if estimating:
                 scale = self._settle_size(held)
@@ -442,11 +440,15 @@ class Tracker:
             warnings.simplefilter("ignore", ConvergenceWarning)
             fit = self.ecm.fit(obs.image, start, q_prior=prior, scale=scale, estimate_scale=estimate,
                                view=obs.view)
-        t1 = time.perf_counter()
+        _add(clock, stage, time.perf_counter() - t0)
+        return fit, self._score(fit, obs, clock)
+
+    def _score(self, fit: FitResult, obs, clock: dict) -> float:
+        """The hooks' score of a fit (minus infinity for a failed one), timed as ``score``."""
+        t0 = time.perf_counter()
         score = -np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs)
-        _add(clock, stage, t1 - t0)
-        _add(clock, "score", time.perf_counter() - t1)
-        return fit, score
+        _add(clock, "score", time.perf_counter() - t0)
+        return score
 
     def _detected_fit(self, obs, previous, scale: float, estimate: bool, clock: dict, start=None):
         """The fit of a frame found afresh (or from ``start``), refined by the hooks; and its start."""
@@ -460,10 +462,8 @@ class Tracker:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 fit = self.hooks.refine(self.hand, self.ecm, obs, fit)
-            t1 = time.perf_counter()
-            score = -np.inf if fit.failed else self.hooks.score(self.hand, fit.q, fit.scale, obs)
-            _add(clock, "refine", t1 - t0)
-            _add(clock, "score", time.perf_counter() - t1)
+            _add(clock, "refine", time.perf_counter() - t0)
+            score = self._score(fit, obs, clock)
         return fit, score, start
 
     def _frame(self, k: int, obs, start, previous, scale: float, *, estimate: bool, detect: bool,

@@ -576,6 +576,34 @@ class HandModel:
                 out.append(Solid(s, c.radius, c.length, R.T @ (c.origin.xyz - p), R.T @ c.origin.rotation[:, 2]))
         return tuple(out)
 
+    @cached_property
+    def _solid_table(self) -> tuple[np.ndarray, ...]:
+        """:attr:`solids` as arrays: segment (S,), radius (S,), length (S,), centre (S, 3), axis (S, 3)."""
+        solids = self.solids
+        return (np.array([s.segment for s in solids]), np.array([s.radius for s in solids]),
+                np.array([s.length for s in solids]), np.array([s.centre for s in solids]),
+                np.array([s.axis for s in solids]))
+
+    def placed_solids(self, means: np.ndarray, rotations: np.ndarray, scale: float = 1.0
+                      ) -> tuple[np.ndarray, ...]:
+        """The 20 cylinders placed by the component frames of :meth:`segment_frames`, sized by ``scale`` about each
+        component's centre (as a hand ``scale`` times this one's size puts them).
+
+        Parameters
+        ----------
+        means : (16, 3) float, metres
+        rotations : (16, 3, 3) float
+        scale : float
+
+        Returns
+        -------
+        segment (S,) int, radius (S,), half length (S,), centre (S, 3) and unit axis (S, 3), metres, world frame.
+        """
+        seg, radius, length, centre, axis = self._solid_table
+        return (seg, scale * radius, 0.5 * scale * length,
+                means[seg] + scale * np.einsum("sij,sj->si", rotations[seg], centre),
+                np.einsum("sij,sj->si", rotations[seg], axis))
+
     # ------------------------------------------------------------------ the paper's maximal coordinates
 
     @cached_property

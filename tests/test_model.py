@@ -294,3 +294,23 @@ def test_bad_scale(scale):
 def test_bad_side():
     with pytest.raises(handkin.DimensionError, match="'right' or 'left'"):
         handkin.HandDimensions.adult(side="middle")
+
+
+def test_placed_solids_are_the_urdf_collision_cylinders(hand):
+    """``placed_solids`` at a pose puts each cylinder where the URDF's collision origin, in its link's frame, is;
+    a hand ``s`` times the size (about the palm origin) puts them ``s`` times as far and as large."""
+    q = hand.random_configuration(np.random.default_rng(7))
+    seg, radius, half, centre, axis = hand.placed_solids(*hand.segment_frames(q))
+    links = hand.link_placements(q)
+    expected = [(links[name][0] + links[name][1] @ c.origin.xyz, links[name][1] @ c.origin.rotation[:, 2],
+                 c.radius, c.length) for name in hand.segment_names for c in hand.description.link(name).collisions]
+    np.testing.assert_allclose(centre, [e[0] for e in expected], atol=1e-12)
+    np.testing.assert_allclose(axis, [e[1] for e in expected], atol=1e-12)
+    np.testing.assert_allclose(radius, [e[2] for e in expected], atol=1e-15)
+    np.testing.assert_allclose(2 * half, [e[3] for e in expected], atol=1e-15)
+    big = hand.scaled(1.2)
+    mu, R = hand.segment_frames(q)
+    _, r2, h2, c2, _ = hand.placed_solids(q[:3] + 1.2 * (mu - q[:3]), R, 1.2)
+    np.testing.assert_allclose(c2, big.placed_solids(*big.segment_frames(q))[3], atol=1e-8)  # URDF: 1e-9 m
+    np.testing.assert_allclose(r2, 1.2 * radius, rtol=1e-12)
+    assert len(seg) == 20 and set(seg) == set(range(16))

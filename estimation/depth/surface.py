@@ -60,7 +60,7 @@ def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, p
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
-    solids = _placed_solids(hand, means, rotations, scale)
+    solids = hand.placed_solids(means, rotations, scale)
     seg, j, (t, radial, rho, dr, dt, inside, signed) = _match(points, *solids)
     _, radius, half, centre, axis = (a[j] for a in solids)
     u = radial / np.maximum(rho, 1e-12)[:, None]  # radial unit vector
@@ -74,18 +74,6 @@ def nearest_surface(hand: HandModel, means: np.ndarray, rotations: np.ndarray, p
     normal = away / np.maximum(np.linalg.norm(away, axis=1), 1e-12)[:, None]
     normal = np.where(on_side[:, None], u, np.where(on_cap[:, None], cap, normal))
     return seg, closest, normal, signed
-
-
-def _placed_solids(hand: HandModel, means: np.ndarray, rotations: np.ndarray, scale: float):
-    """The model's cylinders at the component frames: (segment (S,), radius (S,), half length (S,), centre (S, 3),
-    unit axis (S, 3)), camera frame, sized by ``scale`` about each component's centre."""
-    solids = hand.solids
-    seg = np.array([s.segment for s in solids])
-    radius = scale * np.array([s.radius for s in solids])
-    half = 0.5 * scale * np.array([s.length for s in solids])
-    centre = means[seg] + scale * np.einsum("sij,sj->si", rotations[seg], np.array([s.centre for s in solids]))
-    axis = np.einsum("sij,sj->si", rotations[seg], np.array([s.axis for s in solids]))
-    return seg, radius, half, centre, axis
 
 
 def _match(points, seg, radius, half, centre, axis):
@@ -148,7 +136,7 @@ def surface_distance(hand: HandModel, q, points) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
     mu, R = hand.segment_frames(q)
-    return np.abs(_match(points, *_placed_solids(hand, mu, R, 1.0))[2][6])
+    return np.abs(_match(points, *hand.placed_solids(mu, R))[2][6])
 
 
 #: :func:`segment_support`: a visible point within this of the model's surface (metres) supports the segment it
@@ -188,7 +176,7 @@ def segment_support(hand: HandModel, q, points, *, tolerance: float = SUPPORT_TO
     if not (math.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be positive finite metres, got {tolerance!r}")
     mu, R = hand.segment_frames(hand.validate(q))
-    segment, _, (*_, signed) = _match(points, *_placed_solids(hand, mu, R, 1.0))
+    segment, _, (*_, signed) = _match(points, *hand.placed_solids(mu, R))
     return np.bincount(segment[signed < tolerance], minlength=len(hand.segment_names)).astype(int)
 
 

@@ -24,7 +24,7 @@ from handkin.dimensions import FINGERS, HandDimensions
 from handkin.io import PoseTrack
 from handkin.model import HandModel
 
-from ..tracker import FLAG_BITS, FrameHooks, Observation, TrackedFrame, Tracker
+from ..tracker import FLAG_BITS, FrameHooks, Observation, TrackedFrame, Tracker, moved_onto
 from .detection import depth_ecm, initial_pose_from_depth, palm_faces_camera, search_digits
 from .exceptions import DepthError
 from .frames import depth_observations, folder_observations
@@ -98,10 +98,7 @@ class DepthHooks(FrameHooks):
     def detect(self, hand, ecm, obs, previous, scale):
         starts = []
         if previous is not None:  # the previous pose, and moved onto these voxels, compete with fresh candidates
-            moved = previous.copy()
-            mu, _ = hand.segment_frames(moved)
-            moved[:3] += obs.image.points.mean(axis=0) - mu.mean(axis=0)
-            starts = [previous, moved]
+            starts = [previous, moved_onto(hand, previous, obs.image.points, scale)]
         return initial_pose_from_depth(hand, obs.image, obs.data, starts=starts, view=obs.view)
 
     def score(self, hand, q, scale, obs):
