@@ -13,11 +13,15 @@ import argparse
 import json
 import logging
 import os
+import pkgutil
 import sys
 import time
+from importlib import import_module
 from pathlib import Path
 
 import numpy as np
+
+from . import commands
 
 __all__ = ["main"]
 
@@ -780,6 +784,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, default=Path("results/demo"))
     s.add_argument("--frames", type=int, default=40)
     s.set_defaults(func=cmd_demo)
+
+    # Subcommands with a module of their own in ``estimation.commands`` (see its docstring), in name order.
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        import_module(f"{commands.__name__}.{info.name}").register(sub, common)
     return p
 
 

@@ -1,0 +1,1 @@
+"""Retargeting tracked human hand poses onto robot hands."""
