@@ -1,0 +1,1 @@
+"""Calibrating the hand model to a user's own hand from a short sequence."""
