@@ -245,7 +245,10 @@ def cmd_urdf(args) -> int:
     inputs = _file_inputs(args)
     if args.fit_fingers is not None and Path(args.fit_fingers).is_dir():
         inputs.update(_depth_inputs(args.fit_fingers))
+    if args.limits is not None and Path(args.limits).is_file():
+        inputs[_resolved(args.limits)] = "the --limits file"
     _check_outputs({"--out": args.out}, inputs)
+    limits = _limits_file(args.limits) if args.limits is not None else None  # before a fit: a bad file is one line
     try:
         dims = HandDimensions.adult(side=args.side, scale=args.scale)
         if given:
@@ -257,15 +260,29 @@ def cmd_urdf(args) -> int:
         given.update({f: best for f in FINGERS})
     elif args.intrinsics is not None or args.box is not None or args.factors is not None:
         raise UsageError("--intrinsics, --factors and --box go with --fit-fingers DEPTH_DIR")
-    description = build_description(dims)
+    description = build_description(dims, limits=limits)
     if args.out is None:
         sys.stdout.write(urdf_string(description))
     else:
         write_urdf(description, args.out)
         if not args.quiet:
             digits = f"; digit lengths {' '.join(f'{d}={k:g}' for d, k in given.items())}" if given else ""
-            print(f"wrote {args.out} ({args.side} hand, scale {args.scale}{digits})")
+            changed = [] if limits is None else [n for n, src in limits.sources.items() if src == str(args.limits)]
+            own = f"; limits of {', '.join(changed)} from {args.limits}" if changed else ""
+            print(f"wrote {args.out} ({args.side} hand, scale {args.scale}{digits}{own})")
     return 0
+
+
+def _limits_file(path):
+    """``--limits FILE``: the published limits with those of the file (JSON or TOML, joint = [lower, upper] in
+    degrees); its problems as one line naming the file and the joint."""
+    from handkin.exceptions import InvalidLimitsError
+    from handkin.limits import JointLimits
+
+    try:
+        return JointLimits.load(path)
+    except InvalidLimitsError as exc:
+        raise UsageError(f"--limits: {exc}") from None
 
 
 def _fit_fingers(args, dims, given: dict):
@@ -512,23 +529,34 @@ def cmd_track(args) -> int:
 
 
 def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: str = "first-truth",
-                  quiet: bool = True, stress: bool = False, projection: str = "newton") -> dict:
-    """Track the paper's sequences (and optionally the stress variants) in memory; returns the JSON dict."""
+                  quiet: bool = True, stress: bool = False, projection: str = "newton", hand=None,
+                  data_hand=None, variants=None) -> dict:
+    """Track the paper's sequences (and optionally the stress variants) in memory; returns the JSON dict.
+
+    ``hand`` tracks (default the adult hand); ``data_hand`` makes the voxels and the truth (default ``hand``):
+    a hand of other limits (``handpose bench --urdf``) is given the same motions as the published limits allow,
+    from the first true pose clipped into its limits. ``variants`` picks stress variants (default all).
+    """
     from handkin import HandModel
     from handkin.sequences import make_sequence
     from handkin.voxelize import voxelize
 
     from .metrics import evaluate
 
-    hand = HandModel()
-    out: dict = {"sequences": {}, "paper": {}, "stress": {}, "accuracy": {}}
+    hand = hand if hand is not None else HandModel()
+    data_hand = data_hand if data_hand is not None else hand
+    out: dict = {"sequences": {}, "paper": {}, "stress": {}, "accuracy": {}, "kept_previous": {}}
+
+    def start(q):
+        return hand.clip_to_limits(q)
+
     for name in sequences:
-        qs = make_sequence(name, hand, frames)
-        images = [voxelize(hand, q, voxel_size) for q in qs]
-        truth = [hand.segment_frames(q) for q in qs]
+        qs = make_sequence(name, data_hand, frames)
+        images = [voxelize(data_hand, q, voxel_size) for q in qs]
+        truth = [data_hand.segment_frames(q) for q in qs]
         tp, tr = np.array([t[0] for t in truth]), np.array([t[1] for t in truth])
         for method in methods:
-            q0 = qs[0] if init == "first-truth" else "auto"
+            q0 = start(qs[0]) if init == "first-truth" else "auto"
             track = _track_frames(hand, images, q0, method, projection=projection, quiet=quiet,
                                   desc=f"{name} ({method})")
             acc = evaluate(track.positions, track.rotations, tp, tr,
@@ -536,21 +564,38 @@ def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: s
             key = "sequences" if method == "joint" else "paper"
             out[key][name] = acc.as_dict()
             out["accuracy"][(method, name)] = acc
+            out["kept_previous"][f"{method}/{name}"] = int(np.count_nonzero(np.asarray(track.flags) & 16))
     if stress:
         from handkin.stress import STRESS_VARIANTS, make_stress_sequence
 
-        for variant in STRESS_VARIANTS:
-            qs, images, info = make_stress_sequence(variant, hand, frames=frames, voxel_size=voxel_size)
+        for variant in (STRESS_VARIANTS if variants is None else variants):
+            qs, images, info = make_stress_sequence(variant, data_hand, frames=frames, voxel_size=voxel_size)
             tp, tr = info["positions"], info["rotations"]
-            q0 = "auto" if info.get("init") == "auto" else qs[0]
+            q0 = "auto" if info.get("init") == "auto" else start(qs[0])
             track = _track_frames(hand, images, q0, "joint", quiet=quiet, desc=f"stress {variant}")
             acc = evaluate(track.positions, track.rotations, tp, tr,
                            frames_per_second=len(images) / track.seconds.sum())
             out["stress"][variant] = acc.as_dict()
             out["accuracy"][("stress", variant)] = acc
+            out["kept_previous"][f"stress/{variant}"] = int(np.count_nonzero(np.asarray(track.flags) & 16))
     out["settings"] = {"frames": frames, "voxel_size": voxel_size, "init": init, "methods": list(methods),
                        "default_method": "joint", "paper_projection": projection}
     return out
+
+
+def _bench_hands(args):
+    """``bench --urdf``: the hand of that URDF, and the same hand at the published limits (which makes the voxels
+    and the truth, and is tracked beside it); (None, None) without ``--urdf``."""
+    from handkin import HandModel, URDFError
+    from handkin.limits import JointLimits
+
+    if args.urdf is None:
+        return None, None
+    try:
+        own = HandModel(args.urdf)
+    except URDFError as exc:
+        raise UsageError(f"--urdf: {exc}") from None
+    return own, own.with_limits(JointLimits.published())
 
 
 def cmd_bench(args) -> int:
@@ -562,10 +607,14 @@ def cmd_bench(args) -> int:
         raise UsageError("--projection goes with --method paper or both (the joint-space method has no projection "
                          "step)")
     args.voxel_size, args.projection = voxel_size, args.projection or "newton"
-    _check_outputs({"--json": args.json})
+    _check_outputs({"--json": args.json}, _file_inputs(args))
+    own, published = _bench_hands(args)
     t0 = time.perf_counter()
-    result = run_benchmark(args.sequences, frames=args.frames, voxel_size=args.voxel_size, methods=methods,
-                           init=args.init, quiet=args.quiet, stress=args.stress, projection=args.projection)
+    options = {"frames": args.frames, "voxel_size": args.voxel_size, "methods": methods, "init": args.init,
+               "quiet": args.quiet, "stress": args.stress, "projection": args.projection}
+    if own is not None:
+        return _bench_own_limits(args, own, published, options, t0)
+    result = run_benchmark(args.sequences, **options)
     acc = result.pop("accuracy")
     result["settings"]["seconds"] = time.perf_counter() - t0
     if not args.quiet:
@@ -579,6 +628,42 @@ def cmd_bench(args) -> int:
         if args.stress:
             comparison["stress"] = {k[1]: v for k, v in acc.items() if k[0] == "stress"}
         print(format_comparison(comparison))
+    if args.json:
+        _write_json(Path(args.json), result)
+        if not args.quiet:
+            print(f"wrote {args.json}")
+    return 0
+
+
+def _bench_own_limits(args, own, published, options: dict, t0: float) -> int:
+    """``bench --urdf OWN.urdf``: the motions made by the hand at the published limits, tracked by it and by the
+    URDF's hand, side by side: accuracy, lost frames (a component over 15 mm or 30 degrees off) and the frames
+    that kept the previous pose."""
+    from handkin.limits import JointLimits
+
+    from .metrics import format_comparison
+
+    runs = {"published limits": run_benchmark(args.sequences, hand=published, data_hand=published, **options),
+            f"{args.urdf.name}": run_benchmark(args.sequences, hand=own, data_hand=published, **options)}
+    default = JointLimits.published()
+    changed = {n: [round(v, 3) for v in own.limits.degrees()[n]] for n in own.limits
+               if not np.allclose(own.limits[n], default[n], rtol=0.0, atol=1e-8)}  # a URDF keeps 1e-9 rad
+    accuracy = {label: run.pop("accuracy") for label, run in runs.items()}
+    result = {"urdf": str(args.urdf), "changed_limits_deg": changed, "runs": runs,
+              "seconds": time.perf_counter() - t0}
+    if not args.quiet:
+        print(f"{args.urdf}: limits other than the published ones (deg): "
+              + (", ".join(f"{n} {lo:g}..{hi:g}" for n, (lo, hi) in changed.items()) or "none"))
+        rows: dict = {}
+        for method in (*options["methods"], "stress"):
+            for label, acc in accuracy.items():
+                for (m, name), a in acc.items():
+                    if m == method:
+                        rows.setdefault(f"{method}, {label}", {})[name] = a
+        print(format_comparison(rows))
+        print("frames that kept the previous pose: " + "; ".join(
+            f"{label}: " + ", ".join(f"{k} {v}" for k, v in run["kept_previous"].items())
+            for label, run in runs.items()))
     if args.json:
         _write_json(Path(args.json), result)
         if not args.quiet:
@@ -704,6 +789,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--factors", type=float, nargs="+", help="--fit-fingers: the factors to try (default 0.75 to "
                    "1.15 in steps of 0.05)")
     s.add_argument("--box", **BOX_ARGUMENT)
+    s.add_argument("--limits", type=Path, metavar="FILE",
+                   help="joint limits of one's own: a JSON or TOML file of joint = [lower, upper] in degrees by URDF "
+                        "joint name (e.g. index_pip_flexion = [0, 40]); the joints it leaves out keep the published "
+                        "limits")
     s.add_argument("--out", type=Path, help="output file (default: standard output)")
     s.set_defaults(func=cmd_urdf)
 
@@ -759,6 +848,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--projection", choices=("newton", "ipopt"),
                    help="projection step of the paper's method (default newton)")
     s.add_argument("--stress", action="store_true", help="also run the stress variants")
+    s.add_argument("--urdf", type=Path, help="track with the hand of this URDF (e.g. handpose urdf --limits), beside "
+                   "the same hand at the published limits, on the motions the published limits allow")
     s.add_argument("--json", type=Path, help="write the figures as JSON")
     s.set_defaults(func=cmd_bench)
 

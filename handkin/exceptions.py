@@ -9,6 +9,7 @@ __all__ = [
     "DimensionError",
     "HandMismatchError",
     "HandkinError",
+    "InvalidLimitsError",
     "JointLimitError",
     "SyntheticDataError",
     "UnknownJointError",
@@ -104,6 +105,23 @@ class JointLimitError(HandkinError, ValueError):
             f"[{self.lower:.6g}, {self.upper:.6g}] rad ([{self.lower * deg:.4g}, {self.upper * deg:.4g}] deg)"
             + (f"; {hint}" if hint else "")
         )
+
+
+class InvalidLimitsError(HandkinError, ValueError):
+    """Joint limits that cannot be set (:mod:`handkin.limits`): an unknown joint, lower above upper, a limit
+    outside what the joint allows, or a limits file that is missing or malformed.
+
+    Attributes
+    ----------
+    joint : str or None
+        The joint at fault (None for a problem of the file as a whole).
+    path : pathlib.Path or None
+        The limits file, when the limits came from one.
+    """
+
+    def __init__(self, message: str, *, joint: str | None = None, path=None):
+        self.joint, self.path = joint, path
+        super().__init__(message)
 
 
 class URDFError(HandkinError, ValueError):

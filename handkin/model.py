@@ -27,8 +27,17 @@ import pinocchio as pin
 from .dimensions import HandDimensions
 from .exceptions import ConfigurationError, HandMismatchError, JointLimitError, UnknownJointError, URDFError
 from .joints import JointSpec, JointType
+from .limits import JointLimits
 from .rotations import chain_angles, euler_to_matrix, matrix_to_euler
-from .urdf import SEGMENT_NAMES, HandDescription, build_description, read_urdf, scaled_description, urdf_string
+from .urdf import (
+    SEGMENT_NAMES,
+    HandDescription,
+    build_description,
+    read_urdf,
+    scaled_description,
+    urdf_string,
+    with_limits,
+)
 
 __all__ = ["HandModel", "Solid"]
 
@@ -220,6 +229,38 @@ class HandModel:
         """This hand ``factor`` times as large about the palm link's origin (:func:`handkin.urdf.scaled_description`):
         the hand a tracker that estimated the size ``factor`` has tracked, to replay its joint trajectory on."""
         return self if factor == 1.0 else HandModel(description=scaled_description(self.description, factor))
+
+    @cached_property
+    def limits(self) -> JointLimits:
+        """The hand's joint limits by URDF joint name, radians (:class:`handkin.limits.JointLimits`)."""
+        return JointLimits.of(self.description)
+
+    def with_limits(self, limits, *, degrees: bool = False) -> HandModel:
+        """This hand with other joint limits: a new description (and URDF, :func:`handkin.urdf.urdf_string`) whose
+        links and joint placements are this hand's.
+
+        Parameters
+        ----------
+        limits : JointLimits or mapping of str to (float, float)
+            All the limits, or joint name -> (lower, upper) for the joints to change (the others keep this
+            hand's).
+        degrees : bool
+            The mapping's values are degrees (default radians).
+
+        Raises
+        ------
+        InvalidLimitsError
+            An unknown joint, lower above upper, or a limit outside what the joint allows
+            (:func:`handkin.limits.allowed_range`); the message names the joint.
+
+        Examples
+        --------
+        >>> stiff = HandModel().with_limits({"index_pip_flexion": (0.0, 30.0)}, degrees=True)
+        >>> round(float(np.degrees(stiff.joint_upper[stiff.joint_names.index("index_pip_flexion")])), 6)
+        30.0
+        """
+        new = self.limits.updated(limits, degrees=degrees)
+        return HandModel(description=with_limits(self.description, new))
 
     @classmethod
     def adult(cls, *, side: str = "right", scale: float = 1.0) -> HandModel:

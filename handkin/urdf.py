@@ -19,12 +19,13 @@ segment's mass, centroid and inertia follow in closed form. The finger MCP joint
 origin and frame are the segment's centroid and principal axes: the Gaussian component of the paper is read from
 the URDF alone.
 
-Joint limits (radians in the file) follow the flexion ranges of Lin, Wu and Huang (2000), "Modeling the
+Joint limits (radians in the file) are a :class:`handkin.limits.JointLimits`, by default the published table
+(:data:`handkin.limits.PUBLISHED_LIMITS_DEG`): the flexion ranges of Lin, Wu and Huang (2000), "Modeling the
 constraints of human hand motion", IEEE Workshop on Human Motion, pp. 121-126 (MCP 0..90 deg, PIP 0..110,
 DIP 0..90, MCP abduction +-15..20), with the hyperextension of the American Academy of Orthopaedic Surgeons
 (1965), "Joint motion: method of measuring and recording" (MCP up to 30-45 deg, PIP about 10, DIP 10-20, thumb IP
 about 20); thumb CMC ranges from Cobos et al. (2008), "Efficient human hand kinematics for manipulation tasks",
-IROS, table 1.
+IROS, table 1. :func:`build_description` takes other ``limits``; :func:`with_limits` sets them on any description.
 
 A written URDF carries numbers a person can read and every machine prints alike: lengths and positions to
 :data:`LENGTH_PRECISION` (1e-9 m), angles, axes and colours to :data:`ANGLE_PRECISION` (1e-9 rad), masses and
@@ -44,6 +45,7 @@ import numpy as np
 
 from .dimensions import FINGERS, HandDimensions
 from .exceptions import URDFError
+from .limits import JointLimits
 from .rotations import euler_to_matrix, matrix_to_euler
 
 __all__ = [
@@ -62,6 +64,7 @@ __all__ = [
     "read_urdf",
     "scaled_description",
     "urdf_string",
+    "with_limits",
     "write_urdf",
 ]
 
@@ -94,18 +97,6 @@ _VIRTUAL_MASS = 1e-3  # kg: a gram, so simulators accept the virtual links; kine
 _VIRTUAL_INERTIA = 1e-8  # kg m^2: a 1 g ball of 5 mm radius
 
 _deg = math.radians
-# (lower, upper) in degrees; see the module docstring for the sources.
-_LIMITS_DEG = {
-    "thumb_cmc_flexion": (-20.0, 50.0),
-    "thumb_cmc_abduction": (-20.0, 60.0),
-    "thumb_cmc_rotation": (-40.0, 40.0),
-    "thumb_mcp_flexion": (-20.0, 65.0),
-    "thumb_ip_flexion": (-20.0, 85.0),
-    "mcp_flexion": (-30.0, 90.0),
-    "mcp_abduction": (-20.0, 20.0),
-    "pip_flexion": (-10.0, 110.0),
-    "dip_flexion": (-20.0, 90.0),
-}
 # Rest yaw of each finger's MCP about the palm normal (degrees, radial positive): q = 0 is the paper's
 # reference pose, "fingers spread".
 _SPREAD_DEG = {"index": 10.0, "middle": 0.0, "ring": -10.0, "little": -20.0}
@@ -317,19 +308,29 @@ def _bone(name: str, length: float, radius: float, density: float) -> Link:
     return Link(name, _segment_inertial((solid,), density), (solid,))
 
 
-def _limits(key: str) -> tuple[float, float]:
-    lo, hi = _LIMITS_DEG[key]
-    return _deg(lo), _deg(hi)
-
-
-def build_description(dims: HandDimensions | None = None, *, density: float = TISSUE_DENSITY) -> HandDescription:
+def build_description(dims: HandDimensions | None = None, *, density: float = TISSUE_DENSITY,
+                      limits: JointLimits | None = None) -> HandDescription:
     """The URDF description of a hand of the given dimensions (default: :meth:`HandDimensions.adult`).
 
     A left hand is built as the mirror image of the right in the palm's x-z plane: positions ``p -> M p``,
     rotations ``R -> M R M`` and joint axes ``a -> -M a`` with ``M = diag(1, -1, 1)``, so that the same q gives
-    the mirror-image pose.
+    the mirror-image pose (and the same limits hold for both sides).
+
+    Parameters
+    ----------
+    dims : HandDimensions, optional
+    density : float, kg/m^3
+    limits : JointLimits, optional
+        Joint limits by URDF joint name, radians; default :meth:`JointLimits.published`.
     """
     dims = dims or HandDimensions.adult()
+    limits = limits if limits is not None else JointLimits.published()
+    if not isinstance(limits, JointLimits):
+        raise TypeError(f"limits must be a handkin.limits.JointLimits, got {type(limits).__name__}")
+
+    def _limits(joint: str) -> tuple[float, float]:
+        return limits[joint]
+
     rp = dims.palm_radius
     carpal = dims.carpal_length
     breadth = dims.hand_breadth
@@ -375,14 +376,15 @@ def build_description(dims: HandDimensions | None = None, *, density: float = TI
         links.append(_virtual(virtual))
         mcp = Origin([mcp_x[f], ray_y[f], dims.mcp_dorsal_offset], [0.0, 0.0, _deg(_SPREAD_DEG[f])])
         joints.append(Joint(f"{f}_mcp_abduction", "palm", virtual, mcp, np.array([0.0, 0, 1]),
-                            *_limits("mcp_abduction")))
+                            *_limits(f"{f}_mcp_abduction")))
         parent = virtual
         for seg, key in (("proximal", "mcp_flexion"), ("middle", "pip_flexion"), ("distal", "dip_flexion")):
             name = f"{f}_{seg}"
             links.append(_bone(name, dims.lengths[name], dims.radii[name], density))
             offset = [0.0, 0.0, 0.0] if parent == virtual else [dims.lengths[parent], 0.0, 0.0]
             joint_name = f"{f}_{key}"
-            joints.append(Joint(joint_name, parent, name, Origin(offset), np.array([0.0, 1, 0]), *_limits(key)))
+            joints.append(Joint(joint_name, parent, name, Origin(offset), np.array([0.0, 1, 0]),
+                                *_limits(joint_name)))
             parent = name
 
     description = HandDescription(f"handkin_{dims.side}_hand", tuple(links), tuple(joints))
@@ -409,6 +411,29 @@ def _mirror(d: HandDescription) -> HandDescription:
         for j in d.joints
     )
     return HandDescription(d.name.replace("right", "left"), links, joints)
+
+
+def with_limits(d: HandDescription, limits: JointLimits) -> HandDescription:
+    """The same hand with other joint limits: each joint of ``limits`` (by URDF name) gets its range, radians;
+    links, placements and axes are kept.
+
+    Raises
+    ------
+    URDFError
+        The description lacks one of the joints of ``limits``.
+    """
+    if not isinstance(limits, JointLimits):
+        raise TypeError(f"limits must be a handkin.limits.JointLimits, got {type(limits).__name__}")
+    names = {j.name for j in d.joints}
+    missing = [n for n in limits if n not in names]
+    if missing:
+        raise URDFError(f"the hand has no joints {', '.join(missing)} to set limits on")
+    joints = tuple(
+        Joint(j.name, j.parent, j.child, j.origin, j.axis, *limits[j.name], j.effort, j.velocity)
+        if j.name in limits else j
+        for j in d.joints
+    )
+    return HandDescription(d.name, d.links, joints)
 
 
 def scaled_description(d: HandDescription, factor: float) -> HandDescription:
