@@ -10,7 +10,8 @@ What a limit may be follows from how the model reads joint angles back from segm
 (:func:`handkin.rotations.chain_angles`): a single revolute joint's angle is an ``atan2``, so its range must lie
 strictly inside (-180, 180) degrees (beyond, two angles give the same rotation); the middle angle of a
 multi-axis chain (the thumb CMC's abduction, each finger MCP's abduction) is an ``asin``, inside (-90, 90)
-degrees (at 90 the chain is in gimbal lock). ``lower == upper`` is allowed: a joint held fixed.
+degrees (at 90 the chain is in gimbal lock). ``lower`` must be below ``upper``: MuJoCo's URDF reader ignores
+equal limits and leaves such a joint free, so a stiff joint is given a small range instead.
 
 >>> limits = JointLimits.published().updated({"index_pip_flexion": (0.0, 40.0)}, degrees=True)
 >>> [round(v, 1) for v in limits.degrees()["index_pip_flexion"]]
@@ -106,6 +107,10 @@ def _checked(joint: str, lower, upper, where: str = "") -> tuple[float, float]:
     if lo > hi:
         raise InvalidLimitsError(f"{prefix}joint {joint!r}: lower limit {deg(lo):g} deg is above the upper limit "
                                  f"{deg(hi):g} deg", joint=joint)
+    if lo == hi:
+        raise InvalidLimitsError(f"{prefix}joint {joint!r}: lower and upper limit are both {deg(lo):g} deg; give a "
+                                 "range, however small (MuJoCo's URDF reader ignores equal limits and leaves the "
+                                 "joint free)", joint=joint)
     a, b = allowed
     if not (a < lo and hi < b):
         kind = "the middle angle of a multi-axis chain" if joint in _CHAIN_MIDDLE else "a revolute joint"
@@ -134,7 +139,7 @@ class JointLimits(Mapping):
     Raises
     ------
     InvalidLimitsError
-        A joint missing or unknown, lower above upper, or a limit outside :func:`allowed_range`.
+        A joint missing or unknown, lower not below upper, or a limit outside :func:`allowed_range`.
     """
 
     radians: Mapping[str, tuple[float, float]]
