@@ -72,6 +72,7 @@ JOBS: tuple[Job, ...] = (
     Job("demo", "The demo", ("handpose", "demo", "--out", TMP), ("demo", "--out", TMP, "--frames", "2")),
     Job("depth", "Depth on rendered hands", ("bench/bench_depth.py", "--views", "on"),
         ("--views", "on", "--sequences", "wave", "--facings", "palm", "--step", "100")),
+    Job("batch", "Batch tracking on Dask", ("bench/bench_batch.py",), ("--sequences", "2", "--frames", "3")),
 )
 
 
