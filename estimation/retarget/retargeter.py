@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 
 #: Frames solved by one call of the chunk Function (a shorter rest is padded with its last frame).
 CHUNK = 64
+#: Step lengths tried by each Gauss-Newton step's line search.
+STEP_LENGTHS = (1.0, 0.5, 0.25, 0.125)
 #: Starts tried for the first frame of a sequence.
 FIRST_FRAME_STARTS = 8
 
@@ -240,10 +242,18 @@ class Retargeter:
         H_free = (free @ free.T) * H + ca.diag(held)
         D, LT, perm = ca.ldl(H_free)  # sparse LDL^T: the fingers' blocks couple only through the thumb's
         step = -ca.ldl_solve(free * g, D, LT, perm)
-        x_next = ca.fmin(ca.fmax(x + step, lower), upper)
-        gn = ca.Function("gauss_newton_step", [x, x_prev, target, weight], [x_next])
         cost = ca.sumsqr(residual)
-        self._cost_function = ca.Function("cost", [x, x_prev, target, weight], [cost])
+        cost_function = ca.Function("cost", [x, x_prev, target, weight], [cost])
+        self._cost_function = cost_function
+        # A backtracking line search unrolled: the best of the steps STEP_LENGTHS (each clipped into the limits)
+        # and of staying, so that a step never raises the cost.
+        x_next, best = x, cost
+        for length in STEP_LENGTHS:
+            trial = ca.fmin(ca.fmax(x + length * step, lower), upper)
+            trial_cost = cost_function(trial, x_prev, target, weight)
+            better = trial_cost < best
+            x_next, best = ca.if_else(better, trial, x_next), ca.if_else(better, trial_cost, best)
+        gn = ca.Function("gauss_newton_step", [x, x_prev, target, weight], [x_next])
 
         xi = x_prev
         for _ in range(self.iterations):
