@@ -1,0 +1,483 @@
+"""The joint fit of a hand's proportions and its calibration frames' poses to the frames' surface points.
+
+Unknowns: the parameters of :mod:`~estimation.calibration.parameters` (shared by all frames) and every frame's
+pose (27 each). Cost: the squared signed distance of each frame's surface points to the model's surface (the union
+of :mod:`~estimation.calibration.surface`'s primitives: the smallest of the points' closed-form distances to the 15
+capsules and the palm ellipsoid, to first order for the ellipsoid), a Huber loss against outliers, in units of the
+data's noise; plus the parameters' Gaussian prior and a weak prior holding each joint near its start (so that a
+joint without data stays put). The points: a voxel image's boundary voxels (:func:`surface_points`), a depth
+frame's seen points.
+
+The solver is Levenberg-Marquardt on the normal equations, written here because the problem has the
+block-arrow structure of bundle adjustment: the frames' poses couple only through the parameters, so each step
+eliminates the 27 pose unknowns of every frame (a 27 x 27 solve each) and solves the parameters' Schur complement,
+instead of a dense (27 F + 36)-square system; and that Schur complement, the information the data carry about the
+parameters once the poses are free, is what says how well each parameter is constrained
+(:class:`CalibrationResult`). The Jacobians are exact: the surface's by CasADi, the distances' in closed form.
+A parameter whose posterior standard deviation is more than :data:`UNCONSTRAINED_RATIO` of its prior's is held
+at its prior value and reported unconstrained, and the rest fitted again.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from handkin.dimensions import HandDimensions
+from handkin.model import HandModel
+
+from .parameters import Parameters, palm_length
+from .surface import N_CAPSULES, N_PRIMITIVE_VALUES, HandSurfaceModel, Primitives
+
+__all__ = [
+    "UNCONSTRAINED_RATIO",
+    "CalibrationResult",
+    "ParameterEstimate",
+    "fit_calibration",
+    "surface_distances",
+    "surface_points",
+]
+
+log = logging.getLogger(__name__)
+
+#: A parameter whose posterior standard deviation exceeds this fraction of its prior's has been told too little by
+#: the data (less than three times the prior's information): it stays at its prior value, reported unconstrained.
+UNCONSTRAINED_RATIO = 0.5
+#: Standard deviation (radians) of the weak prior holding each joint angle near its start.
+JOINT_PRIOR = 0.5
+#: The Huber loss is quadratic up to this many noise units.
+HUBER = 2.0
+
+_CACHE: dict[str, HandSurfaceModel] = {}
+
+
+def _surface_model(side: str) -> HandSurfaceModel:
+    if side not in _CACHE:
+        _CACHE[side] = HandSurfaceModel(side)
+    return _CACHE[side]
+
+
+def surface_points(points: np.ndarray, voxel_size: float, max_points: int | None = None,
+                   rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The two voxel layers that a voxel image's surface passes between, with where the surface lies from each.
+
+    The inner layer is the filled voxels with an empty one among their six neighbours, the outer layer those empty
+    neighbours. A voxel is filled when its centre is inside the solid, so the surface runs between the two layers:
+    each inner centre lies about half a voxel inside it, each outer one half a voxel outside (the ``offsets``).
+    Fitting both layers, rather than one at a fixed depth, keeps the surface midway whatever its slant across the
+    lattice.
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres
+        Voxel centres on a lattice of spacing ``voxel_size``.
+    voxel_size : float, metres
+    max_points : int, optional
+        Keep at most this many of each layer, drawn at random (``rng``, default seeded 0).
+
+    Returns
+    -------
+    points : (M, 3) float, metres
+    offsets : (M,) float, metres
+        Added to a point's signed distance to the surface: ``+voxel_size / 2`` for the inner layer, ``-voxel_size /
+        2`` for the outer.
+    """
+    points = np.asarray(points, dtype=float)
+    rng = rng or np.random.default_rng(0)
+    base = points.min(axis=0) - 2 * voxel_size
+    keys = np.round((points - base) / voxel_size).astype(np.int64)
+    grid = np.zeros(tuple(keys.max(axis=0) + 3), dtype=bool)
+    grid[keys[:, 0], keys[:, 1], keys[:, 2]] = True
+    inner = np.zeros(len(keys), dtype=bool)
+    outer = []
+    for axis in range(3):
+        for step in (-1, 1):
+            k = keys.copy()
+            k[:, axis] += step
+            empty = ~grid[k[:, 0], k[:, 1], k[:, 2]]
+            inner |= empty
+            outer.append(k[empty])
+    outer = np.unique(np.concatenate(outer), axis=0)
+    layers = [points[inner], base + voxel_size * outer]
+    if max_points is not None:
+        layers = [p[np.sort(rng.choice(len(p), int(max_points), replace=False))] if len(p) > max_points else p
+                  for p in layers]
+    offsets = np.concatenate([np.full(len(layers[0]), 0.5 * voxel_size), np.full(len(layers[1]), -0.5 * voxel_size)])
+    return np.concatenate(layers), offsets
+
+
+def surface_distances(prims: Primitives, points: np.ndarray, gradient: bool = False):
+    """Signed distance of points to the union of the surface's primitives (negative inside), and its gradient.
+
+    Parameters
+    ----------
+    prims : Primitives
+    points : (N, 3) float, metres
+    gradient : bool
+
+    Returns
+    -------
+    d : (N,) float, metres
+    k : (N,) int
+        The nearest primitive (0-14 the capsules, 15 the palm ellipsoid).
+    grad : (N, 15) float, only with ``gradient``
+        d(d)/d(the primitive's values): a capsule's (a, b, r) in its first 7 columns; the ellipsoid's (centre,
+        axes column-major, semi) in all 15.
+    """
+    p = np.asarray(points, dtype=float)
+    ba = prims.b - prims.a  # (C, 3)
+    pa = p[:, None, :] - prims.a[None]  # (N, C, 3)
+    t = np.clip(np.einsum("ncj,cj->nc", pa, ba) / np.einsum("cj,cj->c", ba, ba), 0.0, 1.0)
+    v = pa - t[..., None] * ba
+    dist = np.sqrt(np.einsum("ncj,ncj->nc", v, v))
+    d_caps = dist - prims.r
+    u = (p - prims.centre) @ prims.axes  # (N, 3) in the ellipsoid's frame
+    s = prims.semi
+    w = u / s**2
+    f = np.sqrt(np.maximum(np.einsum("nj,nj->n", u, w), 1e-30))
+    wn = np.sqrt(np.maximum(np.einsum("nj,nj->n", w, w), 1e-30))
+    d_ell = (f - 1.0) * f / wn  # first-order distance to the surface f = 1: exact on it, gradient of unit length
+    D = np.concatenate([d_caps, d_ell[:, None]], axis=1)
+    k = np.argmin(D, axis=1)
+    n = len(p)
+    d = D[np.arange(n), k]
+    if not gradient:
+        return d, k
+    grad = np.zeros((n, 15))
+    cap = k < N_CAPSULES
+    i = np.flatnonzero(cap)
+    kc = k[i]
+    nv = v[i, kc] / np.maximum(dist[i, kc], 1e-12)[:, None]
+    tc = t[i, kc][:, None]
+    grad[i, 0:3] = -(1.0 - tc) * nv
+    grad[i, 3:6] = -tc * nv
+    grad[i, 6] = -1.0
+    e = np.flatnonzero(~cap)
+    if len(e):
+        ue, we, fe, wne = u[e], w[e], f[e][:, None], wn[e][:, None]
+        g = (fe - 1.0) * fe
+        df_du = we / fe
+        df_ds = -(ue**2) / (s**3 * fe)
+        dwn_du = (ue / s**4) / wne
+        dwn_ds = -2.0 * ue**2 / (s**5 * wne)
+        dd_du = (2 * fe - 1) * df_du / wne - g * dwn_du / wne**2
+        dd_ds = (2 * fe - 1) * df_ds / wne - g * dwn_ds / wne**2
+        rel = p[e] - prims.centre
+        grad[e, 0:3] = -dd_du @ prims.axes.T
+        # axes column j, entry i: u_j = sum_i axes[i, j] rel_i
+        grad[e, 3:12] = (rel[:, :, None] * dd_du[:, None, :]).transpose(0, 2, 1).reshape(-1, 9)
+        grad[e, 12:15] = dd_ds
+    return d, k, grad
+
+
+@dataclass(frozen=True)
+class ParameterEstimate:
+    """One parameter's calibration.
+
+    Attributes
+    ----------
+    name : str
+    value, prior : float, metres
+    prior_sigma, sigma : float, metres
+        The prior's standard deviation and the posterior's (the Schur complement's, the poses free).
+    constrained : bool
+        Whether the data told the parameter (``sigma <= UNCONSTRAINED_RATIO * prior_sigma``); if not, ``value`` is
+        the prior's.
+    """
+
+    name: str
+    value: float
+    prior: float
+    prior_sigma: float
+    sigma: float
+    constrained: bool
+
+
+@dataclass
+class CalibrationResult:
+    """What :func:`fit_calibration` found.
+
+    Attributes
+    ----------
+    dimensions : HandDimensions
+        The calibrated hand.
+    parameters : list of ParameterEstimate
+    q : (F, nq) float
+        The calibration frames' poses, of the calibrated hand.
+    rms : float, metres
+        The points' RMS distance to the calibrated surface.
+    iterations : int
+    seconds : float
+    start_rms : float, metres
+        The same at the start.
+    """
+
+    dimensions: HandDimensions
+    parameters: list[ParameterEstimate]
+    q: np.ndarray
+    rms: float
+    iterations: int
+    seconds: float
+    start_rms: float
+    timings: dict = field(default_factory=dict)
+
+    def estimate(self, name: str) -> ParameterEstimate:
+        for p in self.parameters:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    @property
+    def unconstrained(self) -> list[str]:
+        """Names of the parameters the data did not tell."""
+        return [p.name for p in self.parameters if not p.constrained]
+
+    def table(self) -> str:
+        """The per-parameter table: value, prior, posterior and prior standard deviations (mm), status."""
+        rows = [f"{'parameter':<24} {'value mm':>9} {'prior mm':>9} {'+- mm':>7} {'prior +-':>8}  status"]
+        for p in self.parameters:
+            rows.append(f"{p.name:<24} {p.value * 1e3:9.2f} {p.prior * 1e3:9.2f} {p.sigma * 1e3:7.2f} "
+                        f"{p.prior_sigma * 1e3:8.2f}  {'constrained' if p.constrained else 'unconstrained (prior)'}")
+        rows.append(f"{'palm_length (derived)':<24} {palm_length(self.dimensions) * 1e3:9.2f}")
+        return "\n".join(rows)
+
+
+class _Problem:
+    """The frames' points and the cost's pieces; evaluates residuals and the reduced normal equations."""
+
+    def __init__(self, surface: HandSurfaceModel, points: list[np.ndarray], noise: list[float],
+                 offsets: list[float], params: Parameters, q_start: np.ndarray):
+        self.surface = surface
+        self.points = points
+        self.noise = np.asarray(noise, float)
+        self.offsets = offsets
+        self.params = params
+        self.q_start = q_start  # (F, 21) joint angles at the start
+
+    def _residuals(self, theta, X, R0s, frame, gradient):
+        v = self.surface.jacobian_function(theta, X[frame], R0s[frame]) if gradient else (
+            self.surface.function(theta, X[frame], R0s[frame]),)
+        prims = Primitives.from_vector(np.asarray(v[0]))
+        out = surface_distances(prims, self.points[frame], gradient)
+        r = (out[0] + self.offsets[frame]) / self.noise[frame]
+        if not gradient:
+            return r, None
+        k, grad = out[1], out[2]
+        dv = np.hstack([np.asarray(v[1]), np.asarray(v[2])])  # (N_PRIMITIVE_VALUES, 27 + P)
+        rows = np.where((k < N_CAPSULES)[:, None], 7 * np.minimum(k, N_CAPSULES - 1)[:, None] + np.arange(15),
+                        7 * N_CAPSULES + np.arange(15))
+        rows = np.minimum(rows, N_PRIMITIVE_VALUES - 1)
+        width = np.where(k < N_CAPSULES, 7, 15)
+        g = np.where(np.arange(15)[None, :] < width[:, None], grad, 0.0)
+        J = np.einsum("nk,nkp->np", g, dv[rows]) / self.noise[frame]
+        return r, J
+
+    def cost(self, theta, X, R0s) -> tuple[float, float]:
+        """Total cost and the points' RMS distance (metres)."""
+        total, sq, n = 0.0, 0.0, 0
+        for f in range(len(self.points)):
+            r, _ = self._residuals(theta, X, R0s, f, False)
+            total += _huber(r).sum()
+            sq += float(np.sum((r * self.noise[f]) ** 2))
+            n += len(r)
+        total += self._prior_cost(theta, X)
+        return total, float(np.sqrt(sq / max(n, 1)))
+
+    def _prior_cost(self, theta, X) -> float:
+        p = self.params
+        c = float(np.sum(((theta - p.prior) / p.sigma) ** 2))
+        return c + float(np.sum(((X[:, 6:] - self.q_start) / JOINT_PRIOR) ** 2))
+
+    def normal_equations(self, theta, X, R0s, free):
+        """Per frame (A_f, B_f, g_x) and the parameters' (C, g_theta) of the Gauss-Newton system (IRLS weights of
+        the Huber loss), the prior included; only the ``free`` parameters' columns."""
+        blocks, C, g_t = [], 0.0, 0.0
+        for f in range(len(self.points)):
+            r, J = self._residuals(theta, X, R0s, f, True)
+            w = _huber_weight(r)
+            Jx, Jt = J[:, :27], J[:, 27:][:, free]
+            wJx, wJt = Jx * w[:, None], Jt * w[:, None]
+            A = Jx.T @ wJx
+            A[6:, 6:] += np.eye(21) / JOINT_PRIOR**2
+            gx = -(wJx.T @ r)
+            gx[6:] -= (X[f, 6:] - self.q_start[f]) / JOINT_PRIOR**2
+            blocks.append((A, Jx.T @ wJt, gx))
+            C = C + Jt.T @ wJt
+            g_t = g_t - wJt.T @ r
+        p = self.params
+        C_prior = np.diag(1.0 / p.sigma[free] ** 2)
+        g_t = g_t - (theta[free] - p.prior[free]) / p.sigma[free] ** 2
+        return blocks, C, C_prior, g_t
+
+
+def _huber(r: np.ndarray) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= HUBER, r * r, 2 * HUBER * a - HUBER**2)
+
+
+def _huber_weight(r: np.ndarray) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= HUBER, 1.0, HUBER / np.maximum(a, 1e-12))
+
+
+def _schur(blocks, C, damping: float):
+    """The parameters' reduced matrix and the per-frame factors: C - sum B^T A^-1 B, with A damped."""
+    S = np.array(C, dtype=float)
+    factors = []
+    for A, B, gx in blocks:
+        Ad = A + damping * np.diag(np.diag(A)) + 1e-12 * np.eye(27)
+        AiB = np.linalg.solve(Ad, np.hstack([B, gx[:, None]]))
+        S -= B.T @ AiB[:, :-1]
+        factors.append((Ad, AiB))
+    return S, factors
+
+
+def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters, *, noise, offsets=None,
+                    max_iter: int = 30, tol: float = 1e-4, theta0=None,
+                    unconstrained_ratio: float = UNCONSTRAINED_RATIO) -> CalibrationResult:
+    """Fit the parameters and the frames' poses jointly (module docstring).
+
+    Parameters
+    ----------
+    points : list of (N_f, 3) float, metres
+        Each calibration frame's surface points (world frame).
+    q0 : (F, nq) float
+        Start poses, of the hand ``params.dimensions(theta0)`` (e.g. a tracker's, at the size it estimated).
+    params : Parameters
+        The parameters, their prior and bounds.
+    noise : float or sequence of float, metres
+        The points' noise (per frame): the unit of the residuals.
+    offsets : sequence of float or of (N_f,) float, metres, optional
+        Per frame (or per point), added to the points' signed distances: how far they lie inside the surface
+        (:func:`surface_points`' layers, half a voxel either way; 0 for seen surface points, the default).
+    max_iter : int
+        Levenberg-Marquardt iterations (per pass).
+    tol : float
+        Stop when a step lowers the cost by less than this fraction.
+    theta0 : (P,) float, optional
+        Start values (default the prior's).
+    unconstrained_ratio : float
+        See :data:`UNCONSTRAINED_RATIO`.
+
+    Returns
+    -------
+    CalibrationResult
+
+    Raises
+    ------
+    ValueError
+        Inconsistent frame counts, a frame without points, or a non-positive noise.
+    """
+    from ..ecm import single_thread_blas
+
+    with single_thread_blas():
+        return _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio)
+
+
+def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio) -> CalibrationResult:
+    t_start = time.perf_counter()
+    q0 = np.atleast_2d(np.asarray(q0, dtype=float))
+    F = len(points)
+    if F == 0 or len(q0) != F:
+        raise ValueError(f"need one start pose per frame: {F} frames of points, {len(q0)} poses")
+    points = [np.asarray(p, dtype=float).reshape(-1, 3) for p in points]
+    if any(len(p) == 0 for p in points):
+        raise ValueError("every calibration frame needs surface points")
+    noise = np.broadcast_to(np.asarray(noise, float), (F,)).copy()
+    if not np.all(np.isfinite(noise) & (noise > 0)):
+        raise ValueError(f"noise must be positive metres, got {noise}")
+    if offsets is None:
+        offsets = [0.0] * F
+    if len(offsets) != F:
+        raise ValueError(f"need one offset (or one per point) per frame: {F} frames, {len(offsets)} offsets")
+    offsets = [np.broadcast_to(np.asarray(o, float), (len(p),)) for o, p in zip(offsets, points, strict=True)]
+    surface = _surface_model(params.base.side)
+    theta = np.array(params.prior if theta0 is None else theta0, dtype=float)
+    hand0 = HandModel.from_dimensions(params.dimensions(theta))
+    X = np.empty((F, 27))
+    R0s = np.empty((F, 3, 3))
+    for f in range(F):
+        X[f], R0s[f] = surface.pose_of(hand0, q0[f])
+    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy())
+    lo = np.array([hand0.joint_lower[hand0.joint_names.index(n)] for n in surface.joint_names])
+    hi = np.array([hand0.joint_upper[hand0.joint_names.index(n)] for n in surface.joint_names])
+
+    free = np.ones(len(params), dtype=bool)
+    cost, start_rms = problem.cost(theta, X, R0s)
+    iterations = 0
+    sigma = np.array(params.sigma)
+    for _pass in range(3):
+        theta, X, R0s, cost, n = _levenberg_marquardt(problem, theta, X, R0s, cost, free, lo, hi, params,
+                                                      max_iter, tol)
+        iterations += n
+        sigma = _posterior_sigma(problem, theta, X, R0s, free, params)
+        weak = free & (sigma > unconstrained_ratio * params.sigma)
+        if not weak.any():
+            break
+        log.info("unconstrained by the data, held at the prior: %s",
+                 ", ".join(n for n, w in zip(params.names, weak, strict=True) if w))
+        free &= ~weak
+        theta[~free] = params.prior[~free]
+        cost, _ = problem.cost(theta, X, R0s)
+    _, rms = problem.cost(theta, X, R0s)
+    dims = params.dimensions(theta)
+    hand = HandModel.from_dimensions(dims)
+    q = np.array([surface.configuration(hand, X[f], R0s[f]) for f in range(F)])
+    estimates = [ParameterEstimate(n, float(theta[i]), float(params.prior[i]), float(params.sigma[i]),
+                                   float(sigma[i]), bool(free[i])) for i, n in enumerate(params.names)]
+    seconds = time.perf_counter() - t_start
+    log.info("calibrated %d parameters on %d frames in %d iterations, %.2f s: RMS %.2f -> %.2f mm",
+             int(free.sum()), F, iterations, seconds, start_rms * 1e3, rms * 1e3)
+    return CalibrationResult(dims, estimates, q, rms, iterations, seconds, start_rms)
+
+
+def _levenberg_marquardt(problem, theta, X, R0s, cost, free, lo, hi, params, max_iter, tol):
+    import pinocchio as pin
+
+    damping = 1e-3
+    n = 0
+    for n in range(1, max_iter + 1):  # noqa: B007 - n is the count of iterations made
+        blocks, C, C_prior, g_t = problem.normal_equations(theta, X, R0s, free)
+        improved = False
+        for _ in range(8):
+            S, factors = _schur(blocks, C + C_prior + damping * np.diag(np.diag(C + C_prior)), damping)
+            rhs = g_t - sum(B.T @ AiB[:, -1] for (_, B, _), (_, AiB) in zip(blocks, factors, strict=True))
+            d_theta = np.linalg.solve(S, rhs)
+            new_theta = theta.copy()
+            new_theta[free] = np.clip(theta[free] + d_theta, params.lower[free], params.upper[free])
+            new_X, new_R = X.copy(), R0s.copy()
+            for f, (_, AiB) in enumerate(factors):
+                dx = AiB[:, -1] - AiB[:, :-1] @ d_theta
+                new_X[f, 0:3] += dx[0:3]
+                new_R[f] = pin.exp3(dx[3:6]) @ R0s[f]
+                new_X[f, 6:] = np.clip(X[f, 6:] + dx[6:], lo, hi)
+            new_cost, _ = problem.cost(new_theta, new_X, new_R)
+            if new_cost < cost:
+                improved = True
+                break
+            damping *= 4.0
+        if not improved:
+            break
+        gain = (cost - new_cost) / max(cost, 1e-30)
+        theta, X, R0s, cost = new_theta, new_X, new_R, new_cost
+        damping = max(damping / 3.0, 1e-7)
+        if gain < tol:
+            break
+    return theta, X, R0s, cost, n
+
+
+def _posterior_sigma(problem, theta, X, R0s, free, params) -> np.ndarray:
+    """Each parameter's posterior standard deviation (metres): the inverse of the Schur complement (poses
+    eliminated) plus the prior, the residuals' unit rescaled to their weighted RMS; the prior's for held ones."""
+    blocks, C, C_prior, _ = problem.normal_equations(theta, X, R0s, free)
+    r = np.concatenate([problem._residuals(theta, X, R0s, f, False)[0] for f in range(len(problem.points))])
+    w = _huber_weight(r)
+    scale = float(np.sum(w * r * r) / max(np.sum(w), 1e-12))  # the residuals' variance in noise units
+    S, _ = _schur(blocks, C, 0.0)
+    cov = np.linalg.inv(S / max(scale, 1e-12) + C_prior)
+    sigma = np.array(params.sigma, dtype=float)
+    sigma[free] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return sigma
