@@ -1,97 +1,133 @@
-"""A scripted joint-limit experiment: how the index fingertip's reachable workspace shrinks as limits narrow.
+"""A scripted joint-limit experiment: narrow the index finger's PIP and see what it does to the reachable space
+and to tracking.
 
 Run from the repository root::
 
-    python examples/sweep_joint_limits.py
+    python examples/sweep_joint_limits.py                        # 4 steps, 40 frames: about 20 s
+    python examples/sweep_joint_limits.py --steps 110 100 90 80 70 60 50 40 30 20 --frames 200
 
-The index finger has four joints (MCP abduction and flexion, PIP, DIP). We draw one seeded set of joint
-angles uniformly within the URDF limits, compute the fingertip of each (palm fixed at the origin), and then,
-for each narrowed limit, keep the samples that respect it. Because the narrowed sets are subsets of one
-sample, every figure changes monotonically, which the script checks. Figures per row: the share of the
-joint-space box that is kept, the convex-hull volume of the fingertip positions (cm^3), how far the tip gets
-along the palm (x) and toward the palm side (-z), all in the palm frame.
+For each upper bound of ``index_pip_flexion`` (the published 110 deg down to 20) the script
 
-Sweep 1 narrows the upper limit of MCP flexion; sweep 2 applies the paper's synthetic bending range
-(-9..60 degrees, Cheng & Trivedi section 5) to all three flexion joints at once.
+1. builds the hand with that limit (``HandModel.with_limits``; the same URDF as ``handpose urdf --limits``),
+2. samples the index fingertip's reachable workspace (``handkin.workspace.reachable_workspace``: voxel-occupancy
+   volume over 3 seeded draws, their spread as the sampling error, the box of the tips),
+3. tracks the fist-pinch stress motion (``handkin.stress``; the fist bends the PIPs to 100 deg) made by the hand
+   at the published limits, with the narrowed hand, and measures the accuracy against the truth,
+
+prints one row a step and draws volume and accuracy against the limit (``--out``, a PNG). The expected answers
+printed beside the computed ones: the volume never grows as the limit narrows (beyond 3 standard deviations of
+its sampling error), and the tracked index PIP never passes its limit and reaches it where the motion bends past
+it (the fist's 100 deg).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
+import warnings
+from pathlib import Path
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 import handkin
+from estimation.ecm import ECM, ConvergenceWarning
+from estimation.metrics import evaluate
+from estimation.tracker import Tracker
+from handkin.kinematics import BatchKinematics
+from handkin.stress import make_stress_sequence
+from handkin.workspace import reachable_workspace
 
-SAMPLES = 6000
-SEED = 2024
-FINGER = "index"
-JOINTS = tuple(f"{FINGER}_{j}" for j in ("mcp_abduction", "mcp_flexion", "pip_flexion", "dip_flexion"))
-
-
-def fingertips(hand: handkin.HandModel, angles: np.ndarray) -> np.ndarray:
-    """(N, 3) index fingertips in the palm frame for (N, 4) joint angles (radians, JOINTS order)."""
-    q = hand.neutral()
-    index = [hand.joint_index(n) for n in JOINTS]
-    tip = []
-    for a in angles:
-        q[index] = a
-        tip.append(hand.fingertips(q)[1])
-    return np.array(tip)
+JOINT = "index_pip_flexion"
+FIST_PIP_DEG = 100.0  # handkin.stress.fist_pinch_sequence bends every PIP to this
+INDEX_SEGMENTS = ("index_proximal", "index_middle", "index_distal")
 
 
-def row(label: str, keep: np.ndarray, tips: np.ndarray) -> tuple[float, float, float, float]:
-    share = float(keep.mean())
-    kept = tips[keep]
-    volume = ConvexHull(kept).volume * 1e6 if len(kept) >= 10 else 0.0
-    reach_x, deepest = float(kept[:, 0].max()), float(-kept[:, 2].min())
-    print(f"  {label:<34} {100 * share:6.1f} %   {volume:8.2f} cm^3   x max {1000 * reach_x:6.1f} mm   "
-          f"-z max {1000 * deepest:6.1f} mm")
-    return share, volume, reach_x, deepest
+def sweep_step(hand, upper_deg: float, images, truth, q0, *, samples: int, kinematics) -> dict:
+    """Workspace and tracking figures of the hand with ``JOINT``'s upper limit at ``upper_deg``."""
+    lower_deg = math.degrees(hand.limits[JOINT][0])
+    narrow = hand.with_limits({JOINT: (lower_deg, upper_deg)}, degrees=True)
+    space = reachable_workspace(narrow, "index", samples=samples, repeats=3, kinematics=kinematics)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        track = Tracker(narrow, ECM(narrow)).track(images, narrow.clip_to_limits(q0))
+    positions, rotations = truth
+    acc = evaluate(track.positions, track.rotations, positions, rotations)
+    index = [hand.segment_index(s) for s in INDEX_SEGMENTS]
+    index_mm = 1000 * float(np.sqrt(np.mean(np.sum((track.positions[:, index] - positions[:, index]) ** 2, -1))))
+    pip = track.q[:, narrow.joint_index(JOINT)]
+    return {"upper_deg": upper_deg, "volume_cm3": 1e6 * space.volume, "volume_std_cm3": 1e6 * space.volume_std,
+            "extent_mm": 1000 * space.extent, "rms_deg": acc.rms_deg, "rms_mm": acc.rms_distance_mm,
+            "index_mm": index_mm, "lost": acc.lost_frames, "frames": acc.frames,
+            "pip_max_deg": math.degrees(float(pip.max())), "within": all(narrow.within_limits(q) for q in track.q)}
 
 
-def main() -> None:
+def draw(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["upper_deg"] for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.6), constrained_layout=True)
+    ax1.errorbar(x, [r["volume_cm3"] for r in rows], yerr=[2 * r["volume_std_cm3"] for r in rows], marker="o",
+                 capsize=3)
+    ax1.set(xlabel=f"{JOINT} upper limit (deg)", ylabel="index fingertip workspace (cm$^3$)",
+            title="reachable space (error bars: 2 s.d. over seeds)")
+    ax2.plot(x, [r["rms_mm"] for r in rows], marker="o", label="all 16 segments")
+    ax2.plot(x, [r["index_mm"] for r in rows], marker="s", label="index segments")
+    ax2.set(xlabel=f"{JOINT} upper limit (deg)", ylabel="RMS centroid error (mm)",
+            title="tracking the fist-pinch motion")
+    ax2.axvline(FIST_PIP_DEG, color="grey", lw=0.8, ls="--", label=f"the fist's PIP, {FIST_PIP_DEG:g} deg")
+    ax2.legend()
+    for ax in (ax1, ax2):
+        ax.invert_xaxis()  # narrowing to the right
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=float, nargs="+", default=[110.0, 80.0, 50.0, 20.0],
+                        help="upper limits of index_pip_flexion to try, degrees (default 110 80 50 20)")
+    parser.add_argument("--frames", type=int, default=40, help="frames of the fist-pinch motion (default 40)")
+    parser.add_argument("--samples", type=int, default=50_000, help="workspace samples per draw (default 50,000)")
+    parser.add_argument("--out", type=Path, default=Path("results/sweep_joint_limits.png"), help="the figure")
+    args = parser.parse_args(argv)
+
     hand = handkin.HandModel()
-    dims = handkin.HandDimensions.adult()
-    rng = np.random.default_rng(SEED)
-    k = [hand.joint_names.index(n) for n in JOINTS]
-    lower, upper = hand.joint_lower[k], hand.joint_upper[k]
-    angles = rng.uniform(lower, upper, size=(SAMPLES, len(JOINTS)))
-    tips = fingertips(hand, angles)
-    print(f"{SAMPLES} seeded samples of the {FINGER} finger's joints within the URDF limits:")
-    for n, lo, hi in zip(JOINTS, lower, upper, strict=True):
-        print(f"  {n:<22} [{math.degrees(lo):6.1f}, {math.degrees(hi):6.1f}] deg")
-
-    # Closed-form check of the reach: the finger straight, from the MCP at x = carpal + metacarpal length.
-    finger = sum(dims.lengths[f"{FINGER}_{s}"] for s in ("proximal", "middle", "distal"))
-    mcp_x = dims.carpal_length + dims.lengths[f"{FINGER}_metacarpal"]
-    expected = mcp_x + finger  # abduction -10 deg cancels the rest spread: the finger lies along x
-    straight = fingertips(hand, np.array([[-math.radians(10.0), 0.0, 0.0, 0.0]]))[0, 0]
-    print(f"\nreach along the palm with the finger straight and pointing distally: expected {1000 * expected:.2f} mm,"
-          f" computed {1000 * straight:.2f} mm")
-
-    print("\nsweep 1: narrowing the upper limit of MCP flexion")
-    figures = []
-    for top in (90, 75, 60, 45, 30, 15, 0):
-        keep = angles[:, 1] <= math.radians(top)
-        figures.append(row(f"mcp_flexion <= {top:3d} deg", keep, tips))
-    volumes = [f[1] for f in figures]
-    monotone = all(a >= b for a, b in zip(volumes, volumes[1:], strict=False))
-    print(f"  workspace volume at 0 deg is {100 * volumes[-1] / volumes[0]:.1f} % of the full range "
-          f"(expected: non-increasing as the limit narrows: {'yes' if monotone else 'NO'})")
-
-    print("\nsweep 2: the paper's bending range, -9..60 deg, on MCP, PIP and DIP flexion")
-    full = row("URDF limits", np.ones(SAMPLES, bool), tips)
-    lo9, hi60 = math.radians(-9.0), math.radians(60.0)
-    paper = row("flexion in [-9, 60] deg", np.all((angles[:, 1:] >= lo9) & (angles[:, 1:] <= hi60), axis=1), tips)
-    expected_share = np.prod([(hi60 - lo9) / (hi - lo) for lo, hi in zip(lower[1:], upper[1:], strict=True)])
-    print(f"  share of joint space kept: expected {100 * expected_share:.1f} % (product of the range ratios), "
-          f"computed {100 * paper[0]:.1f} %")
-    print(f"  fingertip workspace kept: {100 * paper[1] / full[1]:.1f} % of the full volume")
-    if abs(straight - expected) > 1e-8 or not monotone:  # the URDF keeps lengths to 1e-9 m
-        raise SystemExit("the joint-limit sweep does not behave as expected")
+    qs, images, info = make_stress_sequence("fist-pinch", hand, frames=args.frames)
+    truth = (info["positions"], info["rotations"])
+    kinematics = BatchKinematics(hand)
+    print(f"{JOINT} published limits {[round(math.degrees(v), 1) for v in hand.limits[JOINT]]} deg "
+          f"({hand.limits.sources[JOINT].split(',')[0]} et al.); fist-pinch, {len(images)} frames, "
+          f"the PIPs bent to {FIST_PIP_DEG:g} deg in the fist")
+    print(f"{'upper':>6} {'volume cm^3':>16} {'extent x y z mm':>18} {'rms deg':>8} {'rms mm':>7} {'index mm':>9} "
+          f"{'lost':>6} {'PIP limit / tracked max':>24}")
+    rows = []
+    for upper in sorted(args.steps, reverse=True):
+        r = sweep_step(hand, upper, images, truth, qs[0], samples=args.samples, kinematics=kinematics)
+        rows.append(r)
+        extent = " ".join(f"{v:5.0f}" for v in r["extent_mm"])
+        pip = f"{upper:5.1f} / {r['pip_max_deg']:5.1f}"
+        print(f"{upper:6.0f} {r['volume_cm3']:9.1f} +- {r['volume_std_cm3']:4.1f} {extent:>18} {r['rms_deg']:8.2f} "
+              f"{r['rms_mm']:7.2f} {r['index_mm']:9.2f} {r['lost']:>3d}/{r['frames']:<3d} {pip:>23}")
+    volumes = [r["volume_cm3"] for r in rows]
+    noise = [3 * r["volume_std_cm3"] for r in rows]
+    monotone = all(b <= a + na + nb for a, b, na, nb in zip(volumes, volumes[1:], noise, noise[1:], strict=False))
+    within = all(r["within"] and r["pip_max_deg"] <= r["upper_deg"] + 1e-6 for r in rows)
+    held = [r for r in rows if r["upper_deg"] < FIST_PIP_DEG - 5.0]  # the fist bends the PIP past these limits
+    reached = all(abs(r["pip_max_deg"] - r["upper_deg"]) < 1.0 for r in held)
+    print(f"volume never grows as the limit narrows (to 3 s.d.): expected yes, computed {'yes' if monotone else 'NO'}")
+    print(f"every tracked pose within the narrowed hand's limits: expected yes, computed {'yes' if within else 'NO'}")
+    print(f"the tracked PIP reaches a limit the fist bends past (to 1 deg): expected yes, computed "
+          f"{'yes' if reached else 'NO'}")
+    draw(rows, args.out)
+    print(f"figure: {args.out}")
+    return 0 if monotone and within and reached else 1
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
