@@ -72,6 +72,8 @@ JOBS: tuple[Job, ...] = (
     Job("demo", "The demo", ("handpose", "demo", "--out", TMP), ("demo", "--out", TMP, "--frames", "2")),
     Job("depth", "Depth on rendered hands", ("bench/bench_depth.py", "--views", "on"),
         ("--views", "on", "--sequences", "wave", "--facings", "palm", "--step", "100")),
+    Job("retarget", "Retargeting onto the Shadow and Adroit hands", ("bench/bench_retarget.py", "--jit"),
+        ("--frames", "20", "--repeats", "1", "--sequences", "fist-pinch")),
     Job("batch", "Batch tracking on Dask", ("bench/bench_batch.py",), ("--sequences", "2", "--frames", "3")),
 )
 
