@@ -75,6 +75,8 @@ JOBS: tuple[Job, ...] = (
     Job("retarget", "Retargeting onto the Shadow and Adroit hands", ("bench/bench_retarget.py", "--jit"),
         ("--frames", "20", "--repeats", "1", "--sequences", "fist-pinch")),
     Job("batch", "Batch tracking on Dask", ("bench/bench_batch.py",), ("--sequences", "2", "--frames", "3")),
+    Job("limits", "Joint limits: batched kinematics, workspace, tracking with narrowed PIPs",
+        ("bench/bench_limits.py",), ("--samples", "2000", "--loop", "100", "--frames", "4", "--paper-frames", "2")),
 )
 
 

@@ -149,9 +149,12 @@ class BatchKinematics:
             if abs(abs(axis[k]) - 1.0) <= 1e-15:  # about a frame axis: only two columns turn
                 c, s = np.cos(theta), np.sin(axis[k] * theta)
                 b, d = (k + 1) % 3, (k + 2) % 3
-                R = np.array(A)
-                R[:, b] = c * A[:, b] + s * A[:, d]
-                R[:, d] = c * A[:, d] - s * A[:, b]
+                R = np.empty_like(A)
+                R[:, k] = A[:, k]
+                np.multiply(A[:, b], c, out=R[:, b])
+                R[:, b] += s * A[:, d]
+                np.multiply(A[:, d], c, out=R[:, d])
+                R[:, d] -= s * A[:, b]
             else:  # Rodrigues: A exp(theta K) = A + sin(theta) A K + (1 - cos(theta)) A K^2
                 K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
                 R = A + np.sin(theta) * _times(A, K) + (1.0 - np.cos(theta)) * _times(A, K @ K)
