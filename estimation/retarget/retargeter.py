@@ -66,8 +66,6 @@ def human_keypoints(track, hand) -> np.ndarray:
         Row 0 the palm link's origin (zeros), then thumb, index, middle, ring and little fingertip, in the palm
         link frame (x along the fingers, y toward the thumb, z out of the back of the hand).
     """
-    from scipy.spatial.transform import Rotation
-
     q = np.asarray(track.q, dtype=float)
     if q.ndim != 2 or q.shape[1] != hand.nq:
         raise RetargetError(f"the poses have {q.shape[-1]} coordinates, the hand model {hand.nq}: the pose file was "
@@ -81,7 +79,7 @@ def human_keypoints(track, hand) -> np.ndarray:
     refine = np.asarray(track.extras.get("scale", np.ones(len(q))), dtype=float)
     tips = track.positions[:, columns] + refine[:, None, None] * np.einsum("tdij,dj->tdi", track.rotations[:, columns],
                                                                             offsets)
-    palm = Rotation.from_quat(q[:, 3:7]).as_matrix()  # (T, 3, 3), world from palm link; q holds (x, y, z, w)
+    palm = np.array([pin.XYZQUATToSE3(row[:7]).rotation for row in q])  # (T, 3, 3), world from palm link
     out = np.zeros((len(q), 6, 3))
     out[:, 1:] = np.einsum("tji,tdj->tdi", palm, tips - q[:, None, :3])
     return out
