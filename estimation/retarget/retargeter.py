@@ -138,7 +138,9 @@ class Retargeter:
     pinch_distance, release_distance : float, metres
         DexPilot's pinch hysteresis on the human thumb-fingertip distance.
     pinch_weight : float
-        Weight of a pinching pair's vector (the others weigh 1).
+        Weight of a pinching pair's vector (the other thumb-finger vectors weigh 1).
+    palm_weight : float
+        Weight of the palm-to-fingertip vectors.
     jit : bool
         Compile the frame Function to machine code (CasADi's ``jit`` with the system's C compiler, ``-O1``): a
         few seconds once, then about ten times faster per frame. Off by default.
@@ -146,10 +148,12 @@ class Retargeter:
 
     def __init__(self, robot: RobotHand, *, scale: float | None = None, smoothness: float = 2e-3,
                  iterations: int = 3, warmup: int = 20, damping: float = 1e-8, pinch_distance: float = 0.02,
-                 release_distance: float = 0.03, pinch_weight: float = 200.0, jit: bool = False):
+                 release_distance: float = 0.03, pinch_weight: float = 200.0, palm_weight: float = 1.0,
+                 jit: bool = False):
         if not isinstance(robot, RobotHand):
             raise TypeError(f"robot must be a RobotHand (load_robot), got {type(robot).__name__}")
-        for label, value in (("smoothness", smoothness), ("damping", damping), ("pinch_weight", pinch_weight)):
+        for label, value in (("smoothness", smoothness), ("damping", damping), ("pinch_weight", pinch_weight),
+                             ("palm_weight", palm_weight)):
             if not np.isfinite(value) or value < 0:
                 raise RetargetError(f"{label} must be a finite number >= 0, got {value!r}")
         if not 0 < pinch_distance <= release_distance:
@@ -162,7 +166,7 @@ class Retargeter:
         self.smoothness, self.damping = float(smoothness), float(damping)
         self.iterations, self.warmup = int(iterations), int(warmup)
         self.pinch_distance, self.release_distance = float(pinch_distance), float(release_distance)
-        self.pinch_weight = float(pinch_weight)
+        self.pinch_weight, self.palm_weight = float(pinch_weight), float(palm_weight)
         self.jit = bool(jit)
 
         mapping, model = robot.mapping, robot.model
@@ -329,6 +333,7 @@ class Retargeter:
         human = points[:, end] - points[:, start]  # (T, K, 3)
         targets = scale * human
         weights = np.ones(human.shape[:2])
+        weights[:, : len(self.robot.mapping.digits)] = self.palm_weight
         distance = np.linalg.norm(human[:, list(self.pinch_pairs)], axis=2)
         pinch = np.zeros(distance.shape, dtype=bool)
         state = np.zeros(distance.shape[1], dtype=bool)
