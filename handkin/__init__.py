@@ -17,6 +17,7 @@ from .exceptions import (
     DimensionError,
     HandkinError,
     HandMismatchError,
+    InvalidLimitsError,
     JointLimitError,
     UnknownJointError,
     URDFError,
@@ -24,6 +25,7 @@ from .exceptions import (
     VoxelSizeError,
 )
 from .joints import JointSpec, JointType
+from .limits import JointLimits
 from .model import HandModel, Solid
 from .urdf import SEGMENT_NAMES, build_description, read_urdf, write_urdf
 
@@ -51,7 +53,9 @@ __all__ = [
     "HandMismatchError",
     "HandModel",
     "HandkinError",
+    "InvalidLimitsError",
     "JointLimitError",
+    "JointLimits",
     "JointSpec",
     "JointType",
     "Solid",

@@ -168,3 +168,28 @@ def test_handpose_urdf_limits_writes_them(tmp_path, capsys):
     # the output may not replace the limits file it reads
     assert main(["urdf", "--limits", str(limits), "--out", str(limits)]) == 2
     assert "would overwrite the --limits file" in capsys.readouterr().err
+
+
+def test_handpose_bench_urdf_tracks_beside_the_published_limits(tmp_path, capsys):
+    limits = tmp_path / "pip.json"
+    limits.write_text(json.dumps({f"{f}_pip_flexion": [-10, 30] for f in handkin.FINGERS}))
+    urdf = tmp_path / "pip.urdf"
+    assert main(["urdf", "--limits", str(limits), "--out", str(urdf), "--quiet"]) == 0
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--urdf", str(urdf), "--sequences", "wave", "--frames", "8", "--method", "joint",
+                 "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "joint, published limits" in printed and "joint, pip.urdf" in printed
+    result = json.loads(out.read_text())
+    assert result["changed_limits_deg"] == {f"{f}_pip_flexion": [-10.0, 30.0] for f in handkin.FINGERS}
+    runs = result["runs"]
+    assert set(runs) == {"published limits", "pip.urdf"}
+    # wave bends the PIPs to 60 deg: the hand held at 30 tracks it worse than the one at the published limits
+    assert runs["pip.urdf"]["sequences"]["wave"]["rms_deg"] > runs["published limits"]["sequences"]["wave"]["rms_deg"]
+    assert set(runs["pip.urdf"]["kept_previous"]) == {"joint/wave"}
+
+
+def test_handpose_bench_urdf_refuses_a_missing_file(tmp_path, capsys):
+    assert main(["bench", "--urdf", str(tmp_path / "none.urdf"), "--frames", "4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--urdf" in err[0] and "no such URDF file" in err[0], err
