@@ -6,16 +6,17 @@ the robot's size. Per frame ``t`` the robot's free joints ``x`` (those neither f
 
     sum_k w_k |v_k(x) - s * v_k^human|^2 + lambda |x - x_{t-1}|^2        within the joint limits,
 
-with DexPilot's pinch-aware weighting (Handa et al. 2020, "DexPilot: vision-based teleoperation of dexterous
-robotic hand-arm system", eq. 1): while the human thumb tip is within ``pinch_distance`` of a fingertip (and until
-it is further than ``release_distance``: a hysteresis), that pair's target vector is zero, so the robot's tips
-meet, and its weight is ``pinch_weight``.
+the palm-to-fingertip vectors weighing ``palm_weight`` and the thumb-to-fingertip ones 1, with DexPilot's
+pinch-aware weighting (Handa et al. 2020, "DexPilot: vision-based teleoperation of dexterous robotic hand-arm
+system", eq. 1): while the human thumb tip is within ``pinch_distance`` of a fingertip (and until it is further than
+``release_distance``: a hysteresis), that pair's target vector is zero, so the robot's tips meet, and its weight
+is ``pinch_weight``.
 
 The solver is one CasADi ``Function`` built once per robot: a fixed number of projected, damped Gauss-Newton steps
-(the active set of the joint limits held, each step clipped into the limits), warm-started from the previous
-frame, run over a whole chunk of frames by ``Function.mapaccum`` in one call. :meth:`Retargeter.solve_ipopt`
-minimises the same objective with IPOPT, to check it. The robot's forward kinematics are CasADi expressions of
-the Pinocchio model's own joint placements and axes (:mod:`~.kinematics`).
+(the active set of the joint limits held, each step clipped into the limits, the best of a few step lengths kept),
+warm-started from the previous frame, run over a whole chunk of frames by ``Function.mapaccum`` in one call.
+:meth:`Retargeter.solve_ipopt` minimises the same objective with IPOPT, to check it. The robot's forward
+kinematics are CasADi expressions of the Pinocchio model's own joint placements and axes (:mod:`~.kinematics`).
 """
 
 from __future__ import annotations
@@ -140,15 +141,17 @@ class Retargeter:
     pinch_weight : float
         Weight of a pinching pair's vector (the other thumb-finger vectors weigh 1).
     palm_weight : float
-        Weight of the palm-to-fingertip vectors.
+        Weight of the palm-to-fingertip vectors (15, as dex-retargeting's DexPilot weighs them for five fingers:
+        the fingertip directions follow the human's more closely than at 1, and the thumb's redundant joints
+        stray less).
     jit : bool
         Compile the frame Function to machine code (CasADi's ``jit`` with the system's C compiler, ``-O1``): a
         few seconds once, then about ten times faster per frame. Off by default.
     """
 
     def __init__(self, robot: RobotHand, *, scale: float | None = None, smoothness: float = 2e-3,
-                 iterations: int = 3, warmup: int = 20, damping: float = 1e-8, pinch_distance: float = 0.02,
-                 release_distance: float = 0.03, pinch_weight: float = 200.0, palm_weight: float = 1.0,
+                 iterations: int = 4, warmup: int = 20, damping: float = 1e-8, pinch_distance: float = 0.02,
+                 release_distance: float = 0.03, pinch_weight: float = 200.0, palm_weight: float = 15.0,
                  jit: bool = False):
         if not isinstance(robot, RobotHand):
             raise TypeError(f"robot must be a RobotHand (load_robot), got {type(robot).__name__}")
