@@ -1,9 +1,13 @@
 """Retargeting tracked human hand poses onto robot hands.
 
->>> from estimation.retarget import Retargeter, load_robot            # doctest: +SKIP
->>> robot = load_robot("shadow")                                       # needs pip install handkin[robots]
->>> result = Retargeter(robot).retarget(load_poses("poses.npz"))
->>> save_robot_csv("shadow.csv", result.joint_names, result.q)
+Usage (the built-in robots need ``pip install handkin[robots]``)::
+
+    from handkin.io import load_poses
+    from estimation.retarget import Retargeter, load_robot, save_robot_csv
+
+    robot = load_robot("shadow")                      # or load_robot("my_hand.urdf", "my_hand.json")
+    result = Retargeter(robot).retarget(load_poses("poses.npz"))
+    save_robot_csv("shadow.csv", result.joint_names, result.q)
 """
 
 from __future__ import annotations
