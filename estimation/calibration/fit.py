@@ -48,6 +48,12 @@ log = logging.getLogger(__name__)
 UNCONSTRAINED_RATIO = 0.5
 #: Standard deviation (radians) of the weak prior holding each joint angle near its start.
 JOINT_PRIOR = 0.5
+#: Spread (radians) of the anatomical coupling prior ``DIP = DIP_RATIO * PIP`` on the four fingers (Rijpkema and
+#: Girard 1991, as :class:`estimation.ecm.ECM` ``dip_coupling``): loose, a quarter of a radian, so that it does not
+#: hold a bent DIP, but enough that a distal segment the data show poorly (a few voxels) does not fold into its
+#: middle one while that one grows over the whole finger, a solution whose cost is as low as the true one's.
+DIP_COUPLING = 0.25
+DIP_RATIO = 2.0 / 3.0
 #: The Huber loss is quadratic up to this many noise units.
 HUBER = 2.0
 
@@ -256,6 +262,19 @@ class _Problem:
         self.offsets = offsets
         self.params = params
         self.q_start = q_start  # (F, 21) joint angles at the start
+        names = surface.joint_names
+        fingers = ("index", "middle", "ring", "little")
+        dip = [names.index(f"{f}_dip_flexion") for f in fingers]
+        pip = [names.index(f"{f}_pip_flexion") for f in fingers]
+        # The joint priors as one linear residual in the 21 angles: (angles - start) / JOINT_PRIOR and the coupling.
+        self._D = np.vstack([np.eye(21) / JOINT_PRIOR, np.zeros((4, 21))])
+        for i, (d, p) in enumerate(zip(dip, pip, strict=True)):
+            self._D[21 + i, d], self._D[21 + i, p] = 1.0 / DIP_COUPLING, -DIP_RATIO / DIP_COUPLING
+
+    def _joint_residuals(self, X) -> np.ndarray:
+        """(F, 25): every frame's joint-prior residuals (each angle from its start, then the four couplings)."""
+        start = np.hstack([self.q_start / JOINT_PRIOR, np.zeros((len(X), 4))])
+        return X[:, 6:] @ self._D.T - start
 
     def _residuals(self, theta, X, R0s, frame, gradient):
         v = self.surface.jacobian_function(theta, X[frame], R0s[frame]) if gradient else (
@@ -289,21 +308,22 @@ class _Problem:
     def _prior_cost(self, theta, X) -> float:
         p = self.params
         c = float(np.sum(((theta - p.prior) / p.sigma) ** 2))
-        return c + float(np.sum(((X[:, 6:] - self.q_start) / JOINT_PRIOR) ** 2))
+        return c + float(np.sum(self._joint_residuals(X) ** 2))
 
     def normal_equations(self, theta, X, R0s, free):
         """Per frame (A_f, B_f, g_x) and the parameters' (C, g_theta) of the Gauss-Newton system (IRLS weights of
         the Huber loss), the prior included; only the ``free`` parameters' columns."""
         blocks, C, g_t = [], 0.0, 0.0
+        joint_r = self._joint_residuals(X)
         for f in range(len(self.points)):
             r, J = self._residuals(theta, X, R0s, f, True)
             w = _huber_weight(r)
             Jx, Jt = J[:, :27], J[:, 27:][:, free]
             wJx, wJt = Jx * w[:, None], Jt * w[:, None]
             A = Jx.T @ wJx
-            A[6:, 6:] += np.eye(21) / JOINT_PRIOR**2
+            A[6:, 6:] += self._D.T @ self._D
             gx = -(wJx.T @ r)
-            gx[6:] -= (X[f, 6:] - self.q_start[f]) / JOINT_PRIOR**2
+            gx[6:] -= self._D.T @ joint_r[f]
             blocks.append((A, Jx.T @ wJt, gx))
             C = C + Jt.T @ wJt
             g_t = g_t - wJt.T @ r
@@ -337,7 +357,7 @@ def _schur(blocks, C, damping: float):
 
 def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters, *, noise, offsets=None,
                     max_iter: int = 30, tol: float = 1e-4, theta0=None,
-                    unconstrained_ratio: float = UNCONSTRAINED_RATIO) -> CalibrationResult:
+                    unconstrained_ratio: float = UNCONSTRAINED_RATIO, hold=()) -> CalibrationResult:
     """Fit the parameters and the frames' poses jointly (module docstring).
 
     Parameters
@@ -361,6 +381,8 @@ def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters
         Start values (default the prior's).
     unconstrained_ratio : float
         See :data:`UNCONSTRAINED_RATIO`.
+    hold : iterable of str
+        Parameters held at their prior values (reported unconstrained).
 
     Returns
     -------
@@ -374,10 +396,10 @@ def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters
     from ..ecm import single_thread_blas
 
     with single_thread_blas():
-        return _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio)
+        return _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio, hold)
 
 
-def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio) -> CalibrationResult:
+def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio, hold) -> CalibrationResult:
     t_start = time.perf_counter()
     q0 = np.atleast_2d(np.asarray(q0, dtype=float))
     F = len(points)
@@ -406,6 +428,9 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     hi = np.array([hand0.joint_upper[hand0.joint_names.index(n)] for n in surface.joint_names])
 
     free = np.ones(len(params), dtype=bool)
+    for name in hold:
+        free[params.index(name)] = False
+    theta[~free] = params.prior[~free]
     cost, start_rms = problem.cost(theta, X, R0s)
     iterations = 0
     sigma = np.array(params.sigma)

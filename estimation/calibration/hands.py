@@ -86,7 +86,7 @@ def calibration_poses(hand: HandModel, *, frames: int = CALIBRATION_FRAMES) -> n
                               "thumb_ip_flexion": deg(70.0) * depth})
             else:
                 bends.append({f"{digit}_mcp_flexion": deg(70.0) * depth, f"{digit}_pip_flexion": deg(90.0) * depth,
-                              f"{digit}_dip_flexion": deg(60.0) * depth})
+                              f"{digit}_dip_flexion": deg(45.0) * depth})
     extra = frames - len(poses)
     chosen = [bends[int(i)] for i in np.round(np.linspace(0, len(bends) - 1, extra))] if extra < len(bends) else (
         bends + [{}] * (extra - len(bends)))

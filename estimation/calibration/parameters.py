@@ -12,8 +12,8 @@ The parameters are fields of :class:`handkin.HandDimensions` (metres):
 * the 15 digit segments' radii (``radius:{segment}``).
 
 Each has a Gaussian prior about the starting hand's value (its standard deviation a fraction of that value:
-:data:`LENGTH_PRIOR`, :data:`RADIUS_PRIOR`) and bounds (:data:`BOUNDS`, fractions of it), and the vector of them
-maps back onto a :class:`HandDimensions` with :func:`dataclasses.replace`.
+:data:`LENGTH_PRIOR`, :data:`RADIUS_PRIOR`) and bounds (:data:`BOUNDS`, :data:`RADIUS_BOUNDS`, fractions of it),
+and the vector of them maps back onto a :class:`HandDimensions` with :func:`dataclasses.replace`.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ __all__ = [
     "DIGIT_SEGMENTS",
     "LENGTH_PRIOR",
     "PARAMETER_NAMES",
+    "RADIUS_BOUNDS",
     "RADIUS_PRIOR",
     "Parameters",
     "dimensions_from",
@@ -52,8 +53,11 @@ PARAMETER_NAMES: tuple[str, ...] = (DIGIT_SEGMENTS + tuple(f"{f}_metacarpal" for
 LENGTH_PRIOR = 0.10
 #: The same for a radius.
 RADIUS_PRIOR = 0.10
-#: A parameter stays within these fractions of its starting value (the fit's bounds).
+#: A length stays within these fractions of its starting value (the fit's bounds).
 BOUNDS = (0.6, 1.5)
+#: A radius within these: a digit thinner than three quarters of the adult's at the hand's size is not a hand's, and
+#: a capsule that thin can slip between the centres of 6 mm voxels beyond a fingertip unseen.
+RADIUS_BOUNDS = (0.75, 1.3)
 
 
 def palm_length(dims: HandDimensions) -> float:
@@ -145,7 +149,10 @@ class Parameters:
                 raise ValueError(f"{label} must be a positive fraction, got {v!r}")
         prior = parameter_vector(dims)
         frac = np.array([radius_prior if n.startswith("radius:") else length_prior for n in PARAMETER_NAMES])
-        return cls(PARAMETER_NAMES, prior, frac * prior, BOUNDS[0] * prior, BOUNDS[1] * prior, dims)
+        radius = np.array([n.startswith("radius:") for n in PARAMETER_NAMES])
+        lower = np.where(radius, RADIUS_BOUNDS[0], BOUNDS[0]) * prior
+        upper = np.where(radius, RADIUS_BOUNDS[1], BOUNDS[1]) * prior
+        return cls(PARAMETER_NAMES, prior, frac * prior, lower, upper, dims)
 
     def __len__(self) -> int:
         return len(self.names)

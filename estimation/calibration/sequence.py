@@ -102,7 +102,8 @@ def calibrate_voxels(images: Sequence[VoxelImage], *, side: str = "right", q0="a
 
 def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None, max_points: int = MAX_POINTS,
                     noise: float = DEPTH_NOISE, length_prior: float = LENGTH_PRIOR,
-                    radius_prior: float = RADIUS_PRIOR, max_iter: int = 30) -> CalibrationResult:
+                    radius_prior: float = RADIUS_PRIOR, max_iter: int = 30, hold_radii: bool = True
+                    ) -> CalibrationResult:
     """The proportions of the hand in a few depth frames.
 
     Parameters
@@ -119,6 +120,10 @@ def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None
         Seen points per frame.
     noise : float, metres
         The residuals' unit (:data:`DEPTH_NOISE`).
+    hold_radii : bool
+        Keep the radii at the prior (the default): one view sees the front of each segment only, and a fit to
+        its seen points alone thickens the segments behind them (on the SR305 open palm the radii grew by up to
+        30 % and the model's image covered the hand's pixels worse).
     Other parameters as :func:`calibrate_voxels`.
 
     Returns
@@ -148,5 +153,6 @@ def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None
     params = Parameters.about(HandDimensions.adult(side=side).scaled(scale), length_prior=length_prior,
                               radius_prior=radius_prior)
     log.info("calibrating from %d depth frames, the tracked size %.3f times the adult's", len(keep), scale)
-    result = fit_calibration(points, track.q[keep], params, noise=noise, max_iter=max_iter)
+    hold = [n for n in params.names if n.startswith("radius:")] if hold_radii else []
+    result = fit_calibration(points, track.q[keep], params, noise=noise, max_iter=max_iter, hold=hold)
     return _result(result, {"track": t1 - t0, "points": t2 - t1})
