@@ -25,7 +25,12 @@ import numpy as np
 from .exceptions import ConfigurationError, UnknownJointError
 from .model import _FINGERTIP_SEGMENTS, HandModel
 
-__all__ = ["BatchKinematics", "pinocchio_fingertips"]
+__all__ = ["CHUNK", "BatchKinematics", "pinocchio_fingertips"]
+
+#: Configurations computed together by :meth:`BatchKinematics.frame_points`: a chunk's arrays (a 3 x 3 rotation
+#: and a position per joint, 8192 configurations: 6 MB for the 22 joints) stay in the processor's cache from one
+#: joint to the next; 100,000 configurations at once are twice as slow on this project's machine.
+CHUNK = 8192
 
 
 def _quaternion_matrices(quat: np.ndarray) -> np.ndarray:
@@ -141,10 +146,11 @@ class BatchKinematics:
         Rs[1] = np.ascontiguousarray(
             _quaternion_matrices(quat / np.linalg.norm(quat, axis=1, keepdims=True)).transpose(1, 2, 0))
         ps[1] = np.ascontiguousarray(qs[:, :3].T)
+        angles = np.ascontiguousarray(qs.T)
         for i, parent, iq, Rm, pm, axis in self._joints:
             Rp = Rs[parent]
             A = Rp if np.array_equal(Rm, np.eye(3)) else _times(Rp, Rm)
-            theta = qs[:, iq]
+            theta = angles[iq]
             k = int(np.argmax(np.abs(axis)))
             if abs(abs(axis[k]) - 1.0) <= 1e-15:  # about a frame axis: only two columns turn
                 c, s = np.cos(theta), np.sin(axis[k] * theta)
@@ -188,8 +194,13 @@ class BatchKinematics:
         joint = [model.frames[f].parentJoint for f in ids]
         # Each point in its parent joint's frame: the frame's placement applied to the offset.
         local = [model.frames[f].placement.act(o) for f, o in zip(ids, offsets, strict=True)]
-        Rs, ps = self._placements(self._checked(qs))
-        return np.stack([ps[j] + _apply(Rs[j], v) for j, v in zip(joint, local, strict=True)]).transpose(2, 0, 1)
+        qs = self._checked(qs)
+        out = np.empty((len(qs), len(ids), 3))
+        for start in range(0, len(qs), CHUNK):
+            Rs, ps = self._placements(qs[start:start + CHUNK])
+            for f, (j, v) in enumerate(zip(joint, local, strict=True)):
+                out[start:start + CHUNK, f] = (ps[j] + _apply(Rs[j], v)).T
+        return out
 
     def link_positions(self, qs, links=None) -> np.ndarray:
         """World origins of URDF link frames (default all of the description's, in its order), (N, L, 3) metres."""

@@ -91,10 +91,10 @@ def allowed_range(joint: str) -> tuple[float, float]:
 def _checked(joint: str, lower, upper, where: str = "") -> tuple[float, float]:
     """(lower, upper) radians as floats, or :class:`InvalidLimitsError` naming the joint."""
     prefix = f"{where}: " if where else ""
-    allowed = allowed_range(joint) if joint in PUBLISHED_LIMITS_DEG else None
-    if allowed is None:
+    if joint not in PUBLISHED_LIMITS_DEG:
         raise InvalidLimitsError(f"{prefix}unknown joint {joint!r}; the hand's joints are {', '.join(JOINT_NAMES)}",
                                  joint=joint)
+    allowed = allowed_range(joint)
     try:
         lo, hi = float(lower), float(upper)
     except (TypeError, ValueError):
@@ -167,7 +167,7 @@ class JointLimits(Mapping):
     @classmethod
     def of(cls, description) -> JointLimits:
         """The limits of a :class:`handkin.urdf.HandDescription`; a joint whose range is the published one (to
-        1e-9 rad, what a URDF file keeps) keeps its source, the others are ``"URDF"``."""
+        1e-8 rad: a URDF file keeps 1e-9) keeps its source, the others are ``"URDF"``."""
         joints = {j.name: (j.lower, j.upper) for j in description.joints}
         published = cls.published()
         sources = {n: published.sources[n] if n in joints and all(
