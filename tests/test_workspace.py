@@ -54,6 +54,18 @@ def test_batched_kinematics_equals_pinocchio_per_configuration(which):
     np.testing.assert_allclose(fk.frame_points(qs, names), mu, rtol=0, atol=TOL)
 
 
+def test_batched_kinematics_across_chunks(hand):
+    """More configurations than one chunk (CHUNK): each still equals Pinocchio's, the chunks' seams included."""
+    from handkin.kinematics import CHUNK
+
+    rng = np.random.default_rng(11)
+    few = np.array([hand.random_configuration(rng) for _ in range(37)])
+    n = 2 * CHUNK + 5
+    qs = np.resize(few, (n, hand.nq))
+    expected = np.resize(pinocchio_fingertips(hand, few), (n, 5, 3))
+    np.testing.assert_allclose(BatchKinematics(hand).fingertips(qs), expected, rtol=0, atol=TOL)
+
+
 def test_batched_kinematics_refuses_bad_configurations(hand):
     fk = BatchKinematics(hand)
     with pytest.raises(ConfigurationError, match=r"\(N, 28\)"):
