@@ -483,7 +483,8 @@ class Camera:
             raise CameraError(f"cannot open {path} for writing")
         try:
             fs.write("CameraMatrix", self.K)
-            fs.write("DistortionCoeffs", self.dist.reshape(1, -1) if self.dist.size else np.zeros((1, 0)))
+            if self.dist.size:  # no distortion: no entry (OpenCV cannot store an empty matrix), read back as none
+                fs.write("DistortionCoeffs", self.dist.reshape(1, -1))
             fs.write("Rotation", self.rvec.reshape(3, 1))
             fs.write("Translation", (self.t / scale).reshape(3, 1))
             fs.write("image_width", self.width)

@@ -464,6 +464,60 @@ def _track_depth(args, hand) -> int:
     return 1 if kept == track.frames else 0
 
 
+def _track_rig(args, hand) -> int:
+    """``handpose track RIG_DIR --calibration ...``: a recorded rig folder through the streaming pipeline."""
+    from .pipeline import RigPipeline
+    from .rigfolder import open_rig_folder
+
+    for option, value in (("--intrinsics", args.intrinsics), ("--box", args.box), ("--redetect", args.redetect),
+                          ("--point-weight", args.point_weight), ("--projection", args.projection)):
+        if value is not None:
+            raise UsageError(f"{option} is not for a rig folder (--calibration)")
+    if args.method not in (None, "joint"):
+        raise UsageError("a rig folder is tracked by the joint method with the silhouettes' view terms")
+    workspace = None if args.workspace is None else np.array(args.workspace, dtype=float).reshape(2, 3)
+    rig = open_rig_folder(args.dir, args.calibration, workspace=workspace)  # every file checked before the work
+    voxel_size = _voxel_size(args, float(rig.meta.get("voxel_size", 0.0025)))
+    args.init = args.init or ("first-truth" if rig.truth is not None else "auto")
+    q0 = _initial_pose(hand, args.init, rig, side=args.side, scale=args.scale, urdf=args.urdf)
+    outputs = {"--out": args.out, "--csv": args.csv}
+    if args.csv is not None:
+        outputs["--csv's URDF"] = args.csv.with_suffix(".urdf")
+    _check_outputs(outputs, {**_file_inputs(args), _resolved(Path(args.dir) / "truth.npz"): "the rig's truth.npz"})
+    _make_folders(outputs)
+    t0 = time.perf_counter()
+    pipeline: RigPipeline = rig.pipeline(voxel_size=voxel_size)
+    fit_seconds = time.perf_counter() - t0
+    tracker = pipeline.tracker(hand, size="fixed" if args.fix_scale else "auto")
+    t0 = time.perf_counter()
+    with _progress(len(rig.frame_numbers), "tracking rig", args.quiet) as bar:
+        frames = list(pipeline.stream(rig.frames(), q0, tracker=tracker, progress=lambda k: bar.update(1)))
+    wall = time.perf_counter() - t0
+    track = tracker.pose_track(frames)
+    kept = _save_track(args, hand, track)
+    if not args.quiet:
+        stages = {}
+        for f in frames:
+            for k, v in f.timings.items():
+                stages[k] = stages.get(k, 0.0) + v / len(frames)
+        print(f"tracked {track.frames} frames of {len(rig.cameras)} cameras at {track.frames / wall:.1f} frames/s end "
+              f"to end ({voxel_size * 1000:g} mm voxels; background models {fit_seconds:.1f} s); poses in {args.out}")
+        print("ms per frame by stage: " + ", ".join(f"{k} {1000 * v:.1f}" for k, v in stages.items()))
+        dropped = rig.dropouts()
+        if dropped:
+            print("cameras that missed frames (tracked from the others, flagged camera-missing): "
+                  + "; ".join(f"{name} {_frame_list(ks)}" for name, ks in dropped.items()))
+        flagged = _flag_summary(track.flags)
+        if flagged:
+            print(flagged)
+        if rig.truth is not None and rig.truth.frames == track.frames:
+            from .metrics import evaluate_tracks, format_table1
+
+            print(format_table1({rig.root.name: evaluate_tracks(track, rig.truth)},
+                                title=f"accuracy against {Path(args.dir) / 'truth.npz'}"))
+    return 1 if kept == track.frames else 0
+
+
 def _unseen_by_segment(hand, track) -> dict[str, list[int]]:
     """Segment name -> the frames in which it is unseen (:func:`estimation.depth.unseen_segments`), in the
     hand's segment order."""
@@ -480,6 +534,10 @@ def cmd_track(args) -> int:
     from .metrics import evaluate_tracks, format_table1
 
     hand = _hand(args)
+    if args.calibration is not None:
+        return _track_rig(args, hand)
+    if args.workspace is not None:
+        raise UsageError("--workspace is for a rig folder: give --calibration with it")
     if args.intrinsics is not None:
         return _track_depth(args, hand)
     _box(args)  # --box without --intrinsics is a usage error
@@ -819,8 +877,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="projection step of --method paper (default newton)")
     s.add_argument("--intrinsics", type=Path,
                    help="DIR is a folder of depth PNGs with these camera intrinsics (JSON, or the SR305 readme)")
+    s.add_argument("--calibration", type=Path,
+                   help="DIR is a recorded rig folder (per camera color/ and/or thermal/ images, background/ frames) "
+                        "and this its calibration: a folder of <camera>/config.xml (OpenCV) or a rig JSON file")
+    s.add_argument("--workspace", nargs=6, type=float, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                   help="rig folder: the box to carve, metres, world frame (default: rig.json's)")
     s.add_argument("--voxel-size", type=float,
-                   help="depth input: voxel size, metres, 0.001 to 0.02 (default 0.004)")
+                   help="depth input: voxel size, metres, 0.001 to 0.02 (default 0.004); rig folder: default "
+                        "rig.json's, else 0.0025")
     s.add_argument("--box", **BOX_ARGUMENT)
     s.add_argument("--redetect", choices=("always", "on-failure"),
                    help="depth input: re-detect the hand in every frame (default; frames far apart) or only when the "

@@ -5,8 +5,11 @@ around a table) renders a short wave sequence of a hand whose surface is *not* t
 fingers, an ellipsoidal palm), with background frames, a cast shadow, sensor noise and thermal gain jumps. Color
 (Horprasert) and thermal (temperature window, gain-compensated) silhouettes are combined per camera and carved
 at the paper's 2.5 mm; the default (joint-space) ECM, with a uniform outlier component for the hull's phantom volume
-(:data:`OUTLIER_WEIGHT`), tracks the voxel images from the first true pose; the
-report compares the estimate with the rendered hand's true poses.
+(:data:`OUTLIER_WEIGHT`) and the silhouettes' own view terms (:class:`estimation.multiview.SilhouetteView`: the
+model inside every silhouette, every silhouette pixel's ray on the model), tracks the voxel images from the first
+true pose. It is one run of the streaming pipeline (:class:`estimation.pipeline.RigPipeline`) on the rendered
+rig as its frame source, the stages in threads of their own; the report compares the estimate with the rendered
+hand's true poses.
 
 The report folder holds ``sequence/`` (the carved voxels, ``truth.npz`` and ``meta.json``, a sequence folder
 that ``handpose track`` reads), ``poses.npz`` (the tracking result), ``poses.csv`` (joint trajectory for
@@ -30,6 +33,8 @@ import numpy as np
 
 from handkin.io import atomic_write
 
+from .pipeline import OUTLIER_WEIGHT as _RIG_OUTLIER_WEIGHT
+
 __all__ = ["OUTLIER_WEIGHT", "run_demo"]
 
 log = logging.getLogger(__name__)
@@ -51,11 +56,11 @@ def _capture_mosaic(color, thermal, masks, truth_masks, scale: float = 0.5) -> n
     return np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
 
 
-#: Prior of the ECM's uniform outlier component in the demo's tracker. A visual hull from four views holds
-#: phantom volume the hand does not (between curled fingers and under the palm); without the outlier component
-#: the mixture stretches over it, and the default demo's centroids end up several times further off with many more
-#: frames lost (``docs/benchmarks.md``, "The demo"); 0.3 does about as well as 0.2, 0.1 worse.
-OUTLIER_WEIGHT = 0.2
+#: Prior of the ECM's uniform outlier component in the demo's tracker: the rig pipeline's
+#: (:data:`estimation.pipeline.OUTLIER_WEIGHT`). A visual hull from four views holds phantom volume the hand does not
+#: (between curled fingers and under the palm); without the outlier component the mixture stretches over it
+#: (``docs/benchmarks.md``, "The demo").
+OUTLIER_WEIGHT = _RIG_OUTLIER_WEIGHT
 
 
 def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, quiet: bool = False,
@@ -81,12 +86,11 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     from handkin.io import PoseTrack, SequenceWriter, VoxelImage, save_poses
     from handkin.sequences import make_sequence
 
-    from .ecm import ECM
     from .export import write_trajectory
     from .figures import make_report_figures
     from .metrics import evaluate_tracks, format_table1
-    from .rig import SyntheticRig, run_pipeline
-    from .tracker import Tracker
+    from .pipeline import MultiFrame, RigPipeline, rig_ecm
+    from .rig import SilhouettePipeline, SyntheticRig
 
     if int(frames) != frames or frames < 2:
         raise ValueError(f"frames must be an integer >= 2, got {frames!r}")
@@ -104,15 +108,39 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
                       positions=np.array(positions), rotations=np.array(rotations))
 
     bar_kw = {"disable": quiet, "leave": False, "file": sys.stderr, "unit": "frame"}
-    with tqdm(total=frames, desc="capture: render, silhouettes, carve", **bar_kw) as bar:
-        result = run_pipeline(rig, hand, qs, rng=np.random.default_rng(seed + 1), voxel_size=voxel_size,
-                              progress=lambda k: bar.update(1))
-    carver = result.carver
+    rng = np.random.default_rng(seed + 1)
+    t0 = time.perf_counter()
+    silhouettes = SilhouettePipeline().fit(*rig.backgrounds(rng, 20))
+    pipeline = RigPipeline(rig.rig, silhouettes, rig.bounds, voxel_size=voxel_size)
+    fit_seconds = time.perf_counter() - t0
+    first: list = []
+    render_seconds = [0.0]
+
+    def rendered():  # the rig's cameras as a frame source; the first frame's true hand outline kept for the mosaic
+        for k, q in enumerate(qs):
+            t = time.perf_counter()
+            frame = rig.render_frame(hand, q, rng)
+            render_seconds[0] += time.perf_counter() - t
+            if k == 0:
+                first.append(frame)
+            yield MultiFrame(tuple(frame.color), tuple(frame.thermal), index=k, name=f"rendered frame {k}")
+
+    observations: list = []
+    masks: list = []
+    tracker = pipeline.tracker(hand, rig_ecm(hand, outlier_weight=outlier_weight))
+    t0 = time.perf_counter()
+    with tqdm(total=frames, desc="render -> silhouettes -> carve -> track", **bar_kw) as bar:
+        tracked = list(pipeline.stream(rendered(), qs[0], tracker=tracker, keep=observations, keep_masks=masks,
+                                       progress=lambda k: bar.update(1)))
+    stream_seconds = time.perf_counter() - t0
+    track = tracker.pose_track(tracked)
+    carver = pipeline.carver
     ious = []
-    for image, q in zip(result.images, qs, strict=True):
+    for obs, q in zip(observations, qs, strict=True):
         solid = surface.volume_grid(hand, q, carver.origin, carver.shape, carver.voxel_size)
-        ious.append(float(np.count_nonzero(image.grid & solid) / max(np.count_nonzero(image.grid | solid), 1)))
-    images = [VoxelImage(points=im.points, voxel_size=im.voxel_size) for im in result.images]  # no grids on disk
+        grid = obs.image.grid
+        ious.append(float(np.count_nonzero(grid & solid) / max(np.count_nonzero(grid | solid), 1)))
+    images = [VoxelImage(points=o.image.points, voxel_size=o.image.voxel_size) for o in observations]  # no grids
     meta = {"name": "wave", "frames": frames, "voxel_size": voxel_size, "hand_scale": 1.0,
             "source": "handpose demo: estimation.rig.SyntheticRig, 4 color + 4 thermal cameras, "
                       "Horprasert AND thermal-window silhouettes, shape-from-silhouette"}
@@ -120,17 +148,15 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         for k, image in enumerate(images):
             writer.write_frame(k, image)
         writer.write_truth(truth)
-    mosaic = _capture_mosaic(result.first_frame.color, result.first_frame.thermal, result.first_masks,
-                             result.first_frame.hand_masks)
+    mosaic = _capture_mosaic(first[0].color, first[0].thermal, masks[0], first[0].hand_masks)
     atomic_write(out / "capture.png", cv2.imencode(".png", mosaic)[1].tobytes())
-
-    with tqdm(total=frames, desc="tracking", **bar_kw) as bar:
-        track = Tracker(hand, ECM(hand, outlier_weight=outlier_weight)).track(images, qs[0],
-                                                                             progress=lambda k: bar.update(1))
+    per_frame = {"render": render_seconds[0] / frames}
+    for name in ("silhouettes", "carving", "view"):
+        per_frame[name] = float(np.mean([f.timings.get(name, 0.0) for f in tracked]))
+    timings = {"fit": fit_seconds}
     save_poses(out / "poses.npz", track)
     write_trajectory(out / "poses.csv", hand, track)
     acc = evaluate_tracks(track, truth)
-    per_frame = result.per_frame()
     table = format_table1({"wave": acc}, title=f"handpose demo: rendered wave, {frames} frames, "
                                                f"{voxel_size * 1000:g} mm voxels, 4 color + 4 thermal cameras")
     lines = [
@@ -139,7 +165,8 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         f"carved hull vs rendered solid: IoU mean {np.mean(ious):.3f} (min {np.min(ious):.3f}, "
         f"max {np.max(ious):.3f}); voxels per frame {np.mean([len(i) for i in images]):.0f}",
         "seconds per frame: " + ", ".join(f"{k} {v:.3f}" for k, v in per_frame.items())
-        + f", tracking {float(np.mean(track.seconds)):.3f}",
+        + f", tracking {float(np.mean(track.seconds)):.3f}; {frames / stream_seconds:.1f} frames/s end to end, the "
+        "stages in threads of their own",
     ]
     with tqdm(total=1, desc="figures", **{**bar_kw, "unit": "report"}) as bar:
         figures = make_report_figures(hand, track, out / "figures", truth=truth, sequence=images)
@@ -152,7 +179,8 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         "hull_iou": {"mean": float(np.mean(ious)), "min": float(np.min(ious)), "max": float(np.max(ious)),
                      "per_frame": ious},
         "seconds_per_frame": {**per_frame, "tracking": float(np.mean(track.seconds))},
-        "seconds_fit": float(result.timings["fit"]),
+        "frames_per_second": frames / stream_seconds,
+        "seconds_fit": float(timings["fit"]),
         "wall_seconds": wall,
         "frames": frames,
         "voxel_size": voxel_size,

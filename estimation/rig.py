@@ -73,6 +73,7 @@ _DEFAULT_ELEVATIONS = (80.0, 10.0, 10.0, 10.0)
 _DEFAULT_AZIMUTHS = (0.0, 0.0, 90.0, 180.0)
 _SHIFT = 4  # sub-pixel bits for cv2.fillConvexPoly
 _SCALE = float(1 << _SHIFT)
+_THERMAL_STEP = 0.01  # degrees C per count of the thermal images a rig folder holds
 
 
 def place_before_camera(hand: HandModel, qs, *, distance: float = 0.5, roll_step: float = 0.0,
@@ -455,6 +456,53 @@ class SyntheticRig:
         return RigFrame(color=color, thermal=thermal, hand_masks=hand_masks, shadow_masks=shadow_masks,
                         gains=np.array(gains))
 
+    def frames(self, hand: HandModel, qs, rng: np.random.Generator, *, bgr: bool = False):
+        """The rendered frames of the poses ``qs`` (world, :meth:`place`) as a frame source: an iterator of
+        :class:`estimation.pipeline.MultiFrame`, each rendered when it is reached. ``bgr`` swaps the color
+        frames' channels to OpenCV's order (as a recorded folder holds them)."""
+        from estimation.pipeline import MultiFrame
+
+        for k, q in enumerate(np.atleast_2d(np.asarray(qs, dtype=np.float64))):
+            color, thermal = self.render(hand, q, rng)
+            if bgr:
+                color = [np.ascontiguousarray(c[..., ::-1]) for c in color]
+            yield MultiFrame(tuple(color), tuple(thermal), index=k, name=f"rendered frame {k}")
+
+    def write_folder(self, folder, hand: HandModel, qs, rng: np.random.Generator, *, n_backgrounds: int = 20,
+                     calibration=None, voxel_size: float = 0.0025):
+        """Render the poses ``qs`` and write them as a recorded rig folder (:mod:`estimation.rigfolder`): per camera
+        ``color/`` (PNG, OpenCV's channel order) and ``thermal/`` (16-bit PNG, hundredths of a degree C),
+        ``background/``
+        frames of the empty scene (``n_backgrounds`` each, rendered first from ``rng``, as :func:`run_pipeline`
+        does), the calibration (``calibration``, default ``folder/calibration``), ``rig.json`` (workspace, voxel
+        size, the thermal window) and ``truth.npz``.
+
+        Returns
+        -------
+        pathlib.Path, the folder
+        """
+        from handkin.io import PoseTrack
+
+        from .rigfolder import write_rig_folder
+
+        qs = np.atleast_2d(np.asarray(qs, dtype=np.float64))
+        color_bg, thermal_bg = self.backgrounds(rng, n_backgrounds)
+        color_bg = [np.ascontiguousarray(c[..., ::-1]) for c in color_bg]
+        positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
+        truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
+                          positions=np.array(positions), rotations=np.array(rotations))
+        meta = {"voxel_size": float(voxel_size), "thermal_window": [26.0, 28.0], "thermal_scale": _THERMAL_STEP,
+                "thermal_offset": 0.0, "source": "estimation.rig.SyntheticRig (rendered)", "seed": self.seed}
+
+        def counts(frames):  # degrees C as 16-bit counts of _THERMAL_STEP (well below the sensor noise)
+            for f in frames:
+                yield replace(f, thermal=tuple(np.round(t / _THERMAL_STEP).astype(np.uint16) for t in f.thermal))
+
+        thermal_bg = [np.round(t / _THERMAL_STEP).astype(np.uint16) for t in thermal_bg]
+        return write_rig_folder(folder, self.rig, counts(self.frames(hand, qs, rng, bgr=True)),
+                                (color_bg, thermal_bg), workspace=self.bounds, calibration=calibration, meta=meta,
+                                truth=truth)
+
     def _temperatures(self, hand: HandModel, surf: HandSurface) -> np.ndarray:
         """Skin temperature of each primitive, degrees C: the palm warmest, the fingertips coolest."""
         names = [hand.segment_names[s] for s in surf.segments]
@@ -503,7 +551,9 @@ class SilhouettePipeline:
     detection_rate, min_brightness : Horprasert parameters (:class:`~estimation.silhouettes.HorprasertModel`)
     window : (float, float), the thermal skin window, degrees C
     clean : dict or None, keywords of :func:`~estimation.silhouettes.clean_mask` for the combined mask;
-        None skips cleaning
+        None skips cleaning. The default does not fill enclosed holes: a curled finger and the palm seen from
+        the side enclose the background, and a filled loop carves phantom volume inside the curl that the
+        fitted finger then curls into (the demo's frames 14-16 were lost to it)
     """
 
     def __init__(self, *, combine: str = "and", detection_rate: float = 0.9999, min_brightness: float = 0.3,
@@ -514,34 +564,60 @@ class SilhouettePipeline:
         self.detection_rate = float(detection_rate)
         self.min_brightness = float(min_brightness)
         self.window = tuple(float(v) for v in window)
-        self.clean = {"opening": 3, "min_area": 300, "closing": 5} if clean is None else clean
+        self.clean = {"opening": 3, "min_area": 300, "closing": 5, "fill_holes": False} if clean is None else clean
 
     def fit(self, color_backgrounds: Sequence, thermal_backgrounds: Sequence) -> SilhouettePipeline:
         """Fit one Horprasert model per camera on (K, H, W, 3) frames and a thermal reference on the mean of
-        (K, H, W) frames."""
+        (K, H, W) frames. A camera without one of the modalities has None in its place (its silhouettes then
+        come from the other alone); every camera needs one of them."""
         if len(color_backgrounds) != len(thermal_backgrounds):
-            raise ValueError("need as many color as thermal background stacks (one per camera), got "
-                             f"{len(color_backgrounds)} and {len(thermal_backgrounds)}")
-        self.color_ = [HorprasertModel(detection_rate=self.detection_rate, min_brightness=self.min_brightness)
+            raise ValueError("need as many color as thermal background stacks (one per camera, None for a camera "
+                             f"without that modality), got {len(color_backgrounds)} and {len(thermal_backgrounds)}")
+        for c, (cb, tb) in enumerate(zip(color_backgrounds, thermal_backgrounds, strict=True)):
+            if cb is None and tb is None:
+                raise ValueError(f"camera {c} has neither color nor thermal background frames")
+        self.color_ = [None if frames is None else
+                       HorprasertModel(detection_rate=self.detection_rate, min_brightness=self.min_brightness)
                        .fit(frames) for frames in color_backgrounds]
-        self.thermal_ = [ThermalSilhouette(window=self.window, compensate_gain=True)
+        self.thermal_ = [None if frames is None else
+                         ThermalSilhouette(window=self.window, compensate_gain=True)
                          .fit(np.mean(np.asarray(frames, dtype=np.float64), axis=0))
                          for frames in thermal_backgrounds]
         return self
 
-    def masks(self, color: Sequence, thermal: Sequence, *, details: bool = False):
-        """One combined, cleaned (H, W) bool mask per camera; with ``details`` also the raw color and thermal
-        masks, as ``(masks, color_masks, thermal_masks)``."""
+    @property
+    def n_cameras(self) -> int:
+        """Cameras the pipeline was fitted for."""
         if not hasattr(self, "color_"):
             raise ValueError("SilhouettePipeline is not fitted: call fit(color_backgrounds, thermal_backgrounds)")
-        if len(color) != len(self.color_) or len(thermal) != len(self.thermal_):
-            raise ValueError(f"need {len(self.color_)} color and thermal frames, got {len(color)} and {len(thermal)}")
+        return len(self.color_)
+
+    def camera_mask(self, c: int, color, thermal, *, details: bool = False):
+        """Camera ``c``'s combined, cleaned (H, W) bool silhouette from its color and thermal frames (either None
+        when the camera has no such modality, or dropped that frame); None when there is neither. With
+        ``details``, ``(mask, color_mask, thermal_mask)`` (None for a missing modality)."""
+        model, therm = self.color_[c], self.thermal_[c]
+        cm = model.segment(color) if model is not None and color is not None else None
+        tm = therm.segment(thermal) if therm is not None and thermal is not None else None
+        if cm is None and tm is None:
+            m = None
+        elif cm is None or tm is None:
+            m = self._clean(cm if tm is None else tm)
+        else:
+            m = self._clean(cm & tm if self.combine == "and" else cm | tm)
+        return (m, cm, tm) if details else m
+
+    def masks(self, color: Sequence, thermal: Sequence, *, details: bool = False):
+        """One combined, cleaned (H, W) bool mask per camera (None for a camera with neither frame); with
+        ``details`` also the raw color and thermal masks, as ``(masks, color_masks, thermal_masks)``."""
+        n = self.n_cameras
+        if len(color) != n or len(thermal) != n:
+            raise ValueError(f"need {n} color and thermal frames (None for one a camera lacks), got {len(color)} and "
+                             f"{len(thermal)}")
         out, cms, tms = [], [], []
-        for model, therm, cf, tf in zip(self.color_, self.thermal_, color, thermal, strict=True):
-            cm = model.segment(cf)
-            tm = therm.segment(tf)
-            m = cm & tm if self.combine == "and" else cm | tm
-            out.append(self._clean(m))
+        for c in range(n):
+            m, cm, tm = self.camera_mask(c, color[c], thermal[c], details=True)
+            out.append(m)
             cms.append(cm)
             tms.append(tm)
         return (out, cms, tms) if details else out

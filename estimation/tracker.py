@@ -59,6 +59,7 @@ FLAG_BITS = {
     "no-hand": 32,
     "poor-fit": 64,
     "re-detected": 128,
+    "camera-missing": 256,
 }
 
 #: A fit that explains fewer than this fraction of its frame's voxels (:func:`explained_fraction`) has lost the
@@ -94,6 +95,9 @@ class Observation:
         Where the frame came from (a file), for messages.
     timings : dict of str to float, optional
         Seconds the source spent making it, by stage (a depth frame's segmentation, voxels, view).
+    flags : frozenset of str, optional
+        Names of :data:`FLAG_BITS` the source raises for the frame (a multi-camera frame that one camera
+        missed: ``"camera-missing"``); the tracked frame carries them.
     """
 
     image: VoxelImage | None
@@ -101,6 +105,7 @@ class Observation:
     data: object | None = None
     name: str | None = None
     timings: dict = field(default_factory=dict)
+    flags: frozenset = frozenset()
 
 
 @dataclass
@@ -392,6 +397,7 @@ class Tracker:
             obs = frame if isinstance(frame, Observation) else Observation(frame)
             if obs.image is None:
                 record = self._no_hand(k, history[-1] if history else None, scale)
+                record["flags"] |= set(obs.flags)
             elif not history:  # the first frame with a hand
                 start = None if isinstance(q0, str) and q0 == "auto" else self.hand.validate(q0)
                 record = self._frame(k, obs, start, None, scale, estimate=estimating, detect=True)
@@ -484,7 +490,7 @@ class Tracker:
                      score, again_score)
             if not again.failed and again_score > score:
                 fit, score, redetected = again, again_score, True
-        flags = set(fit.flags) - self.hooks.quiet_flags
+        flags = (set(fit.flags) - self.hooks.quiet_flags) | set(obs.flags)
         if redetected:
             flags.add("re-detected")
         q, scale_out = fit.q, fit.scale

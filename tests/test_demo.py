@@ -18,10 +18,12 @@ def test_demo_writes_the_report(tmp_path):
                  "figures/joint_angles.png", "sequence/meta.json", "sequence/truth.npz"):
         assert (out / name).is_file(), name
     report = json.loads((out / "accuracy.json").read_text())
-    assert {"wave", "hull_iou", "seconds_per_frame", "wall_seconds", "frames", "voxel_size", "combine"} <= set(report)
+    assert {"wave", "hull_iou", "seconds_per_frame", "frames_per_second", "wall_seconds", "frames", "voxel_size",
+            "combine"} <= set(report)
     assert {"rms_deg", "rms_cm", "rms_geodesic_deg", "rms_distance_mm", "lost_frames", "frames"} <= set(report["wave"])
     assert report["wave"]["frames"] == report["frames"] == 3
-    assert set(report["seconds_per_frame"]) == {"render", "silhouettes", "carving", "tracking"}
+    assert set(report["seconds_per_frame"]) == {"render", "silhouettes", "carving", "view", "tracking"}
+    assert all(v > 0 for v in report["seconds_per_frame"].values()) and report["frames_per_second"] > 0
     assert 0.5 < report["hull_iou"]["mean"] <= 1.0
     assert np.isfinite(report["wave"]["rms_distance_mm"])  # 3 frames sample the wave too coarsely to track it
     track = load_poses(out / "poses.npz")

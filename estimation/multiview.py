@@ -1,0 +1,257 @@
+"""The calibrated cameras' silhouettes in a voxel fit: what the images say beyond their visual hull.
+
+The visual hull of a few views holds phantom volume: where fingers curl together, a region that every camera sees
+inside its silhouette but that no finger fills. The mixture fitted to the hull's voxels may put a finger there, and
+the hull cannot object: every point of it projects inside every silhouette. The silhouettes still can. A finger
+placed in phantom volume leaves the pixels where the real finger is uncovered in the views that see it apart
+from the others. :class:`SilhouetteView` gives :class:`estimation.ecm.ECM`'s joint-space M-step the two
+silhouette terms of articulated ICP (Tagliasacchi et al. 2015, "Robust articulated-ICP for real-time hand
+tracking", SGP; their 2D term, here for several calibrated cameras):
+
+* **model to data**: every point on the model's axes, moved ``inset`` of its radius across the viewing ray,
+  must project inside each camera's silhouette; a point outside costs ``(d / sigma)^2 / 2`` for the metric
+  distance ``d`` (pixels from the silhouette's signed distance transform, times depth over focal length);
+* **data to model**: the ray through every sampled silhouette pixel must meet the model; a ray that misses it
+  costs ``ray_weight (d / sigma)^2 / 2`` for its distance ``d`` from the nearest solid's surface. The estimator
+  matches the rays to the model at each E-step (:meth:`SilhouetteView.correspondences`) and holds the matches
+  through the M-step, as ICP does.
+
+Both turn from quadratic to linear beyond ``robust`` sigmas (Huber). A camera without a silhouette (dropped out
+of the frame, or the hand out of its view) adds nothing. Projection and its Jacobian are OpenCV's
+(:func:`cv2.projectPoints`, with the cameras' distortion); the distance transforms OpenCV's; the penalties and the
+ray-to-solid distances are written here, no library provides them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from estimation.cameras import Camera, CameraRig
+from handkin.model import HandModel
+
+__all__ = [
+    "RAY_WEIGHT",
+    "SilhouetteView",
+]
+
+#: Weight of the data-to-model (ray) term against the model-to-data term at the same sigma.
+RAY_WEIGHT = 1.0
+_PAD = 24  # pixels of signed distance kept around each silhouette's bounding box
+
+
+class _CameraSilhouette:
+    """One camera's signed distance transform (pixels, positive outside) on a window around its silhouette."""
+
+    def __init__(self, camera: Camera, mask: np.ndarray, ray_pixels: int):
+        h, w = camera.shape
+        rows = np.flatnonzero(mask.any(axis=1))
+        cols = np.flatnonzero(mask.any(axis=0))
+        self.r0, self.r1 = max(int(rows[0]) - _PAD, 0), min(int(rows[-1]) + _PAD + 1, h)
+        self.c0, self.c1 = max(int(cols[0]) - _PAD, 0), min(int(cols[-1]) + _PAD + 1, w)
+        win = np.ascontiguousarray(mask[self.r0:self.r1, self.c0:self.c1], dtype=np.uint8)
+        outside = cv2.distanceTransform(1 - win, cv2.DIST_L2, 5)
+        inside = cv2.distanceTransform(win, cv2.DIST_L2, 5)
+        # half a pixel either side of the outline: the boundary between an inside and an outside pixel centre
+        sdf = np.where(win > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+        self.sdf = sdf
+        self.d_du = cv2.Sobel(sdf, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        self.d_dv = cv2.Sobel(sdf, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        self.camera = camera
+        self.rvec = camera.rvec
+        self.K = np.asarray(camera.K)
+        self.dist = np.asarray(camera.dist) if len(camera.dist) else np.zeros(5)
+        self.f = 0.5 * (self.K[0, 0] + self.K[1, 1])
+        self.centre = camera.center
+        # the rays of an even sample of the silhouette's pixels, at most about ``ray_pixels`` of them
+        vv, uu = np.nonzero(win)
+        stride = max(1, int(math.ceil(math.sqrt(len(uu) / max(ray_pixels, 1)))))
+        pick = ((vv % stride) == (stride // 2)) & ((uu % stride) == (stride // 2))
+        pix = np.stack([uu[pick] + self.c0, vv[pick] + self.r0], axis=1).astype(np.float64)
+        _, d = camera.pixel_to_ray(pix)
+        self.ray_dirs = d[np.all(np.isfinite(d), axis=1)]
+
+    def residuals(self, points: np.ndarray, radii: np.ndarray, inset: float):
+        """Signed pixel distance (n,) of the points pushed ``inset`` radii toward the outline, metres per pixel
+        (n,), and d(pixel distance)/d(point) (n, 3)."""
+        pc = points @ self.camera.R.T + self.camera.t
+        z = np.maximum(pc[:, 2], 1e-3)
+        uv, jac = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
+        uv = uv.reshape(-1, 2)
+        duv_dp = jac[:, 3:6].reshape(-1, 2, 3) @ self.camera.R  # d pixel / d world point
+        u = uv[:, 0] - self.c0
+        v = uv[:, 1] - self.r0
+        hw, ww = self.sdf.shape
+        iu = np.clip(np.rint(u), 0, ww - 1).astype(np.intp)
+        iv = np.clip(np.rint(v), 0, hw - 1).astype(np.intp)
+        beyond = np.hypot(u - iu, v - iv) * ((u < 0) | (u > ww - 1) | (v < 0) | (v > hw - 1))
+        metres_per_px = z / self.f
+        d_px = self.sdf[iv, iu] + beyond + inset * radii / metres_per_px
+        grad = np.stack([self.d_du[iv, iu], self.d_dv[iv, iu]], axis=1).astype(np.float64)
+        far = beyond > 0  # outside the window the distance grows away from it
+        if np.any(far):
+            away = np.stack([u - iu, v - iv], axis=1)[far]
+            grad[far] = away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
+        return d_px, metres_per_px, np.einsum("na,nab->nb", grad, duv_dp)
+
+
+class SilhouetteView:
+    """The silhouettes of calibrated cameras as model-to-data and data-to-model terms of a voxel fit.
+
+    Parameters
+    ----------
+    rig : CameraRig or sequence of Camera
+        The cameras, world frame (the voxels' frame).
+    masks : sequence of (H, W) bool or None
+        One silhouette per camera, in rig order; None (or an empty mask) for a camera without one this frame.
+    sigma : float, metres
+        Spread of both penalties.
+    inset : float
+        The model-to-data term tests each axis point moved this fraction of its solid's radius across the
+        viewing ray (1: the solid's whole projected width inside the silhouette; less allows for a model
+        thicker than the hand and silhouettes a fraction of a pixel thin).
+    robust : float
+        Huber threshold in sigmas.
+    ray_weight : float
+        Weight of the data-to-model term; 0 turns it off.
+    rays_per_camera : int
+        About how many silhouette pixels per camera are cast as rays.
+
+    Attributes
+    ----------
+    cameras : tuple of int
+        The cameras (rig indices) with a silhouette this frame.
+    points : (M, 3) float or None
+        The rays' points nearest the model at the last :meth:`correspondences` (what :meth:`point_residuals`
+        holds on the model); None without rays.
+    """
+
+    def __init__(self, rig: CameraRig | Sequence[Camera], masks: Sequence, *, sigma: float = 0.003,
+                 inset: float = 0.5, robust: float = 3.0, ray_weight: float = RAY_WEIGHT,
+                 rays_per_camera: int = 150):
+        cams = tuple(rig)
+        if len(masks) != len(cams):
+            raise ValueError(f"need one mask (or None) per camera: {len(cams)} cameras, got {len(masks)} masks")
+        if not (sigma > 0 and robust > 0 and 0.0 <= inset <= 1.0):
+            raise ValueError(f"sigma and robust must be > 0 and inset in [0, 1], got {sigma!r}, {robust!r}, "
+                             f"{inset!r}")
+        if not (math.isfinite(ray_weight) and ray_weight >= 0):
+            raise ValueError(f"ray_weight must be finite and >= 0, got {ray_weight!r}")
+        self.sigma, self.inset, self.robust, self.ray_weight = float(sigma), float(inset), float(robust), \
+            float(ray_weight)
+        self._views: list[_CameraSilhouette] = []
+        used = []
+        for c, (cam, mask) in enumerate(zip(cams, masks, strict=True)):
+            if mask is None:
+                continue
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != cam.shape:
+                raise ValueError(f"mask {c} must be the camera's {cam.shape}, got {mask.shape}")
+            if not mask.any():
+                continue
+            self._views.append(_CameraSilhouette(cam, mask, int(rays_per_camera) if ray_weight > 0 else 0))
+            used.append(c)
+        self.cameras = tuple(used)
+        origins, dirs = [], []
+        if self.ray_weight > 0:
+            for v in self._views:
+                origins.append(np.broadcast_to(v.centre, v.ray_dirs.shape))
+                dirs.append(v.ray_dirs)
+        self._ray_o = np.concatenate(origins) if origins else np.zeros((0, 3))
+        self._ray_d = np.concatenate(dirs) if dirs else np.zeros((0, 3))
+        self.points = self._ray_o.copy() if len(self._ray_o) else None
+
+    @property
+    def n_rays(self) -> int:
+        return len(self._ray_o)
+
+    def residuals(self, points: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model-to-data term at points on the model's axes.
+
+        Parameters
+        ----------
+        points : (n, 3) float, metres, world frame
+        radii : (n,) float, metres, the radius of each point's solid
+
+        Returns
+        -------
+        r : (n, C) float, one residual per camera with a silhouette (0 inside it)
+        G : (n, C, 3) float, d r / d point, per metre
+        """
+        points = np.asarray(points, dtype=float)
+        n = len(points)
+        r = np.zeros((n, len(self._views)))
+        G = np.zeros((n, len(self._views), 3))
+        for c, view in enumerate(self._views):
+            d_px, mpp, grad = view.residuals(points, radii, self.inset)
+            off = d_px > 0
+            r[off, c] = d_px[off] * mpp[off] / self.sigma
+            G[off, c] = grad[off] * (mpp[off, None] / self.sigma)
+        return _huber(r, G, self.robust)
+
+    def correspondences(self, hand: HandModel, means: np.ndarray, rotations: np.ndarray, scale: float = 1.0):
+        """Match every ray to the model at these component frames: its nearest solid and the point of that
+        solid's surface nearest to it; the ray's point nearest the solid becomes :attr:`points`.
+
+        Returns
+        -------
+        (segment (M,), matched surface point (M, 3) and normal (M, 3) in the segment's component frame, unscaled)
+        or None without rays. A ray that passes through the model gets a zero normal: it is explained.
+        """
+        if self.points is None:
+            return None
+        seg_s, radius, half, centre, axis = hand.placed_solids(means, rotations, scale)
+        o, d = self._ray_o, self._ray_d
+        a = centre - half[:, None] * axis  # (S, 3) solid ends
+        e = 2.0 * half[:, None] * axis  # (S, 3)
+        w0 = a[None, :, :] - o[:, None, :]  # (M, S, 3)
+        ed = e @ d.T  # (S, M)
+        ee = np.sum(e * e, axis=1)  # (S,)
+        w0e = np.einsum("msk,sk->ms", w0, e)
+        w0d = np.einsum("msk,mk->ms", w0, d)
+        den = ee[None, :] - ed.T**2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(den > 1e-12, -(w0e - w0d * ed.T) / den, 0.5)
+        t = np.clip(t, 0.0, 1.0)
+        x = a[None] + t[..., None] * e[None]  # (M, S, 3) nearest axis point to each ray
+        along = np.einsum("msk,mk->ms", x - o[:, None, :], d)
+        p = o[:, None, :] + along[..., None] * d[:, None, :]  # the ray's point nearest it
+        gap = np.linalg.norm(p - x, axis=2) - radius[None, :]
+        best = np.argmin(gap, axis=1)
+        rows = np.arange(len(o))
+        xb, pb, gb = x[rows, best], p[rows, best], gap[rows, best]
+        normal = pb - xb
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        closest = xb + radius[best, None] * normal
+        normal = np.where((gb > 0)[:, None], normal, 0.0)
+        self.points = pb
+        seg = seg_s[best]
+        R = rotations[seg]
+        local = np.einsum("nji,nj->ni", R, closest - means[seg]) / scale
+        return seg, local, np.einsum("nji,nj->ni", R, normal)
+
+    def point_residuals(self, closest: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The data-to-model term: each ray's point (:attr:`points`) on its matched solid's surface, point to
+        plane, ``sqrt(ray_weight) normal . (point - closest) / sigma``, Huber beyond ``robust``.
+
+        Returns
+        -------
+        r : (M,) float
+        G : (M, 3) float, d r / d closest (the normal held fixed)
+        """
+        gain = math.sqrt(self.ray_weight) / self.sigma
+        r = gain * np.einsum("ni,ni->n", normal, self.points - closest)
+        return _huber(r, -gain * normal, self.robust)
+
+
+def _huber(r: np.ndarray, G: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber residuals in place: ``r -> sign(r) sqrt(2 c |r| - c^2)`` beyond ``c`` (a cost linear in ``|r|``), the
+    gradient rows (last axis 3) scaled by ``c / |r_new|``."""
+    big = np.abs(r) > c
+    r_big = np.sign(r[big]) * np.sqrt(2.0 * c * np.abs(r[big]) - c * c)
+    G[big] *= (c / np.abs(r_big))[:, None]
+    r[big] = r_big
+    return r, G

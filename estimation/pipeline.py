@@ -1,0 +1,327 @@
+"""The multi-camera system as one streaming pipeline: camera frames in, poses out.
+
+A frame source is any iterable of :class:`MultiFrame` (one instant of every camera: a color and/or a thermal image
+each, None for what a camera did not deliver): the rendered rig (:meth:`estimation.rig.SyntheticRig.frames`), a
+recorded rig folder (:func:`estimation.rigfolder.rig_frames`), a live capture loop. :class:`RigPipeline` turns
+each into an :class:`~estimation.tracker.Observation` in three stages,
+
+1. **silhouettes**: per camera Horprasert color and thermal-window silhouettes, combined and cleaned
+   (:class:`~estimation.rig.SilhouettePipeline`);
+2. **carving**: shape-from-silhouette (:class:`~estimation.carving.VoxelCarver`) and the silhouettes' view terms
+   (:class:`~estimation.multiview.SilhouetteView`);
+3. **tracking**: the one tracking loop (:class:`~estimation.tracker.Tracker`) with :class:`RigHooks`,
+
+and with ``threads=True`` runs each stage in a thread of its own, joined by bounded queues, so that one frame's
+silhouettes are made while the previous one is carved and the one before tracked. The stages' heavy parts are
+OpenCV calls and compiled loops that release the GIL, so they overlap on two cores (``bench/bench_pipeline.py``
+measures it). A camera that misses a frame (its images None) does not constrain that frame's hull, gives no view
+term, and the frame is flagged ``camera-missing`` (``extras["cameras"]`` of the track says which cameras saw
+it); a frame no camera delivered, or whose hull is empty, is a frame without a hand (flagged ``no-hand``).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from handkin.io import PoseTrack
+from handkin.model import HandModel
+
+from .cameras import CameraRig
+from .carving import EmptyHullError, VoxelCarver
+from .ecm import ECM
+from .multiview import SilhouetteView
+from .tracker import Observation, TrackedFrame, Tracker, VoxelHooks
+
+__all__ = [
+    "OUTLIER_WEIGHT",
+    "VIEW_OPTIONS",
+    "MultiFrame",
+    "RigHooks",
+    "RigPipeline",
+    "frames_of",
+    "rig_ecm",
+]
+
+log = logging.getLogger(__name__)
+
+#: Prior of the ECM's uniform outlier component for carved hulls: a visual hull from four views holds phantom
+#: volume the hand does not (between curled fingers and under the palm), which the mixture would otherwise stretch
+#: over. Measured on the demo's wave with the silhouette view: 0.5 does better than 0.35 and 0.2
+#: (``docs/benchmarks.md``, "The multi-camera pipeline").
+OUTLIER_WEIGHT = 0.5
+#: Keywords of :class:`~estimation.multiview.SilhouetteView` in the rig's fits (measured on the demo's wave).
+VIEW_OPTIONS = {"sigma": 0.001, "inset": 0.8, "ray_weight": 1.0, "rays_per_camera": 150}
+
+
+def rig_ecm(hand: HandModel, **options) -> ECM:
+    """The joint-space ECM of carved hulls: :data:`OUTLIER_WEIGHT` unless ``options`` say otherwise."""
+    options.setdefault("outlier_weight", OUTLIER_WEIGHT)
+    return ECM(hand, **options)
+
+
+@dataclass(frozen=True)
+class MultiFrame:
+    """One instant of a multi-camera rig.
+
+    Attributes
+    ----------
+    color : tuple of (H, W, 3) uint8 or None, one per camera
+    thermal : tuple of (H, W) float or None, one per camera
+        The camera's values (degrees C unless the silhouettes convert them).
+    index : int
+        The frame's number in its sequence.
+    name : str, optional
+        Where it came from, for messages.
+    """
+
+    color: tuple
+    thermal: tuple
+    index: int = 0
+    name: str | None = None
+
+    def __post_init__(self):
+        if len(self.color) != len(self.thermal):
+            raise ValueError(f"a multi-camera frame needs one color and one thermal entry per camera (None for "
+                             f"none), got {len(self.color)} and {len(self.thermal)}")
+        object.__setattr__(self, "color", tuple(self.color))
+        object.__setattr__(self, "thermal", tuple(self.thermal))
+
+    @property
+    def cameras(self) -> np.ndarray:
+        """(n,) bool: which cameras delivered an image for this instant."""
+        return np.array([c is not None or t is not None for c, t in zip(self.color, self.thermal, strict=True)])
+
+
+class RigHooks(VoxelHooks):
+    """:class:`~estimation.tracker.VoxelHooks` for carved hulls, keeping per frame which cameras saw it
+    (``extras["cameras"]``, (n,) bool)."""
+
+    def __init__(self, n_cameras: int):
+        self.n_cameras = int(n_cameras)
+
+    def estimator(self, hand):
+        return rig_ecm(hand)
+
+    def extras(self, hand, q, obs):
+        seen = obs.data if obs.data is not None else np.ones(self.n_cameras, bool)
+        return {"cameras": np.asarray(seen, dtype=bool)}
+
+    def no_extras(self, hand):
+        return {"cameras": np.zeros(self.n_cameras, bool)}
+
+
+@dataclass
+class _Item:
+    frame: MultiFrame
+    timings: dict = field(default_factory=dict)
+    masks: list | None = None
+
+
+_END = object()
+
+
+class RigPipeline:
+    """Silhouettes, carving and tracking of a calibrated multi-camera rig, frame after frame.
+
+    Parameters
+    ----------
+    cameras : CameraRig
+        The calibrated cameras, in the order of the frames' entries.
+    silhouettes : SilhouettePipeline
+        Fitted to the cameras' background frames.
+    bounds : (2, 3) float, metres
+        The workspace box that is carved.
+    voxel_size : float, metres
+    view : bool
+        Fit each frame with its silhouettes' view terms (:class:`~estimation.multiview.SilhouetteView`,
+        :data:`VIEW_OPTIONS`); False fits the hull's voxels alone.
+    view_options : dict, optional
+        Keywords of :class:`~estimation.multiview.SilhouetteView` replacing :data:`VIEW_OPTIONS`' entries.
+    carver : VoxelCarver, optional
+        Built from ``cameras``, ``bounds`` and ``voxel_size`` (largest connected component kept) when not given.
+    """
+
+    def __init__(self, cameras: CameraRig, silhouettes, bounds, *, voxel_size: float = 0.0025, view: bool = True,
+                 view_options: dict | None = None, carver: VoxelCarver | None = None):
+        self.cameras = cameras if isinstance(cameras, CameraRig) else CameraRig(tuple(cameras))
+        if silhouettes.n_cameras != len(self.cameras):
+            raise ValueError(f"the silhouettes are fitted for {silhouettes.n_cameras} cameras, the rig has "
+                             f"{len(self.cameras)}")
+        self.silhouettes = silhouettes
+        self.carver = carver or VoxelCarver(self.cameras, bounds, voxel_size, cleanup="largest")
+        self.view = bool(view)
+        self.view_options = {**VIEW_OPTIONS, **(view_options or {})}
+        self._full = [np.ones(cam.shape, dtype=bool) for cam in self.cameras]
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.cameras)
+
+    # ------------------------------------------------------------------ the stages
+    def _check(self, frame: MultiFrame) -> None:
+        if len(frame.color) != self.n_cameras:
+            raise ValueError(f"frame {frame.name or frame.index} has {len(frame.color)} cameras' images, the rig "
+                             f"{self.n_cameras}")
+
+    def _silhouettes(self, item: _Item) -> _Item:
+        self._check(item.frame)
+        t0 = time.perf_counter()
+        item.masks = self.silhouettes.masks(item.frame.color, item.frame.thermal)
+        item.timings["silhouettes"] = time.perf_counter() - t0
+        return item
+
+    def _observation(self, item: _Item) -> Observation:
+        frame, masks = item.frame, item.masks
+        seen = np.array([m is not None for m in masks])
+        flags = frozenset() if seen.all() else frozenset({"camera-missing"})
+        name = frame.name if frame.name is not None else f"frame {frame.index}"
+        if not seen.all():
+            log.info("%s: cameras %s missed it; carved from the others", name,
+                     [self.cameras[c].name or c for c in np.flatnonzero(~seen)])
+        t0 = time.perf_counter()
+        image = None
+        if seen.any():
+            try:
+                image = self.carver.carve([m if m is not None else full for m, full in zip(masks, self._full,
+                                                                                         strict=True)])
+            except EmptyHullError as exc:
+                log.warning("%s: no hand (%s)", name, exc)
+        t1 = time.perf_counter()
+        item.timings["carving"] = t1 - t0
+        view = None
+        if image is not None and self.view:
+            view = SilhouetteView(self.cameras, masks, **self.view_options)
+        item.timings["view"] = time.perf_counter() - t1
+        if image is not None and image.n_points < 16:
+            log.warning("%s: %d voxels, too few for a hand", name, image.n_points)
+            image, view = None, None
+        return Observation(image, view=view, data=seen, name=name, timings=dict(item.timings), flags=flags)
+
+    def observation(self, frame: MultiFrame) -> Observation:
+        """One frame through the silhouette and carving stages, in this thread."""
+        return self._observation(self._silhouettes(_Item(frame)))
+
+    def observations(self, frames: Iterable[MultiFrame], *, threads: bool = True, queue_size: int = 2,
+                     keep_masks: list | None = None) -> Iterator[Observation]:
+        """The frames' observations in order; with ``threads``, reading the source, the silhouettes and the
+        carving each run in a thread of their own, at most ``queue_size`` frames ahead of the next stage. An error
+        in a stage is raised here. ``keep_masks``, a list, receives each frame's silhouettes."""
+        if not threads:
+            for frame in frames:
+                item = self._silhouettes(_Item(frame))
+                if keep_masks is not None:
+                    keep_masks.append(item.masks)
+                yield self._observation(item)
+            return
+        stop = threading.Event()
+        q_read: queue.Queue = queue.Queue(maxsize=queue_size)
+        q_sil: queue.Queue = queue.Queue(maxsize=queue_size)
+        q_obs: queue.Queue = queue.Queue(maxsize=queue_size)
+
+        def put(q, value) -> bool:
+            while not stop.is_set():
+                try:
+                    q.put(value, timeout=0.05)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def get(q):
+            while not stop.is_set():
+                try:
+                    return q.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+            return _END
+
+        def reader():
+            try:
+                for frame in frames:
+                    if not put(q_read, _Item(frame)):
+                        return
+            except BaseException as exc:  # handed to the consumer, raised there
+                put(q_read, exc)
+                return
+            put(q_read, _END)
+
+        def stage(inbox, outbox, work: Callable):
+            while True:
+                item = get(inbox)
+                if item is _END or isinstance(item, BaseException):
+                    put(outbox, item)
+                    return
+                try:
+                    out = work(item)
+                except BaseException as exc:
+                    put(outbox, exc)
+                    return
+                if not put(outbox, out):
+                    return
+
+        def silhouettes(item):
+            item = self._silhouettes(item)
+            if keep_masks is not None:
+                keep_masks.append(item.masks)
+            return item
+
+        workers = [threading.Thread(target=reader, name="rig-reader", daemon=True),
+                   threading.Thread(target=stage, args=(q_read, q_sil, silhouettes), name="rig-silhouettes",
+                                    daemon=True),
+                   threading.Thread(target=stage, args=(q_sil, q_obs, self._observation), name="rig-carving",
+                                    daemon=True)]
+        for w in workers:
+            w.start()
+        try:
+            while True:
+                out = get(q_obs)
+                if out is _END:
+                    return
+                if isinstance(out, BaseException):
+                    raise out
+                yield out
+        finally:
+            stop.set()
+            for w in workers:
+                w.join(timeout=5.0)
+
+    # ------------------------------------------------------------------ tracking
+    def tracker(self, hand: HandModel, ecm: ECM | None = None, **options) -> Tracker:
+        """The tracker of this rig's observations (:class:`RigHooks`, :func:`rig_ecm` unless ``ecm``)."""
+        return Tracker(hand, ecm or rig_ecm(hand), hooks=RigHooks(self.n_cameras), **options)
+
+    def stream(self, frames: Iterable[MultiFrame], q0, *, hand: HandModel | None = None, tracker: Tracker | None = None,
+               threads: bool = True, queue_size: int = 2, progress: Callable[[int], None] | None = None,
+               keep: list | None = None, keep_masks: list | None = None) -> Iterator[TrackedFrame]:
+        """Track the frames as they come, yielding each :class:`~estimation.tracker.TrackedFrame` once it is
+        final (:meth:`Tracker.stream`). ``q0``: the first frame's pose or "auto"; ``keep``, a list, receives
+        each frame's :class:`~estimation.tracker.Observation`, ``keep_masks`` its silhouettes."""
+        tracker = tracker or self.tracker(hand or HandModel())
+
+        def kept(observations):
+            for obs in observations:
+                if keep is not None:
+                    keep.append(obs)
+                yield obs
+
+        yield from tracker.stream(kept(self.observations(frames, threads=threads, queue_size=queue_size,
+                                                         keep_masks=keep_masks)), q0, progress=progress)
+
+    def track(self, frames: Iterable[MultiFrame], q0, *, hand: HandModel | None = None,
+              tracker: Tracker | None = None, **options) -> PoseTrack:
+        """:meth:`stream` gathered into a :class:`~handkin.io.PoseTrack` (``extras["cameras"]`` (T, n) bool)."""
+        tracker = tracker or self.tracker(hand or HandModel())
+        return tracker.pose_track(list(self.stream(frames, q0, tracker=tracker, **options)))
+
+
+def frames_of(color: Sequence, thermal: Sequence) -> Iterator[MultiFrame]:
+    """Frames from per-frame lists of per-camera images (``color[k][c]``, ``thermal[k][c]``)."""
+    for k, (c, t) in enumerate(zip(color, thermal, strict=True)):
+        yield MultiFrame(tuple(c), tuple(t), index=k)
