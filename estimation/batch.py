@@ -517,6 +517,7 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
         Before any work: a missing folder, a bad manifest or option, two inputs of one name, an ``out`` that is a
         file, ``client`` and ``scheduler`` (or ``workers``) together.
     """
+    import dask
     from dask.system import CPU_COUNT
     from distributed import Client, LocalCluster, as_completed
 
@@ -568,8 +569,11 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
             if scheduler is not None:
                 client = Client(scheduler)
             else:
-                cluster = LocalCluster(n_workers=workers or CPU_COUNT, threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (memory handed back to the system
+                # early); a track's many small arrays then cost about 40 % more CPU time, so it is left unset.
+                with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+                    cluster = LocalCluster(n_workers=workers or CPU_COUNT, threads_per_worker=1, processes=True,
+                                           dashboard_address=":0")  # any free port
                 own.append(cluster)
                 client = Client(cluster)
             own.insert(0, client)

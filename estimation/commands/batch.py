@@ -40,21 +40,22 @@ def cmd_batch(args) -> int:
         raise UsageError("--workers sets the size of the embedded cluster: leave it out with --scheduler")
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers must be at least 1, got {args.workers}")
-    bar = None
-    if not args.quiet and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=0, desc="batch", unit="input", file=sys.stderr)
+    bars = []  # the progress bar on a terminal, made when the first input is counted (and the total known)
 
     def progress(record, finished: int, total: int) -> None:
-        if bar is not None:
-            bar.total = total
-            bar.set_postfix_str(describe(record)[:60], refresh=False)
-            bar.update(1)
-            if record.status == "failed":
-                bar.write(f"{record.input}: {record.error}", file=sys.stderr)
-        elif not args.quiet:
+        if args.quiet:
+            return
+        if not sys.stderr.isatty():
             print(f"[{finished}/{total}] {describe(record)}", file=sys.stderr, flush=True)
+            return
+        if not bars:
+            from tqdm import tqdm
+
+            bars.append(tqdm(total=total, desc="batch", unit="input", file=sys.stderr))
+        if record.status == "failed":
+            bars[0].write(f"{record.input}: {record.error}", file=sys.stderr)
+        bars[0].set_postfix_str(f"{record.name} {record.status}", refresh=False)
+        bars[0].update(1)
 
     if args.verbose == 0:  # distributed logs a cluster's start and stop at INFO (set when it is imported)
         import distributed  # noqa: F401
@@ -67,7 +68,7 @@ def cmd_batch(args) -> int:
     except BatchInputError as exc:
         raise UsageError(str(exc)) from None
     finally:
-        if bar is not None:
+        for bar in bars:
             bar.close()
     if not args.quiet:
         print(summary_line(summary, time.perf_counter() - t0))
