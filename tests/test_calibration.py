@@ -1,0 +1,177 @@
+"""Calibration of the hand's proportions (estimation.calibration): the surface model against the rendered hand's,
+the distances' gradients, recovery of a rendered hand's proportions, unconstrained parameters, and the command on
+the real SR305 open palm."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimation.calibration import (
+    PARAMETER_NAMES,
+    HandSurfaceModel,
+    Parameters,
+    calibrate_voxels,
+    calibration_poses,
+    fit_calibration,
+    parameter_vector,
+    random_hand,
+    rendered_voxels,
+    surface_points,
+)
+from estimation.calibration.fit import surface_distances
+from estimation.calibration.parameters import dimensions_from
+from estimation.calibration.surface import Primitives
+from estimation.render import HandSurface
+from handkin import HandDimensions, HandModel
+
+LENGTHS = slice(0, 21)  # the 19 lengths, palm width and carpal length
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_surface_model_matches_the_rendered_hand(side):
+    """CasADi's forward kinematics of the capsules against Pinocchio's placement of HandSurface, at other
+    proportions than the adult's; the palm ellipsoid from the closed-form moments against HandSurface's 1 mm
+    lattice estimate."""
+    rng = np.random.default_rng(3)
+    model = HandSurfaceModel(side)
+    adult = HandDimensions.adult(side=side)
+    theta = parameter_vector(adult) * rng.uniform(0.85, 1.15, len(PARAMETER_NAMES))
+    hand = HandModel.from_dimensions(dimensions_from(adult, theta))
+    q = hand.random_configuration(rng)
+    x, R0 = model.pose_of(hand, q)
+    prims = model.primitives(theta, x, R0)
+    placed = HandSurface(hand).placed(hand, q)
+    np.testing.assert_allclose(prims.a, placed["cap_a"], atol=1e-9)
+    np.testing.assert_allclose(prims.b, placed["cap_b"], atol=1e-9)
+    np.testing.assert_allclose(prims.r, placed["cap_r"], atol=1e-12)
+    np.testing.assert_allclose(prims.centre, placed["ell_centre"], atol=5e-4)
+    # the same axes up to order and sign, with their semi-axes
+    match = np.abs(prims.axes.T @ placed["ell_axes"])
+    order = match.argmax(axis=1)
+    assert np.all(match.max(axis=1) > 0.999)
+    np.testing.assert_allclose(prims.semi, placed["ell_semi"][order], atol=5e-4)
+    back = model.configuration(hand, x, R0)
+    np.testing.assert_allclose(hand.segment_frames(back)[0], hand.segment_frames(q)[0], atol=1e-12)
+
+
+def test_distance_gradients_against_finite_differences():
+    rng = np.random.default_rng(4)
+    model = HandSurfaceModel("right")
+    hand = HandModel.adult()
+    theta = parameter_vector(HandDimensions.adult())
+    q = hand.configuration(joints={"index_pip_flexion": 0.6})
+    x, R0 = model.pose_of(hand, q)
+    v = np.asarray(model.function(theta, x, R0)).ravel()
+    prims = Primitives.from_vector(v)
+    pts = HandSurface(hand).placed(hand, q)["outline"].reshape(-1, 3)[::40] + rng.normal(0, 0.003, (1, 3))
+    d, k, grad = surface_distances(prims, pts, gradient=True)
+    h = 1e-7
+    for i in rng.choice(len(pts), 40, replace=False):
+        kk = k[i]
+        base = 7 * kk if kk < 15 else 105
+        width = 7 if kk < 15 else 15
+        for j in range(width):
+            vp, vm = v.copy(), v.copy()
+            vp[base + j] += h
+            vm[base + j] -= h
+            dp = surface_distances(Primitives.from_vector(vp), pts[i:i + 1])[0][0]
+            dm = surface_distances(Primitives.from_vector(vm), pts[i:i + 1])[0][0]
+            assert abs((dp - dm) / (2 * h) - grad[i, j]) < 1e-4, (kk, j)
+
+
+def test_surface_points_straddle_the_surface():
+    """The two layers' centres, moved by their offsets, lie on the rendered surface on average (6 mm voxels)."""
+    hand = HandModel.from_dimensions(random_hand(2))
+    q = calibration_poses(hand)[6]
+    (image,) = rendered_voxels(hand, q[None], 0.006)
+    points, offsets = surface_points(image.points, image.voxel_size)
+    model = HandSurfaceModel("right")
+    x, R0 = model.pose_of(hand, q)
+    d, _ = surface_distances(model.primitives(parameter_vector(random_hand(2)), x, R0), points)
+    inner = offsets > 0
+    assert abs(np.mean(d[inner] + offsets[inner])) < 0.0008 and abs(np.mean(d[~inner] + offsets[~inner])) < 0.0008
+    assert np.mean(d[inner]) < 0 < np.mean(d[~inner])
+
+
+def test_calibration_recovers_a_rendered_hand():
+    """A hand of random proportions (seed 1, 0.93 times the adult's size with each length within 15 %), 20 frames
+    of 6 mm voxels of its rendered solid: the 21 lengths within 2.5 mm RMS, less than half the adult's error."""
+    dims = random_hand(1)
+    hand = HandModel.from_dimensions(dims)
+    qs = calibration_poses(hand)
+    result = calibrate_voxels(rendered_voxels(hand, qs, 0.006), q0=qs[0])
+    truth = parameter_vector(dims)[LENGTHS]
+    err = np.sqrt(np.mean((parameter_vector(result.dimensions)[LENGTHS] - truth) ** 2))
+    adult = np.sqrt(np.mean((parameter_vector(HandDimensions.adult())[LENGTHS] - truth) ** 2))
+    assert err < 0.0025 and err < 0.5 * adult, (err, adult)
+    assert result.rms < result.start_rms
+    assert "palm_width" not in result.unconstrained
+    assert result.table().count("\n") == len(PARAMETER_NAMES) + 1
+
+
+def test_an_unseen_finger_is_unconstrained():
+    """With the little finger cut out of every frame's voxels, its lengths are reported unconstrained and kept at
+    the prior, while the middle finger's are told."""
+    dims = random_hand(1)
+    hand = HandModel.from_dimensions(dims)
+    qs = calibration_poses(hand, frames=8)
+    surf = HandSurface(hand)
+    points, offsets = [], []
+    for q, image in zip(qs, rendered_voxels(hand, qs, 0.006), strict=True):
+        p, o = surface_points(image.points, image.voxel_size)
+        placed = surf.placed(hand, q)
+        little = [hand.segment_index(f"little_{s}") for s in ("proximal", "middle", "distal")]
+        near = np.zeros(len(p), bool)
+        for c in np.flatnonzero(np.isin(surf.segments[:surf.n_capsules], little)):
+            a, b = placed["cap_a"][c], placed["cap_b"][c]
+            t = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+            near |= np.linalg.norm(p - a - t[:, None] * (b - a), axis=1) < placed["cap_r"][c] + 0.015
+        points.append(p[~near])
+        offsets.append(o[~near])
+    params = Parameters.about(HandDimensions.adult().scaled(0.93))
+    result = fit_calibration(points, qs, params, noise=0.006 / np.sqrt(12), offsets=offsets)
+    for s in ("middle", "distal"):
+        est = result.estimate(f"little_{s}")
+        assert not est.constrained and est.value == est.prior
+    assert result.estimate("middle_proximal").constrained
+
+
+@pytest.mark.skipif(not __import__("pathlib").Path(__file__).parents[1].parent.joinpath(
+    "shared", "data", "sr305_hand_depth").is_dir(), reason="SR305 depth frames not found at ../shared/data")
+def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
+    """handpose calibrate on the real open palm writes a URDF whose tracks cover the hand's pixels better (median
+    IoU) than the adult hand's, and whose fingertips reach past the hand's pixels less often."""
+    from depth._sr305 import OPEN  # noqa: PLC0415
+
+    from estimation.cli import main
+    from estimation.depth import (
+        SR305_INTRINSICS,
+        folder_observations,
+        save_intrinsics,
+        silhouette_agreement,
+        track_depth_sequence,
+    )
+
+    intrinsics = tmp_path / "sr305.json"
+    save_intrinsics(intrinsics, SR305_INTRINSICS)
+    out = tmp_path / "own.urdf"
+    assert main(["calibrate", str(OPEN), "--intrinsics", str(intrinsics), "--out", str(out), "-q"]) == 0
+    observations = list(folder_observations(OPEN, SR305_INTRINSICS))
+    scores = {}
+    for name, hand in (("own", HandModel(out)), ("adult", HandModel.adult())):
+        track, _, _ = track_depth_sequence(OPEN, SR305_INTRINSICS, hand=hand, observations=observations)
+        ious, past = [], 0
+        for q, obs in zip(track.q, observations, strict=True):
+            if obs.data is None:
+                continue
+            ious.append(silhouette_agreement(hand, q, obs.data, SR305_INTRINSICS).iou)
+            tips = hand.fingertips(q)[1:]  # the four fingers
+            u = np.rint(SR305_INTRINSICS.fx * tips[:, 0] / tips[:, 2] + SR305_INTRINSICS.cx).astype(int)
+            v = np.rint(SR305_INTRINSICS.fy * tips[:, 1] / tips[:, 2] + SR305_INTRINSICS.cy).astype(int)
+            mask = np.asarray(obs.data.mask, bool)
+            inside = (u >= 0) & (u < mask.shape[1]) & (v >= 0) & (v < mask.shape[0])
+            past += int(np.sum(~inside)) + int(np.sum(~mask[v[inside], u[inside]]))
+        scores[name] = (float(np.median(ious)), past)
+    assert scores["own"][0] > scores["adult"][0], scores
+    assert scores["own"][1] < scores["adult"][1], scores
