@@ -22,6 +22,8 @@ kinematics are CasADi expressions of the Pinocchio model's own joint placements 
 from __future__ import annotations
 
 import logging
+import os
+import tempfile
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -264,7 +266,10 @@ class Retargeter:
         for _ in range(self.iterations):
             xi = gn(xi, x_prev, target, weight)
         #: One frame: ``x = frame(x_prev, target (3K,), weight (K,))``.
-        options = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"]}} if self.jit else {}
+        options = {}
+        if self.jit:  # CasADi writes the generated C and the library in the temporary folder and removes them
+            options = {"jit": True, "compiler": "shell", "jit_name": "handkin_retarget_frame", "jit_cleanup": True,
+                       "jit_options": {"flags": ["-O1"], "directory": tempfile.gettempdir() + os.sep}}
         self.frame_function = ca.Function("retarget_frame", [x_prev, target, weight], [xi],
                                           ["x_prev", "target", "weight"], ["x"], options)
         #: :data:`CHUNK` frames in one call, each warm-started from the one before.
