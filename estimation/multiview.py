@@ -85,15 +85,24 @@ class _CameraSilhouette:
         u = uv[:, 0] - self.c0
         v = uv[:, 1] - self.r0
         hw, ww = self.sdf.shape
-        iu = np.clip(np.rint(u), 0, ww - 1).astype(np.intp)
-        iv = np.clip(np.rint(v), 0, hw - 1).astype(np.intp)
-        beyond = np.hypot(u - iu, v - iv) * ((u < 0) | (u > ww - 1) | (v < 0) | (v > hw - 1))
+        uc = np.clip(u, 0.0, ww - 1.0)
+        vc = np.clip(v, 0.0, hw - 1.0)
+        beyond = np.hypot(u - uc, v - vc)  # outside the window the distance grows away from it
+        # bilinear interpolation, so that the residual is continuous in the point (not constant over a pixel)
+        i0 = np.minimum(uc.astype(np.intp), ww - 2)
+        j0 = np.minimum(vc.astype(np.intp), hw - 2)
+        fu, fv = uc - i0, vc - j0
+        w00, w01, w10, w11 = (1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv
+
+        def sample(a):
+            return (w00 * a[j0, i0] + w01 * a[j0, i0 + 1] + w10 * a[j0 + 1, i0] + w11 * a[j0 + 1, i0 + 1])
+
         metres_per_px = z / self.f
-        d_px = self.sdf[iv, iu] + beyond + inset * radii / metres_per_px
-        grad = np.stack([self.d_du[iv, iu], self.d_dv[iv, iu]], axis=1).astype(np.float64)
-        far = beyond > 0  # outside the window the distance grows away from it
+        d_px = sample(self.sdf) + beyond + inset * radii / metres_per_px
+        grad = np.stack([sample(self.d_du), sample(self.d_dv)], axis=1)
+        far = beyond > 0
         if np.any(far):
-            away = np.stack([u - iu, v - iv], axis=1)[far]
+            away = np.stack([u - uc, v - vc], axis=1)[far]
             grad[far] = away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
         return d_px, metres_per_px, np.einsum("na,nab->nb", grad, duv_dp)
 

@@ -1,0 +1,142 @@
+"""The streaming rig pipeline and the silhouettes' view terms: threaded stages give what the serial ones give, a
+stage's error reaches the consumer, and the view's residuals and gradients against direct computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimation.ecm import ECM
+from estimation.multiview import SilhouetteView
+from estimation.pipeline import MultiFrame, RigPipeline
+from estimation.rig import SilhouettePipeline, SyntheticRig
+from handkin import HandModel
+from handkin.sequences import make_sequence
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel()
+
+
+@pytest.fixture(scope="module")
+def setting(hand):
+    """A small rendered rig (192 x 144), its fitted silhouettes, three frames of the wave and their poses."""
+    rig = SyntheticRig(seed=0, width=192, height=144)
+    rng = np.random.default_rng(1)
+    sil = SilhouettePipeline().fit(*rig.backgrounds(rng, 5))
+    qs = make_sequence("wave", hand, 200)[[0, 5, 10]]
+    qs = np.array([rig.place(hand, q) for q in qs])
+    frames = list(rig.frames(hand, qs, rng))
+    return rig, sil, qs, frames
+
+
+def test_threaded_stages_give_the_serial_observations(setting, hand):
+    rig, sil, qs, frames = setting
+    pipe = RigPipeline(rig.rig, sil, rig.bounds, voxel_size=0.006)
+    serial = list(pipe.observations(frames, threads=False))
+    threaded = list(pipe.observations(frames, threads=True, queue_size=1))
+    assert len(serial) == len(threaded) == 3
+    for a, b in zip(serial, threaded, strict=True):
+        np.testing.assert_array_equal(a.image.points, b.image.points)
+        assert a.view.cameras == b.view.cameras == (0, 1, 2, 3)
+        assert {"silhouettes", "carving", "view"} <= set(b.timings) and not b.flags
+    track = pipe.track(frames, qs[0], hand=hand)
+    assert track.frames == 3 and track.extras["cameras"].all()
+
+
+def test_a_stage_error_reaches_the_consumer(setting):
+    rig, sil, _, frames = setting
+    pipe = RigPipeline(rig.rig, sil, rig.bounds, voxel_size=0.006)
+    bad = MultiFrame(frames[0].color[:3], frames[0].thermal[:3], index=1, name="three cameras")
+    with pytest.raises(ValueError, match="three cameras has 3 cameras' images, the rig 4"):
+        list(pipe.observations([frames[0], bad, frames[1]], threads=True))
+
+    def broken_source():
+        yield frames[0]
+        raise OSError("the capture card went away")
+
+    with pytest.raises(OSError, match="capture card"):
+        list(pipe.observations(broken_source(), threads=True))
+
+
+def test_frame_without_any_camera_has_no_hand(setting):
+    rig, sil, _, frames = setting
+    pipe = RigPipeline(rig.rig, sil, rig.bounds, voxel_size=0.006)
+    empty = MultiFrame((None,) * 4, (None,) * 4, index=7)
+    obs = pipe.observation(empty)
+    assert obs.image is None and obs.flags == {"camera-missing"}
+    one = MultiFrame((frames[0].color[0], None, None, None), (frames[0].thermal[0], None, None, None))
+    obs = pipe.observation(one)
+    assert obs.flags == {"camera-missing"} and obs.view.cameras == (0,) and list(obs.data) == [1, 0, 0, 0]
+
+
+def test_view_gradients_against_finite_differences(setting, hand):
+    rig, sil, qs, frames = setting
+    masks = sil.masks(frames[0].color, frames[0].thermal)
+    view = SilhouetteView(rig.rig, masks, sigma=0.002, inset=0.5, robust=1e9)
+    rng = np.random.default_rng(3)
+    mu, _ = hand.segment_frames(qs[0])
+    points = mu[rng.integers(0, 16, 40)] + rng.normal(0.0, 0.01, (40, 3))
+    radii = np.full(40, 0.007)
+    r, G = view.residuals(points, radii)
+    assert r.shape == (40, 4) and np.count_nonzero(r) > 10  # some points off the silhouettes, some inside
+    def numeric(h):
+        out = np.zeros(r.shape + (3,))
+        for axis in range(3):
+            step = np.zeros(3)
+            step[axis] = h
+            plus, minus = view.residuals(points + step, radii)[0], view.residuals(points - step, radii)[0]
+            out[..., axis] = (plus - minus) / (2 * h)
+        return out
+
+    fine, coarse = numeric(1e-4), numeric(3e-4)  # metres: a tenth and a third of a pixel here
+    # where the distance transform is smooth (both steps agree: not on its ridges, not at the outline)
+    size = np.linalg.norm(fine, axis=-1)
+    smooth = (r > 0.5) & (np.linalg.norm(fine - coarse, axis=-1) < 0.05 * size) & (size > 0)
+    assert np.count_nonzero(smooth) > 0.6 * np.count_nonzero(r > 0.5)
+    # Sobel's 3 x 3 differences of OpenCV's distance transform against the interpolant's own slope: the same
+    # direction, and a size within a half (the transform's approximate L2 and Sobel's smoothing at corners)
+    g, n = G[smooth], fine[smooth]
+    cosine = np.einsum("ij,ij->i", g, n) / (np.linalg.norm(g, axis=1) * np.linalg.norm(n, axis=1))
+    ratio = np.linalg.norm(g, axis=1) / np.linalg.norm(n, axis=1)
+    assert np.mean(cosine > 0.95) > 0.9 and np.all(cosine > 0.5)
+    assert np.mean((ratio > 0.5) & (ratio < 1.5)) > 0.9
+
+
+def test_rays_at_the_true_pose_and_far_from_it(setting, hand):
+    rig, sil, qs, frames = setting
+    masks = sil.masks(frames[0].color, frames[0].thermal)
+    view = SilhouetteView(rig.rig, masks, rays_per_camera=100, robust=1e9)  # no Huber: plain distances
+    assert view.n_rays > 200
+    ecm = ECM(hand)
+    costs = []
+    for shift in (0.0, 0.02):
+        q = qs[0].copy()
+        q[1] += shift
+        mu, R = hand.segment_frames(q)
+        seg, local, normal = view.correspondences(hand, mu, R)
+        closest = mu[seg] + np.einsum("nij,nj->ni", R[seg], local)
+        n_world = np.einsum("nij,nj->ni", R[seg], normal)
+        r, _ = view.point_residuals(closest, n_world)
+        # each unexplained ray's residual is its distance from the matched solid's surface, over sigma
+        gap = np.linalg.norm(view.points - closest, axis=1)
+        hit = np.abs(r) > 0
+        np.testing.assert_allclose(np.abs(r[hit]) * view.sigma, gap[hit], rtol=1e-6)
+        costs.append(float(r @ r) + float(np.sum(ecm._view_residuals(view, q, mu, R, None, 1.0) ** 2)))
+        if shift == 0.0:
+            assert np.mean(hit) < 0.3  # at the true pose most rays meet the model
+    assert costs[1] > 3 * costs[0]  # a hand 2 cm off leaves many silhouette pixels unexplained
+
+
+def test_view_input_checks(setting):
+    rig, sil, _, frames = setting
+    masks = sil.masks(frames[0].color, frames[0].thermal)
+    with pytest.raises(ValueError, match="one mask"):
+        SilhouetteView(rig.rig, masks[:3])
+    with pytest.raises(ValueError, match="mask 1 must be the camera's"):
+        SilhouetteView(rig.rig, [masks[0], masks[1][:10], masks[2], masks[3]])
+    with pytest.raises(ValueError, match="inset"):
+        SilhouetteView(rig.rig, masks, inset=2.0)
+    view = SilhouetteView(rig.rig, [masks[0], None, np.zeros_like(masks[2]), masks[3]])
+    assert view.cameras == (0, 3)
