@@ -252,3 +252,79 @@ def test_a_missing_gymnasium_robotics_names_the_extra(monkeypatch):
     monkeypatch.setattr(robots_module.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(MissingExtraError, match=r"pip install handkin\[robots\]"):
         load_robot("shadow")
+
+
+# ------------------------------------------------------------------------------------------ a small robot of one's own
+
+_TWO_FINGERS = """<robot name="two_fingers">
+  <link name="palm"/>
+  <link name="thumb_base"/><link name="thumb_tip"/><link name="index_base"/><link name="index_tip"/>
+  <joint name="thumb_yaw" type="revolute"><parent link="palm"/><child link="thumb_base"/>
+    <origin xyz="0.02 0.03 0" rpy="0 0 0.8"/><axis xyz="0 0 1"/>
+    <limit lower="-0.5" upper="0.5" effort="1" velocity="1"/>
+  </joint>
+  <joint name="thumb_bend" type="revolute"><parent link="thumb_base"/><child link="thumb_tip"/>
+    <origin xyz="0.04 0 0"/><axis xyz="0 1 0"/><limit lower="0" upper="1.5" effort="1" velocity="1"/>
+  </joint>
+  <joint name="index_bend" type="revolute"><parent link="palm"/><child link="index_base"/>
+    <origin xyz="0.09 0.02 0"/><axis xyz="0 1 0"/><limit lower="0" upper="1.5" effort="1" velocity="1"/>
+  </joint>
+  <joint name="index_tip_bend" type="revolute"><parent link="index_base"/><child link="index_tip"/>
+    <origin xyz="0.05 0 0"/><axis xyz="0 1 0"/><limit lower="0" upper="1.5" effort="1" velocity="1"/>
+  </joint>
+</robot>
+"""
+
+
+@pytest.fixture()
+def two_fingers(tmp_path):
+    (tmp_path / "two.urdf").write_text(_TWO_FINGERS)
+    mapping = {"palm": "palm", "palm_axes": {"fingers": [1, 0, 0], "thumb": [0, 1, 0]},
+               "fingertips": {"thumb": "thumb_tip", "index": "index_tip"},
+               "tip_offsets": {"thumb": [0.03, 0, 0], "index": [0.03, 0, 0]},
+               "missing": ["middle", "ring", "little"], "coupled": {"index_tip_bend": {"joint": "index_bend",
+                                                                                         "ratio": 0.5}}}
+    (tmp_path / "two.json").write_text(json.dumps(mapping))
+    return load_robot(tmp_path / "two.urdf", tmp_path / "two.json")
+
+
+def test_a_robot_without_some_digits(two_fingers, hand):
+    """Digits the robot has none of drop out: palm to thumb and index, thumb to index; the coupled joint follows."""
+    R = Retargeter(two_fingers)
+    assert two_fingers.mapping.digits == ("thumb", "index") and R.pairs == ((0, 1), (0, 2), (1, 2))
+    assert set(R.free_joints) == {"thumb_yaw", "thumb_bend", "index_bend"}
+    result = R.retarget(truth_track(hand, fist_pinch_sequence(hand, 30)), hand)
+    names = list(result.joint_names)
+    np.testing.assert_allclose(result.q[:, names.index("index_tip_bend")], 0.5 * result.q[:, names.index("index_bend")])
+    assert np.all(result.q >= two_fingers.lower - 1e-12) and np.all(result.q <= two_fingers.upper + 1e-12)
+
+
+def test_the_compiled_solver_gives_the_same_angles(two_fingers, hand):
+    track = truth_track(hand, make_sequence("fold", hand, 12))
+    plain = Retargeter(two_fingers).retarget(track, hand)
+    compiled = Retargeter(two_fingers, jit=True).retarget(track, hand)
+    np.testing.assert_allclose(compiled.q, plain.q, atol=1e-9)
+
+
+def test_a_track_with_a_refined_size_has_its_tips_scaled(hand):
+    """A voxel track that estimated the size stores the frames of the hand that size (``extras["scale"]``)."""
+    big = HandModel.adult(scale=1.1)
+    qs = make_sequence("wave", hand, 5)
+    stored = truth_track(big, qs)
+    track = type(stored)(q=stored.q, joint_names=stored.joint_names, segment_names=stored.segment_names,
+                         positions=stored.positions, rotations=stored.rotations, extras={"scale": np.full(5, 1.1)})
+    np.testing.assert_allclose(human_keypoints(track, hand), human_keypoints(stored, big), atol=1e-9)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"missing": ["middle", "ring"]}, "'little' must be either in fingertips or in missing"),
+    ({"palm_axes": {"fingers": [1, 0, 0], "thumb": [2, 0, 0]}}, "must not be along palm_axes.fingers"),
+    ({"wrist": "palm"}, "unknown key 'wrist'"),
+    ({"coupled": {"index_tip_bend": {"joint": "no_such_joint", "ratio": 1.0}}}, "joint 'no_such_joint'"),
+])
+def test_a_bad_mapping_says_what_is_wrong(tmp_path, two_fingers, change, message):
+    mapping = json.loads((two_fingers.path.parent / "two.json").read_text()) | change
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(mapping))
+    with pytest.raises(MappingError, match=message):
+        load_robot(two_fingers.path, path)
