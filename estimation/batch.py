@@ -11,8 +11,9 @@ module only says what a task is and keeps the books:
   the pose file ``OUT/NAME.npz`` is the one ``handpose track`` writes, atomically (:func:`handkin.io.save_poses`).
 - Beside it, ``OUT/NAME.npz.json`` records the content hash of the task (:func:`content_hash`: the bytes of the
   files the track reads and of the files its options name, the options and the package version). A later batch
-  whose hash is the same skips the input, so an interrupted batch resumes where it stopped; the record is
-  written after the pose file and removed before it is replaced, so a record always describes its pose file.
+  whose hash is the same (and whose pose file has the size and modification time the record noted) skips the
+  input, so an interrupted batch resumes where it stopped; the record is written after the pose file and removed
+  before it is replaced, so a record always describes its pose file.
 - A worker process that dies mid-task has the task sent to another worker by the scheduler (up to Dask's
   ``distributed.scheduler.allowed-failures`` deaths, 3 by default); a retried task whose earlier attempt had
   finished its files returns them without tracking again. An input that fails (a corrupt frame, no hand) is
@@ -403,12 +404,19 @@ def _record_path(poses: Path) -> Path:
 
 
 def _finished(poses: Path, digest: str) -> dict | None:
-    """The record beside ``poses`` if it says that the pose file was made from inputs of this hash, else None."""
+    """The record beside ``poses`` if it says that the pose file was made from inputs of this hash (and the pose
+    file has the size and modification time it had then), else None."""
     try:
         record = json.loads(_record_path(poses).read_text(encoding="utf-8"))
     except (OSError, ValueError):  # none yet, or not one of ours: the input is tracked (again)
         return None
-    if not isinstance(record, dict) or record.get("hash") != digest or not poses.is_file():
+    if not isinstance(record, dict) or record.get("hash") != digest:
+        return None
+    try:
+        stat = poses.stat()
+    except OSError:  # the pose file was removed
+        return None
+    if [stat.st_size, stat.st_mtime_ns] != record.get("poses_stat"):  # replaced or changed since
         return None
     return record
 
@@ -459,10 +467,12 @@ def _run_task(task: _Task) -> dict:
         return {"error": _error_text(exc), "worker": worker, "seconds": time.perf_counter() - t0}
     seconds = time.perf_counter() - t0
     track = load_poses(task.poses)
+    stat = task.poses.stat()
     flags = track.flags if track.flags is not None else ()
     fields = {"input": str(task.item.path), "name": task.item.name, "hash": task.hash,
               "options": task.item.options(), "frames": int(track.frames),
               "flagged": int(sum(int(f) != 0 for f in flags)), "seconds": seconds, "poses": str(task.poses),
+              "poses_stat": [stat.st_size, stat.st_mtime_ns],
               "worker": worker, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     atomic_write(record, json.dumps(fields, indent=2) + "\n")
     return fields
@@ -592,6 +602,8 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
                 fields = future.result()
                 error = fields.get("error", "")
                 records[index] = _record(item, digest, "failed" if error else "done", fields, error)
+            elif future.cancelled():  # by the scheduler or another client
+                records[index] = _record(item, digest, "failed", error="CancelledError: the task was cancelled")
             else:  # raised on the worker, or the scheduler gave up (KilledWorker: it died allowed-failures times)
                 records[index] = _record(item, digest, "failed", error=_error_text(future.exception()))
             if records[index].error:

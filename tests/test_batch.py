@@ -122,12 +122,14 @@ def test_touched_input_is_skipped_changed_options_are_not(first, client, sequenc
     shutil.copytree(out, again)
     good = [f for f in sequences if f.name != CORRUPT]
     os.utime(good[0] / "voxels" / "000000.npz")  # same bytes, new time: still done
+    (again / f"{good[1].name}.npz").unlink()  # a pose file gone: tracked again
     manifest = tmp_path / "inputs.json"
     manifest.write_text(json.dumps({"inputs": [str(f) for f in good[:-1]]
                                     + [{"input": str(good[-1]), "scale": 1.02}]}))
     summary = batch_track([manifest], again, client=client)
-    assert [r.status for r in summary.records] == ["skipped"] * 6 + ["done"]
+    assert [r.status for r in summary.records] == ["skipped", "done"] + ["skipped"] * 4 + ["done"]
     assert summary.ok
+    assert_same_as_track(again / f"{good[1].name}.npz", reference / f"{good[1].name}.npz")
     changed = load_poses(again / f"{good[-1].name}.npz")
     assert changed.frames == FRAMES and not np.array_equal(changed.q, load_poses(reference / f"{good[-1].name}.npz").q)
 
