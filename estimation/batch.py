@@ -527,9 +527,7 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
         Before any work: a missing folder, a bad manifest or option, two inputs of one name, an ``out`` that is a
         file, ``client`` and ``scheduler`` (or ``workers``) together.
     """
-    import dask
-    from dask.system import CPU_COUNT
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
 
     items = resolve_inputs(inputs)
     if client is not None and scheduler is not None:
@@ -545,8 +543,6 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
     inside = [item.path for item in items if out == item.path or out.is_relative_to(item.path)]
     if inside:
         raise BatchInputError(f"the output folder {out} is inside the input {inside[0]}: give another folder")
-    out.mkdir(parents=True, exist_ok=True)
-
     records: list[BatchRecord] = []
     tasks: list[tuple[int, _Task]] = []
     for item in items:
@@ -562,31 +558,19 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
         else:
             records.append(_record(item, digest, "pending", {"poses": None}))
             tasks.append((len(records) - 1, _Task(item, poses, digest)))
-    total, finished = len(records), 0
-    summary = BatchSummary(out, tuple(records))
-    write_summary(summary)
-    for record in records:
-        if record.status != "pending":
-            finished += 1
-            if progress is not None:
-                progress(record, finished, total)
-    if not tasks:
-        return summary
-
-    own = []  # what this call made, closed at the end
+    own: list = []  # what this call made, closed at the end
     try:
-        if client is None:
-            if scheduler is not None:
-                client = Client(scheduler)
-            else:
-                # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (memory handed back to the system
-                # early); a track's many small arrays then cost about 40 % more CPU time, so it is left unset.
-                with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
-                    cluster = LocalCluster(n_workers=workers or CPU_COUNT, threads_per_worker=1, processes=True,
-                                           dashboard_address=":0")  # any free port
-                own.append(cluster)
-                client = Client(cluster)
-            own.insert(0, client)
+        if tasks and client is None:  # connected before anything is written: a wrong address is bad usage
+            client = _client(scheduler, workers, own)
+        out.mkdir(parents=True, exist_ok=True)
+        total, finished = len(records), 0
+        summary = BatchSummary(out, tuple(records))
+        write_summary(summary)
+        for record in records:
+            if record.status != "pending":
+                finished += 1
+                if progress is not None:
+                    progress(record, finished, total)
         token = secrets.token_hex(4)
         futures = {}
         for index, task in tasks:
@@ -618,6 +602,31 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
         for thing in own:
             thing.close()
     return summary
+
+
+def _client(scheduler: str | None, workers: int | None, own: list):
+    """A client of the scheduler at ``scheduler``, or of an embedded cluster of ``workers`` processes (default:
+    one per core), each of one thread; what it makes is appended to ``own``, to be closed by the caller."""
+    import dask
+    from dask.system import CPU_COUNT
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            client = Client(scheduler)
+        except (OSError, ValueError) as exc:  # unreachable (Dask's connect timeout, 30 s), or not an address
+            raise BatchInputError(f"cannot connect to the Dask scheduler at {scheduler!r}: {exc}") from exc
+        own.append(client)
+        return client
+    # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (memory handed back to the system early); a
+    # track's many small arrays then cost about 40 % more CPU time, so it is left unset.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(n_workers=workers or CPU_COUNT, threads_per_worker=1, processes=True,
+                               dashboard_address=":0")  # any free port
+    own.append(cluster)
+    client = Client(cluster)
+    own.insert(0, client)  # closed before its cluster
+    return client
 
 
 def summary_line(summary: BatchSummary, seconds: float | None = None) -> str:

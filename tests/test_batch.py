@@ -175,7 +175,8 @@ def test_manifests_and_bad_usage(sequences, tmp_path, capsys):
                  ["batch", str(sequences[0]), "--out", str(tmp_path / "list.txt")],
                  ["batch", str(sequences[0]), "--out", str(sequences[0] / "out")],
                  ["batch", str(sequences[0]), "--out", str(tmp_path / "o"), "--workers", "2", "--scheduler",
-                  "tcp://127.0.0.1:1"]):
+                  "tcp://127.0.0.1:1"],
+                 ["batch", str(sequences[0]), "--out", str(tmp_path / "o"), "--scheduler", "nowhere://"]):
         capsys.readouterr()
         assert main(argv) == 2, argv
         assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -23,7 +23,8 @@ def register(sub, common) -> None:
     s.add_argument("inputs", nargs="+", type=Path, metavar="INPUT",
                    help="a voxel sequence folder, or a manifest (.json, .csv, or one folder a line) listing folders "
                         "with their options (init, intrinsics for depth folders, method, name, scale, side, urdf)")
-    s.add_argument("--out", type=Path, required=True, help="the folder of the pose files (NAME.npz) and summary")
+    s.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="the folder of the pose files (NAME.npz), their records (NAME.npz.json) and the summary")
     s.add_argument("--scheduler", metavar="ADDRESS",
                    help="a running Dask scheduler (e.g. tcp://host:8786; see the README); default: an embedded "
                         "cluster on this machine")
