@@ -2,7 +2,7 @@
 workspace under narrowed limits, and tracking with a hand whose PIPs are narrowed below what the motions bend.
 
 Run: ``.venv/bin/python bench/bench_limits.py [--samples 100000] [--loop 2000] [--frames 200] [--paper-frames 40]
-[--pip-upper 40]``. Prints figures; asserts nothing (speed is measured here, never in a unit test).
+[--pip-upper 40] [--parts 1 2 3]``. Prints figures; asserts nothing (speed is measured here, never in a unit test).
 
 1. Fingertips of ``--samples`` random configurations by :class:`handkin.kinematics.BatchKinematics` (best of
    3), and per configuration in a Python loop over ``--loop`` of them: :meth:`HandModel.fingertips` (validation,
@@ -146,11 +146,16 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=200, help="frames of each motion for the joint-space ECM")
     parser.add_argument("--paper-frames", type=int, default=40, help="frames for the paper's ECM (0: skip it)")
     parser.add_argument("--pip-upper", type=float, default=40.0, help="the narrowed PIPs' upper limit, degrees")
+    parser.add_argument("--parts", type=int, nargs="+", choices=(1, 2, 3), default=[1, 2, 3],
+                        help="which of the three parts to run (default all)")
     args = parser.parse_args()
     hand = HandModel()
-    kinematics_speed(hand, args.samples, args.loop)
-    workspace_figures(hand, args.pip_upper)
-    tracking_figures(args.frames, args.paper_frames, args.pip_upper)
+    if 1 in args.parts:
+        kinematics_speed(hand, args.samples, args.loop)
+    if 2 in args.parts:
+        workspace_figures(hand, args.pip_upper)
+    if 3 in args.parts:
+        tracking_figures(args.frames, args.paper_frames, args.pip_upper)
 
 
 if __name__ == "__main__":
