@@ -10,8 +10,8 @@ What a limit may be follows from how the model reads joint angles back from segm
 (:func:`handkin.rotations.chain_angles`): a single revolute joint's angle is an ``atan2``, so its range must lie
 strictly inside (-180, 180) degrees (beyond, two angles give the same rotation); the middle angle of a
 multi-axis chain (the thumb CMC's abduction, each finger MCP's abduction) is an ``asin``, inside (-90, 90)
-degrees (at 90 the chain is in gimbal lock). ``lower`` must be below ``upper``: MuJoCo's URDF reader ignores
-equal limits and leaves such a joint free, so a stiff joint is given a small range instead.
+degrees (at 90 the chain is in gimbal lock). ``lower`` must be below ``upper`` by :data:`MIN_RANGE` at least:
+MuJoCo's URDF reader ignores equal limits and leaves such a joint free, so a stiff joint is given a small range.
 
 >>> limits = JointLimits.published().updated({"index_pip_flexion": (0.0, 40.0)}, degrees=True)
 >>> [round(v, 1) for v in limits.degrees()["index_pip_flexion"]]
@@ -30,7 +30,7 @@ from pathlib import Path
 from .dimensions import FINGERS
 from .exceptions import InvalidLimitsError
 
-__all__ = ["JOINT_NAMES", "PUBLISHED_LIMITS_DEG", "SOURCES", "JointLimits", "allowed_range"]
+__all__ = ["JOINT_NAMES", "MIN_RANGE", "PUBLISHED_LIMITS_DEG", "SOURCES", "JointLimits", "allowed_range"]
 
 #: The 21 revolute joints of the hand, URDF names, in the order of the URDF file.
 JOINT_NAMES: tuple[str, ...] = (
@@ -66,6 +66,10 @@ _TABLE = {**_THUMB, **{f"{f}_{j}": row for f in FINGERS for j, row in _FINGER.it
 #: The published limits, (lower, upper) degrees by URDF joint name: flexion from Lin et al. (2000),
 #: hyperextension from the AAOS (1965), the thumb CMC from Cobos et al. (2008); see :data:`SOURCES`.
 PUBLISHED_LIMITS_DEG: dict[str, tuple[float, float]] = {n: _TABLE[n][0] for n in JOINT_NAMES}
+
+#: Radians: the narrowest range a joint may have. A URDF file keeps limits to 1e-9 rad, so that two limits this
+#: far apart stay apart when written; MuJoCo's URDF reader ignores equal limits (the joint becomes free).
+MIN_RANGE = 2e-9
 
 # The middle angle of a multi-axis chain (an asin in chain_angles): the thumb CMC (flexion, abduction, rotation)
 # and each finger MCP (abduction then flexion, padded in front with a third axis) have it on their abduction.
@@ -107,10 +111,11 @@ def _checked(joint: str, lower, upper, where: str = "") -> tuple[float, float]:
     if lo > hi:
         raise InvalidLimitsError(f"{prefix}joint {joint!r}: lower limit {deg(lo):g} deg is above the upper limit "
                                  f"{deg(hi):g} deg", joint=joint)
-    if lo == hi:
-        raise InvalidLimitsError(f"{prefix}joint {joint!r}: lower and upper limit are both {deg(lo):g} deg; give a "
-                                 "range, however small (MuJoCo's URDF reader ignores equal limits and leaves the "
-                                 "joint free)", joint=joint)
+    if hi - lo < MIN_RANGE:
+        same = f"both {deg(lo):g} deg" if lo == hi else f"{hi - lo:.2g} rad apart"
+        raise InvalidLimitsError(f"{prefix}joint {joint!r}: lower and upper limit are {same}; give a range of at "
+                                 f"least {MIN_RANGE:g} rad (a URDF keeps 1e-9 rad, and MuJoCo's URDF reader "
+                                 "ignores equal limits and leaves the joint free)", joint=joint)
     a, b = allowed
     if not (a < lo and hi < b):
         kind = "the middle angle of a multi-axis chain" if joint in _CHAIN_MIDDLE else "a revolute joint"

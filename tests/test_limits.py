@@ -84,6 +84,7 @@ def test_custom_limits_round_trip_through_pinocchio_yourdfpy_and_mujoco(tmp_path
     ({"middle_mcp_abduction": (-95.0, 10.0)}, "middle_mcp_abduction", "leave (-90, 90) deg"),
     ({"thumb_cmc_abduction": (0.0, 90.0)}, "thumb_cmc_abduction", "middle angle of a multi-axis chain"),
     ({"ring_dip_flexion": (30.0, 30.0)}, "ring_dip_flexion", "lower and upper limit are both 30 deg"),
+    ({"ring_dip_flexion": (30.0, 30.0 + 1e-8)}, "ring_dip_flexion", "1.7e-10 rad apart; give a range of at least"),
     ({"ring_pip_flexion": (0.0, float("nan"))}, "ring_pip_flexion", "must be finite"),
     ({"ring_pip_flexion": (0.0,)}, "ring_pip_flexion", "expected [lower, upper]"),
 ])

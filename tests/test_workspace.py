@@ -91,7 +91,7 @@ def test_a_digit_held_still_reaches_one_point(hand):
 
 def test_a_dip_alone_sweeps_an_arc_of_the_distal_segments_length(hand):
     base = hand.configuration(joints={"middle_mcp_flexion": 0.3, "middle_pip_flexion": 0.5})
-    limits = {j: (base[hand.joint_index(j)], base[hand.joint_index(j)] + 1e-9) for j in digit_joints("middle")}
+    limits = {j: (base[hand.joint_index(j)], base[hand.joint_index(j)] + 1e-8) for j in digit_joints("middle")}
     limits["middle_dip_flexion"] = (-0.2, 1.2)
     w = reachable_workspace(hand, "middle", samples=2000, repeats=1, limits=limits)
     dip = hand.link_placements(base)["middle_distal"][0]
