@@ -195,13 +195,15 @@ def test_worker_killed_mid_task_loses_nothing(client, sequences, reference, tmp_
     def kill_a_busy_worker(record, finished, total):
         if killed:
             return
+        # the worker that finished this input starts the next one: killed just after it starts, well before its end
+        before = {key for keys in client.run(executing).values() for key in keys}
         deadline = time.monotonic() + 10
-        while not (running := {w: keys for w, keys in client.run(executing).items() if keys}):
-            assert time.monotonic() < deadline, "no task running after the first one finished"
-            time.sleep(0.01)
-        address, (key,) = next(iter(running.items()))
-        killed.update(address=address, key=key)
+        while not (started := {w: keys for w, keys in client.run(executing).items() if set(keys) - before}):
+            assert time.monotonic() < deadline, "no task started after the first one finished"
+            time.sleep(0.005)
+        address, (key,) = next(iter(started.items()))
         os.kill(pids[address], signal.SIGKILL)
+        killed.update(address=address, key=key)
 
     writes: dict[str, set] = {}  # pose file -> the (inode, mtime) it was seen with: one per write
     stop = threading.Event()
