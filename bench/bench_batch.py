@@ -4,7 +4,8 @@ The same synthetic sequences (default 8 of 40 frames at 6 mm: fold, fold-turn an
 ways, each a whole command in its own process, timed from start to exit: ``handpose track`` once per sequence,
 one after the other (what a user does by hand); ``handpose batch --workers 1``; ``handpose batch --workers 2``.
 The batch figures include the embedded Dask cluster's start and stop. The load average (``os.getloadavg``) is
-printed beside the figures, because other processes on the machine share its cores. The batch's pose files are
+printed beside the figures, because other processes on the machine share its cores; so is the CPU time of each run
+(its processes' and their workers' user and system time), which depends less on them. The batch's pose files are
 checked against the loop's (every array but the per-frame ``seconds``).
 
 Run: ``.venv/bin/python bench/bench_batch.py [--sequences 8] [--frames 40] [--workers 1 2] [--repeats 1]``.
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -35,11 +37,19 @@ def handpose() -> list[str]:
     return [str(script)] if script.is_file() else [sys.executable, "-m", "estimation.cli"]
 
 
-def timed(argv: list[str]) -> float:
-    """Run a command to its end; its wall time, seconds. A failing command stops the benchmark."""
-    t0 = time.perf_counter()
-    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+def children_cpu() -> float:
+    """CPU seconds (user + system) of every child process ended so far, and of theirs (Dask's workers)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def timed(argvs: list[list[str]]) -> tuple[float, float]:
+    """Run commands one after the other, each to its end; their wall time and CPU time, seconds. A failing
+    command stops the benchmark."""
+    t0, c0 = time.perf_counter(), children_cpu()
+    for argv in argvs:
+        subprocess.run(argv, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0, children_cpu() - c0
 
 
 def same_poses(a: Path, b: Path) -> bool:
@@ -66,31 +76,28 @@ def main(argv: list[str] | None = None) -> int:
         frames = args.sequences * args.frames
         print(f"{args.sequences} sequences of {args.frames} frames at 6 mm ({frames} frames); {os.cpu_count()} cores; "
               f"load average before: {load()}")
-        times: dict[str, list[float]] = {"loop": [], **{f"batch {n}": [] for n in args.workers}}
+        times: dict[str, list[tuple[float, float]]] = {"loop": [], **{f"batch {n}": [] for n in args.workers}}
         for repeat in range(args.repeats):
             loop_out = root / f"loop{repeat}"
             loop_out.mkdir()
-            t0 = time.perf_counter()
-            for folder in folders:
-                subprocess.run([*handpose(), "track", str(folder), "--out", str(loop_out / f"{folder.name}.npz"),
-                                "--quiet"], check=True, stdout=subprocess.DEVNULL)
-            times["loop"].append(time.perf_counter() - t0)
+            times["loop"].append(timed([[*handpose(), "track", str(f), "--out", str(loop_out / f"{f.name}.npz"),
+                                         "--quiet"] for f in folders]))
             for n in args.workers:
                 out = root / f"batch{n}-{repeat}"  # a fresh folder: nothing to skip
-                times[f"batch {n}"].append(timed([*handpose(), "batch", *map(str, folders), "--out", str(out),
-                                                  "--workers", str(n), "--quiet"]))
+                times[f"batch {n}"].append(timed([[*handpose(), "batch", *map(str, folders), "--out", str(out),
+                                                   "--workers", str(n), "--quiet"]]))
                 same = all(same_poses(out / f"{f.name}.npz", loop_out / f"{f.name}.npz") for f in folders)
                 if not same:
                     print(f"batch {n}: pose files differ from handpose track's", file=sys.stderr)
                     return 1
-        loop = statistics.median(times["loop"])
-        print(f"{'run':34s} {'seconds':>8s} {'seq/min':>8s} {'frames/s':>9s} {'vs loop':>8s}")
+        loop = statistics.median(wall for wall, _ in times["loop"])
+        print(f"{'run':34s} {'seconds':>8s} {'seq/min':>8s} {'frames/s':>9s} {'vs loop':>8s} {'CPU s':>7s}")
         for label, values in times.items():
-            seconds = statistics.median(values)
+            seconds, cpu = statistics.median(w for w, _ in values), statistics.median(c for _, c in values)
             name = ("handpose track, in a loop" if label == "loop"
                     else f"handpose batch --workers {label.split()[1]}")
             print(f"{name:34s} {seconds:8.1f} {60 * args.sequences / seconds:8.1f} {frames / seconds:9.1f} "
-                  f"{loop / seconds:7.2f}x")
+                  f"{loop / seconds:7.2f}x {cpu:7.1f}")
         print(f"pose files of the batches equal to handpose track's (but the per-frame seconds): yes; "
               f"load average after: {load()}")
     return 0
