@@ -4,10 +4,10 @@ workspace under narrowed limits, and tracking with a hand whose PIPs are narrowe
 Run: ``.venv/bin/python bench/bench_limits.py [--samples 100000] [--loop 2000] [--frames 200] [--paper-frames 40]
 [--pip-upper 40] [--parts 1 2 3]``. Prints figures; asserts nothing (speed is measured here, never in a unit test).
 
-1. Fingertips of ``--samples`` random configurations by :class:`handkin.kinematics.BatchKinematics` (best of
-   3), and per configuration in a Python loop over ``--loop`` of them: :meth:`HandModel.fingertips` (validation,
-   all 16 component frames) and the bare Pinocchio calls (``forwardKinematics``, then ``updateFramePlacement``
-   of the five distal links). The ratio is per configuration.
+1. Fingertips of ``--samples`` random configurations by :class:`handkin.kinematics.BatchKinematics`, and per
+   configuration in a Python loop over ``--loop`` of them: :meth:`HandModel.fingertips` (validation, all 16
+   component frames) and the bare Pinocchio calls (``forwardKinematics``, then ``updateFramePlacement`` of the
+   five distal links); each the best of 3 runs. The ratio is per configuration.
 2. The index fingertip's workspace (:func:`handkin.workspace.reachable_workspace`, 100,000 samples a draw, 5
    draws) at the published limits and with the index PIP at ``--pip-upper``.
 3. ``handpose bench --urdf``'s comparison: the wave sequence (PIPs to 60 deg) and the fist-pinch stress motion
@@ -70,8 +70,8 @@ def kinematics_speed(hand: HandModel, samples: int, loop: int) -> None:
     qs = np.resize(qs, (samples, hand.nq))  # repeated rows cost the batch the same as fresh ones
     fk = BatchKinematics(hand)
     batched = best_of(lambda: fk.fingertips(qs))
-    model_loop = best_of(lambda: [hand.fingertips(q) for q in qs[:loop]], 1) / loop
-    bare_loop = best_of(lambda: bare_pinocchio_tips(hand, qs[:loop]), 1) / loop
+    model_loop = best_of(lambda: [hand.fingertips(q) for q in qs[:loop]]) / loop
+    bare_loop = best_of(lambda: bare_pinocchio_tips(hand, qs[:loop])) / loop
     diff = np.abs(fk.fingertips(qs[:loop]) - bare_pinocchio_tips(hand, qs[:loop])).max()
     per = batched / samples
     print(f"1. fingertips of {samples:,} configurations (load average {os.getloadavg()[0]:.1f})")
