@@ -326,12 +326,23 @@ class VoxelCarver:
             grid = grid.reshape(self.shape)
         else:
             grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
-            grid[self._candidates[keep]] = True
+            flat = self._candidates[keep]
+            grid[flat] = True
             grid = grid.reshape(self.shape)
-            if self.opening:
-                grid = ndimage.binary_opening(grid, iterations=self.opening)
-            if self.cleanup == "largest":
-                grid = largest_component(grid)
+            if flat.size:
+                # the opening and the labelling on the kept voxels' box (one voxel wider, for the opening's
+                # border): the same grid, without labelling the empty rest of the workspace
+                ijk = np.unravel_index(flat, self.shape)
+                lo = [max(int(a.min()) - 1, 0) for a in ijk]
+                hi = [min(int(a.max()) + 2, n) for a, n in zip(ijk, self.shape, strict=True)]
+                box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+                sub = grid[box]
+                if self.opening:
+                    sub = ndimage.binary_opening(sub, iterations=self.opening)
+                if self.cleanup == "largest":
+                    sub = largest_component(sub)
+                grid = np.zeros(self.shape, dtype=bool)
+                grid[box] = sub
             points = self.voxel_centres(np.flatnonzero(grid))
         if points.shape[0] == 0:
             empty = tuple(i for i, m in enumerate(masks) if not np.any(m))

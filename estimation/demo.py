@@ -138,9 +138,10 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     ious = []
     for obs, q in zip(observations, qs, strict=True):
         solid = surface.volume_grid(hand, q, carver.origin, carver.shape, carver.voxel_size)
-        grid = obs.image.grid
+        grid = obs.data.hull.grid
         ious.append(float(np.count_nonzero(grid & solid) / max(np.count_nonzero(grid | solid), 1)))
-    images = [VoxelImage(points=o.image.points, voxel_size=o.image.voxel_size) for o in observations]  # no grids
+    images = [VoxelImage(points=o.data.hull.points, voxel_size=o.data.hull.voxel_size)  # no grids on disk
+              for o in observations]
     meta = {"name": "wave", "frames": frames, "voxel_size": voxel_size, "hand_scale": 1.0,
             "source": "handpose demo: estimation.rig.SyntheticRig, 4 color + 4 thermal cameras, "
                       "Horprasert AND thermal-window silhouettes, shape-from-silhouette"}

@@ -164,6 +164,7 @@ class SilhouetteView:
             self._views.append(_CameraSilhouette(cam, mask, int(rays_per_camera) if ray_weight > 0 else 0))
             used.append(c)
         self.cameras = tuple(used)
+        self._pack()
         origins, dirs = [], []
         if self.ray_weight > 0:
             for v in self._views:
@@ -172,6 +173,24 @@ class SilhouetteView:
         self._ray_o = np.concatenate(origins) if origins else np.zeros((0, 3))
         self._ray_d = np.concatenate(dirs) if dirs else np.zeros((0, 3))
         self.points = self._ray_o.copy() if len(self._ray_o) else None
+
+    def _pack(self) -> None:
+        """Every camera's window in one flat array each, for :func:`._multiview_kernels.silhouette_residuals`."""
+        views = self._views
+        self._compiled = bool(views) and all(len(v.dist) <= 12 or not np.any(v.dist[12:]) for v in views)
+        if not self._compiled:
+            return
+        sizes = [v.sdf.size for v in views]
+        self._base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self._flat = [np.concatenate([getattr(v, name).ravel() for v in views]) for name in ("sdf", "d_du", "d_dv")]
+        self._window = np.array([[v.r0, v.c0, v.sdf.shape[0], v.sdf.shape[1]] for v in views], dtype=np.int64)
+        self._rot = np.array([v.camera.R for v in views])
+        self._trans = np.array([v.camera.t for v in views])
+        self._intr = np.array([[v.K[0, 0], v.K[1, 1], v.K[0, 2], v.K[1, 2]] for v in views])
+        dist = np.zeros((len(views), 14))
+        for i, v in enumerate(views):
+            dist[i, :len(v.dist)] = v.dist
+        self._dist = dist
 
     @property
     def n_rays(self) -> int:
@@ -194,6 +213,13 @@ class SilhouetteView:
         n = len(points)
         r = np.zeros((n, len(self._views)))
         G = np.zeros((n, len(self._views), 3))
+        if self._compiled:  # one compiled pass (:mod:`estimation._multiview_kernels` says why)
+            from ._multiview_kernels import silhouette_residuals
+
+            silhouette_residuals(np.ascontiguousarray(points), np.ascontiguousarray(radii, dtype=float), self._rot,
+                                 self._trans, self._intr, self._dist, *self._flat, self._base, self._window,
+                                 self.inset, self.sigma, self.robust, r, G)
+            return r, G
         for c, view in enumerate(self._views):
             d_px, mpp, grad = view.residuals(points, radii, self.inset)
             off = d_px > 0
@@ -207,35 +233,28 @@ class SilhouetteView:
 
         Returns
         -------
-        (segment (M,), matched surface point (M, 3) and normal (M, 3) in the segment's component frame, unscaled)
-        or None without rays. A ray that passes through the model gets a zero normal: it is explained.
+        (segment (K,), matched surface point (K, 3) and normal (K, 3) in the segment's component frame, unscaled)
+        of the K rays that miss the model, or None without rays. A ray that passes through the model is
+        explained and left out until the next match (its residual would be 0). The ray-to-solid distances are
+        one compiled loop over the ray-solid pairs (:mod:`estimation._multiview_kernels`).
         """
         if self.points is None:
             return None
+        from ._multiview_kernels import nearest_solids
+
         seg_s, radius, half, centre, axis = hand.placed_solids(means, rotations, scale)
         o, d = self._ray_o, self._ray_d
-        a = centre - half[:, None] * axis  # (S, 3) solid ends
-        e = 2.0 * half[:, None] * axis  # (S, 3)
-        w0 = a[None, :, :] - o[:, None, :]  # (M, S, 3)
-        ed = e @ d.T  # (S, M)
-        ee = np.sum(e * e, axis=1)  # (S,)
-        w0e = np.einsum("msk,sk->ms", w0, e)
-        w0d = np.einsum("msk,mk->ms", w0, d)
-        den = ee[None, :] - ed.T**2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(den > 1e-12, -(w0e - w0d * ed.T) / den, 0.5)
-        t = np.clip(t, 0.0, 1.0)
-        x = a[None] + t[..., None] * e[None]  # (M, S, 3) nearest axis point to each ray
-        along = np.einsum("msk,mk->ms", x - o[:, None, :], d)
-        p = o[:, None, :] + along[..., None] * d[:, None, :]  # the ray's point nearest it
-        gap = np.linalg.norm(p - x, axis=2) - radius[None, :]
-        best = np.argmin(gap, axis=1)
-        rows = np.arange(len(o))
-        xb, pb, gb = x[rows, best], p[rows, best], gap[rows, best]
+        m = len(o)
+        best = np.empty(m, dtype=np.int64)
+        xb, pb, gb = np.empty((m, 3)), np.empty((m, 3)), np.empty(m)
+        nearest_solids(o, d, np.ascontiguousarray(centre - half[:, None] * axis),
+                       np.ascontiguousarray(2.0 * half[:, None] * axis), np.ascontiguousarray(radius), best, xb, pb, gb)
+        # a ray through the model is explained and costs nothing: only the others are matched
+        missed = gb > 0
+        best, xb, pb = best[missed], xb[missed], pb[missed]
         normal = pb - xb
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
         closest = xb + radius[best, None] * normal
-        normal = np.where((gb > 0)[:, None], normal, 0.0)
         self.points = pb
         seg = seg_s[best]
         R = rotations[seg]

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from handkin.io import PoseTrack
+from handkin.io import PoseTrack, VoxelImage
 from handkin.model import HandModel
 
 from .cameras import CameraRig
@@ -40,9 +40,11 @@ from .multiview import SilhouetteView
 from .tracker import Observation, TrackedFrame, Tracker, VoxelHooks
 
 __all__ = [
+    "MAX_FIT_VOXELS",
     "OUTLIER_WEIGHT",
     "VIEW_OPTIONS",
     "MultiFrame",
+    "RigData",
     "RigHooks",
     "RigPipeline",
     "frames_of",
@@ -53,11 +55,16 @@ log = logging.getLogger(__name__)
 
 #: Prior of the ECM's uniform outlier component for carved hulls: a visual hull from four views holds phantom
 #: volume the hand does not (between curled fingers and under the palm), which the mixture would otherwise stretch
-#: over. Measured on the demo's wave with the silhouette view: 0.5 does better than 0.35 and 0.2
-#: (``docs/benchmarks.md``, "The multi-camera pipeline").
-OUTLIER_WEIGHT = 0.5
+#: over. Measured on the demo's wave with the silhouette view and :data:`MAX_FIT_VOXELS`: 0.65 does better than 0.5,
+#: 0.35 and 0.2, 0.8 no better (``docs/benchmarks.md``, "The multi-camera pipeline").
+OUTLIER_WEIGHT = 0.65
 #: Keywords of :class:`~estimation.multiview.SilhouetteView` in the rig's fits (measured on the demo's wave).
 VIEW_OPTIONS = {"sigma": 0.001, "inset": 0.8, "ray_weight": 1.0, "rays_per_camera": 150}
+#: The fit takes an even stride through the hull's voxels, at most this many of them (the carved hull itself is
+#: kept whole). The E-step's cost grows with the voxels, and a hull of 20,000 voxels (2.5 mm) holds no more about the
+#: pose than a quarter of them once the silhouettes' view terms hold the fine detail: on the demo's wave, every 4th
+#: voxel tracks better than all of them (3.1 against 3.3 deg, the silhouettes weighing more), every 8th worse.
+MAX_FIT_VOXELS = 5000
 
 
 def rig_ecm(hand: HandModel, **options) -> ECM:
@@ -99,6 +106,20 @@ class MultiFrame:
         return np.array([c is not None or t is not None for c, t in zip(self.color, self.thermal, strict=True)])
 
 
+@dataclass(frozen=True)
+class RigData:
+    """What a rig observation carries besides the voxels it is fitted to (:attr:`Observation.data`).
+
+    Attributes
+    ----------
+    cameras : (n,) bool, which cameras saw the frame
+    hull : VoxelImage or None, the whole carved hull (the observation's image may be a stride through it)
+    """
+
+    cameras: np.ndarray
+    hull: VoxelImage | None = None
+
+
 class RigHooks(VoxelHooks):
     """:class:`~estimation.tracker.VoxelHooks` for carved hulls, keeping per frame which cameras saw it
     (``extras["cameras"]``, (n,) bool)."""
@@ -110,7 +131,7 @@ class RigHooks(VoxelHooks):
         return rig_ecm(hand)
 
     def extras(self, hand, q, obs):
-        seen = obs.data if obs.data is not None else np.ones(self.n_cameras, bool)
+        seen = obs.data.cameras if obs.data is not None else np.ones(self.n_cameras, bool)
         return {"cameras": np.asarray(seen, dtype=bool)}
 
     def no_extras(self, hand):
@@ -146,10 +167,16 @@ class RigPipeline:
         Keywords of :class:`~estimation.multiview.SilhouetteView` replacing :data:`VIEW_OPTIONS`' entries.
     carver : VoxelCarver, optional
         Built from ``cameras``, ``bounds`` and ``voxel_size`` (largest connected component kept) when not given.
+    max_fit_voxels : int or None
+        The fit's voxels: an even stride through the hull's, at most this many (:data:`MAX_FIT_VOXELS`); None: all.
     """
 
     def __init__(self, cameras: CameraRig, silhouettes, bounds, *, voxel_size: float = 0.0025, view: bool = True,
-                 view_options: dict | None = None, carver: VoxelCarver | None = None):
+                 view_options: dict | None = None, carver: VoxelCarver | None = None,
+                 max_fit_voxels: int | None = MAX_FIT_VOXELS):
+        if max_fit_voxels is not None and int(max_fit_voxels) < 16:
+            raise ValueError(f"max_fit_voxels must be at least 16 (or None), got {max_fit_voxels!r}")
+        self.max_fit_voxels = None if max_fit_voxels is None else int(max_fit_voxels)
         self.cameras = cameras if isinstance(cameras, CameraRig) else CameraRig(tuple(cameras))
         if silhouettes.n_cameras != len(self.cameras):
             raise ValueError(f"the silhouettes are fitted for {silhouettes.n_cameras} cameras, the rig has "
@@ -202,7 +229,12 @@ class RigPipeline:
         if image is not None and image.n_points < 16:
             log.warning("%s: %d voxels, too few for a hand", name, image.n_points)
             image, view = None, None
-        return Observation(image, view=view, data=seen, name=name, timings=dict(item.timings), flags=flags)
+        hull = image
+        if image is not None and self.max_fit_voxels is not None and image.n_points > self.max_fit_voxels:
+            stride = -(-image.n_points // self.max_fit_voxels)
+            image = VoxelImage(points=image.points[::stride], voxel_size=image.voxel_size)
+        return Observation(image, view=view, data=RigData(seen, hull), name=name, timings=dict(item.timings),
+                           flags=flags)
 
     def observation(self, frame: MultiFrame) -> Observation:
         """One frame through the silhouette and carving stages, in this thread."""

@@ -68,7 +68,7 @@ def test_frame_without_any_camera_has_no_hand(setting):
     assert obs.image is None and obs.flags == {"camera-missing"}
     one = MultiFrame((frames[0].color[0], None, None, None), (frames[0].thermal[0], None, None, None))
     obs = pipe.observation(one)
-    assert obs.flags == {"camera-missing"} and obs.view.cameras == (0,) and list(obs.data) == [1, 0, 0, 0]
+    assert obs.flags == {"camera-missing"} and obs.view.cameras == (0,) and list(obs.data.cameras) == [1, 0, 0, 0]
 
 
 def test_view_gradients_against_finite_differences(setting, hand):
@@ -121,11 +121,22 @@ def test_rays_at_the_true_pose_and_far_from_it(setting, hand):
         r, _ = view.point_residuals(closest, n_world)
         # each unexplained ray's residual is its distance from the matched solid's surface, over sigma
         gap = np.linalg.norm(view.points - closest, axis=1)
-        hit = np.abs(r) > 0
-        np.testing.assert_allclose(np.abs(r[hit]) * view.sigma, gap[hit], rtol=1e-6)
+        np.testing.assert_allclose(np.abs(r) * view.sigma, gap, rtol=1e-6)
+        # ... the least over the solids, brute force: each axis sampled at 401 points, each ray's nearest sample
+        _, radius, half, centre, axis = hand.placed_solids(mu, R)
+        t = np.linspace(-1.0, 1.0, 401)
+        o, d = view._ray_o, view._ray_d
+        least = np.full(len(o), np.inf)
+        for s_ in range(len(radius)):
+            samples = centre[s_] + (t * half[s_])[:, None] * axis[s_]  # (T, 3)
+            w = samples[None] - o[:, None]  # (M, T, 3)
+            off = np.linalg.norm(w - np.einsum("mtk,mk->mt", w, d)[..., None] * d[:, None], axis=2)
+            least = np.minimum(least, off.min(axis=1) - radius[s_])
+        assert abs(len(seg) - np.count_nonzero(least > 0)) <= 2  # a sample's error can tip a grazing ray
+        np.testing.assert_allclose(np.sort(gap), np.sort(least[least > 0])[-len(gap):], atol=3e-4)
         costs.append(float(r @ r) + float(np.sum(ecm._view_residuals(view, q, mu, R, None, 1.0) ** 2)))
         if shift == 0.0:
-            assert np.mean(hit) < 0.3  # at the true pose most rays meet the model
+            assert len(seg) < 0.3 * view.n_rays  # at the true pose most rays meet the model
     assert costs[1] > 3 * costs[0]  # a hand 2 cm off leaves many silhouette pixels unexplained
 
 
@@ -140,3 +151,53 @@ def test_view_input_checks(setting):
         SilhouetteView(rig.rig, masks, inset=2.0)
     view = SilhouetteView(rig.rig, [masks[0], None, np.zeros_like(masks[2]), masks[3]])
     assert view.cameras == (0, 3)
+
+
+def test_compiled_term_against_opencv_projection(setting, hand):
+    """The compiled model-to-data term against its NumPy form on OpenCV's projectPoints, with lens distortion."""
+    from estimation.cameras import Camera, CameraRig
+
+    rig, sil, qs, frames = setting
+    masks = sil.masks(frames[0].color, frames[0].thermal)
+    cams = CameraRig(tuple(Camera(K=c.K, dist=[-0.1, 0.02, 0.001, -0.002, 0.003, 0.01, 0.0, 0.002], R=c.R, t=c.t,
+                                  width=c.width, height=c.height, name=c.name) for c in rig.rig))
+    rng = np.random.default_rng(4)
+    mu, _ = hand.segment_frames(qs[0])
+    points = mu[rng.integers(0, 16, 100)] + rng.normal(0.0, 0.02, (100, 3))
+    radii = rng.uniform(0.005, 0.01, 100)
+    for cameras in (rig.rig, cams):
+        view = SilhouetteView(cameras, masks, sigma=0.001, inset=0.8)
+        assert view._compiled
+        r, G = view.residuals(points, radii)
+        view._compiled = False
+        r_cv, G_cv = view.residuals(points, radii)
+        assert np.count_nonzero(r) > 50 and np.count_nonzero(r > view.robust) > 5  # quadratic and Huber parts
+        np.testing.assert_allclose(r, r_cv, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(G, G_cv, rtol=1e-6, atol=1e-6 * np.abs(G_cv).max())
+
+
+def test_compiled_silhouettes_against_the_array_forms(setting):
+    """Horprasert's compiled foreground against classify(); the compiled thermal gain and window against the
+    window on temperature(); integer thermal counts with saturation too."""
+    from estimation.silhouettes import Label, ThermalSilhouette
+
+    rig, sil, _, frames = setting
+    for c in range(4):
+        model, thermal = sil.color_[c], sil.thermal_[c]
+        for frame in frames:
+            fg = model.segment(frame.color[c])
+            assert fg.any()
+            np.testing.assert_array_equal(fg, model.classify(frame.color[c]) == Label.FOREGROUND)
+            lo, hi = thermal.window
+            temp = thermal.temperature(frame.thermal[c])
+            np.testing.assert_array_equal(thermal.segment(frame.thermal[c]), (temp >= lo) & (temp <= hi))
+    rng = np.random.default_rng(5)
+    background = rng.integers(1000, 3000, (60, 80)).astype(np.uint16)
+    image = (background * 1.1).astype(np.uint16)
+    image[20:40, 30:50] = 2500
+    image[0, :10] = 65535  # saturated border pixels stay out of the gain
+    window = ThermalSilhouette(window=(2200.0, 2300.0)).fit(background)
+    temp = window.temperature(image)
+    mask = window.segment(image)
+    np.testing.assert_array_equal(mask, (temp >= 2200.0) & (temp <= 2300.0))
+    assert mask[25:35, 35:45].all()

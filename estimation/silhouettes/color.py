@@ -135,6 +135,7 @@ class HorprasertModel:
             total_sq += np.square(block).sum(axis=0)
         mean = total / k
         var = np.maximum(total_sq / k - np.square(mean), 0.0)
+        self._table_ = None
         self.mean_ = mean.astype(np.float32)
         self.std_ = np.maximum(np.sqrt(var), self.min_std).astype(np.float32)
         self._prepare(a=None, b=None)
@@ -245,8 +246,31 @@ class HorprasertModel:
         return labels
 
     def segment(self, frame) -> np.ndarray:
-        """Foreground mask of an (H, W, 3) frame, (H, W) bool (shadows and highlights are background)."""
-        return self.classify(frame) == Label.FOREGROUND
+        """Foreground mask of an (H, W, 3) frame, (H, W) bool (shadows and highlights are background).
+
+        :meth:`classify`'s foreground in one compiled pass over the frame (:mod:`._kernels` says why); it
+        differs from ``classify(frame) == Label.FOREGROUND`` only where float32 rounding meets a threshold."""
+        from ._kernels import horprasert_foreground
+
+        img = self._frame(frame)
+        if img.dtype != np.uint8 and img.dtype != np.float32:
+            img = img.astype(np.float32)
+        out = np.empty(img.shape[:2], dtype=bool)
+        horprasert_foreground(np.ascontiguousarray(img), self._table, self.tau_cd_,
+                              -np.inf if self.tau_alpha_lo is None else float(self.tau_alpha_lo),
+                              -np.inf if self.min_brightness is None else float(self.min_brightness), out)
+        return out
+
+    @property
+    def _table(self) -> np.ndarray:
+        """(H, W, 12) float32 per-pixel constants of :func:`._kernels.horprasert_foreground`, built once."""
+        table = getattr(self, "_table_", None)
+        if table is None or table.shape[:2] != self.mean_.shape[:2]:
+            table = np.ascontiguousarray(np.concatenate(
+                [self._w, self.mean_, self._inv_s, self._inv_den[..., None], self._inv_a[..., None],
+                 self._inv_b[..., None]], axis=-1).astype(np.float32))
+            self._table_ = table
+        return table
 
 
 def clean_mask(

@@ -247,9 +247,30 @@ class ThermalSilhouette:
         return temp
 
     def segment(self, image) -> np.ndarray:
-        """Silhouette of an (H, W) thermal image: pixels with ``lo <= T <= hi``, (H, W) bool."""
-        temp = self.temperature(image)
+        """Silhouette of an (H, W) thermal image: pixels with ``lo <= T <= hi``, (H, W) bool.
+
+        Without ``to_celsius``, the gain and the window in one compiled pass each (:mod:`._kernels`); the same
+        pixels as the window on :meth:`temperature`, but where the gain's last bit (its sum's order) moves a
+        pixel across an edge of the window."""
         lo, hi = self.window
+        img = np.asarray(image)
+        if (self.to_celsius is None and self.compensate_gain and hasattr(self, "background_") and img.ndim == 2
+                and img.shape == self.background_.shape):
+            from ._kernels import gain_window
+
+            sat_b = _saturation_of(self.background_, self.saturation)
+            sat_i = _saturation_of(img, self.saturation)
+            keep = 1.0 - self.saturation_margin
+            width = self.border_width
+            if width is None:
+                width = max(1, int(round(0.1 * min(img.shape))))
+            out = np.zeros(img.shape, dtype=bool)
+            m = gain_window(self.background_, img, int(width), np.inf if sat_b is None else sat_b * keep,
+                            np.inf if sat_i is None else sat_i * keep, lo, hi, out)
+            if m > 0:
+                return out
+            # no usable pixel or a non-positive gain: the checked path below says which
+        temp = self.temperature(image)
         return (temp >= lo) & (temp <= hi)
 
 

@@ -1,0 +1,100 @@
+"""Compiled loops (numba) for the per-frame silhouettes of the multi-camera rig, where the whole-array NumPy form
+costs most.
+
+* :func:`horprasert_foreground`, for :meth:`~estimation.silhouettes.HorprasertModel.segment`: per pixel the
+  brightness and chromaticity distortions and the foreground test in one pass over the frame, from one
+  interleaved table of the model's per-pixel constants, instead of an einsum, a (H, W, 3) residual, a second
+  einsum, a square root and six label passes over whole-frame float32 arrays (about 12 ms a 640 x 480 frame
+  against 1-2 here; OpenCV's MOG2 ``apply`` takes about 3).
+* :func:`gain_window`, for :meth:`~estimation.silhouettes.ThermalSilhouette.segment`: the gain's least squares
+  over the border and the temperature window on the compensated frame in two passes, instead of float64 copies
+  of both frames, a border mask and boolean indexing.
+
+Both are the plain loops of what their callers document, in IEEE arithmetic (no fast-math): float32 as the NumPy
+form, so that the foreground differs from it only where a sum's order changes its last bit at a threshold. They
+release the GIL (``nogil``), so that the rig pipeline's silhouette stage runs beside its tracking stage. They are
+imported by the methods that use them, not with the package.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["gain_window", "horprasert_foreground"]
+
+
+@numba.njit(cache=True, nogil=True)
+def horprasert_foreground(frame, table, tau_cd, tau_lo, min_brightness, out):  # pragma: no cover - compiled
+    """Horprasert's foreground test of every pixel.
+
+    Parameters
+    ----------
+    frame : (H, W, 3) uint8 or float32
+    table : (H, W, 12) float32
+        Per pixel ``E / s^2`` (3), ``E`` (3), ``1 / s`` (3), ``1 / sum (E / s)^2``, ``1 / a``, ``1 / b``.
+    tau_cd : float, the threshold on ``CD_hat``
+    tau_lo : float, the guard on ``alpha_hat`` (minus infinity: off)
+    min_brightness : float, the guard on ``alpha`` (minus infinity: off)
+    out : (H, W) bool, written: ``CD_hat > tau_cd`` or ``alpha_hat < tau_lo`` or ``alpha < min_brightness``
+    """
+    h, w = out.shape
+    tau_cd32 = np.float32(tau_cd)
+    for y in range(h):
+        for x in range(w):
+            t = table[y, x]
+            i0 = np.float32(frame[y, x, 0])
+            i1 = np.float32(frame[y, x, 1])
+            i2 = np.float32(frame[y, x, 2])
+            alpha = (i0 * t[0] + i1 * t[1] + i2 * t[2]) * t[9]
+            r0 = (i0 - alpha * t[3]) * t[6]
+            r1 = (i1 - alpha * t[4]) * t[7]
+            r2 = (i2 - alpha * t[5]) * t[8]
+            cd_hat = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) * t[11]
+            alpha_hat = (alpha - np.float32(1.0)) * t[10]
+            out[y, x] = cd_hat > tau_cd32 or alpha_hat < tau_lo or alpha < min_brightness
+
+
+@numba.njit(cache=True, nogil=True)
+def gain_window(background, image, border, sat_b, sat_i, lo, hi, out):  # pragma: no cover - compiled
+    """The gain ``m`` of ``image = m background`` over the border, and the window ``lo <= image / m <= hi``.
+
+    Parameters
+    ----------
+    background, image : (H, W) float or integer
+    border : int, pixels of the border frame (the whole image when it covers it)
+    sat_b, sat_i : float, the pixels at or above these (per frame) are left out of the gain (infinity: none)
+    lo, hi : float, the window
+    out : (H, W) bool, written
+
+    Returns
+    -------
+    m : float (0 when no pixel was usable, ``out`` then untouched)
+    """
+    h, w = out.shape
+    whole = 2 * border >= h or 2 * border >= w
+    ab = 0.0
+    aa = 0.0
+    for y in range(h):
+        inner = (not whole) and border <= y < h - border
+        x = 0
+        while x < w:
+            if inner and x == border:
+                x = w - border
+                continue
+            a = float(background[y, x])
+            b = float(image[y, x])
+            if np.isfinite(a) and np.isfinite(b) and a < sat_b and b < sat_i:
+                ab += a * b
+                aa += a * a
+            x += 1
+    if aa == 0.0:
+        return 0.0
+    m = ab / aa
+    if not m > 0.0:
+        return m
+    for y in range(h):
+        for x in range(w):
+            t = float(image[y, x]) / m
+            out[y, x] = lo <= t <= hi
+    return m
