@@ -29,7 +29,7 @@ __all__ = ["CHUNK", "BatchKinematics", "pinocchio_fingertips"]
 
 #: Configurations computed together by :meth:`BatchKinematics.frame_points`: a chunk's arrays (a 3 x 3 rotation
 #: and a position per joint, 8192 configurations: 6 MB for the 22 joints) stay in the processor's cache from one
-#: joint to the next; 100,000 configurations at once are twice as slow on this project's machine.
+#: joint to the next, where those of 100,000 configurations at once do not (``docs/benchmarks.md``).
 CHUNK = 8192
 
 

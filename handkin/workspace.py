@@ -6,11 +6,10 @@ and measures the cloud of tips:
 
 * **volume** by voxel occupancy: the number of cubes of side ``voxel_size`` that hold a tip, times the cube's
   volume. It is the volume of the reached set thickened by up to a voxel at its surface, less the cubes no
-  sample fell in: the first term grows with ``voxel_size``, the second shrinks as the samples grow. For the
-  index finger at the published limits, 100,000 samples a draw: 4 mm cubes give 332 cm^3 (316 with half the
-  samples), 2 mm cubes 237 (183 with half). Compare limits at the same samples and cube size: the two biases
-  are then nearly the same. The convex hull's volume (``hull_volume``, scipy's Qhull) is given beside it: an upper bound
-  (the finger's workspace is a curved shell-like solid, far from convex).
+  sample fell in: the first term grows with ``voxel_size``, the second shrinks as the samples grow (figures in
+  ``docs/benchmarks.md``, "Joint-limit experiments"). Compare limits at the same samples and cube size: the
+  two biases are then nearly the same. The convex hull's volume (``hull_volume``, scipy's Qhull) is given beside
+  it: an upper bound (the finger's workspace is a curved shell-like solid, far from convex).
 * **sampling error**: the volume is measured on ``repeats`` independent draws (seeds ``seed``, ``seed + 1``,
   ...): ``volume`` is their mean and ``volume_std`` their standard deviation, the spread of one draw's estimate;
   ``volume_half`` is the mean with half the samples, so ``volume - volume_half`` shows how far the estimate still
