@@ -11,7 +11,8 @@ and measures the cloud of tips:
   two biases are then nearly the same. The convex hull's volume (``hull_volume``, scipy's Qhull) is given beside
   it: an upper bound (the finger's workspace is a curved shell-like solid, far from convex).
 * **sampling error**: the volume is measured on ``repeats`` independent draws (seeds ``seed``, ``seed + 1``,
-  ...): ``volume`` is their mean and ``volume_std`` their standard deviation, the spread of one draw's estimate;
+  ...): ``volume`` is their mean and ``volume_std`` their standard deviation, the spread of one draw's estimate
+  (the mean's is ``volume_std / sqrt(repeats)``);
   ``volume_half`` is the mean with half the samples, so ``volume - volume_half`` shows how far the estimate still
   moves with N (it grows toward the true occupancy from below).
 * **extent**: the box of the tips, ``lower`` to ``upper``, metres in the palm link frame.
