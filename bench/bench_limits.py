@@ -32,7 +32,6 @@ from estimation.metrics import evaluate, format_comparison
 from estimation.tracker import Tracker
 from handkin import FINGERS, HandModel
 from handkin.kinematics import BatchKinematics
-from handkin.model import _FINGERTIP_SEGMENTS
 from handkin.sequences import make_sequence
 from handkin.stress import make_stress_sequence
 from handkin.voxelize import voxelize
@@ -51,11 +50,8 @@ def best_of(f, repeats: int = 3) -> float:
 def bare_pinocchio_tips(hand: HandModel, qs: np.ndarray) -> np.ndarray:
     """The per-configuration loop at its leanest: Pinocchio's FK and five frame placements per configuration."""
     model, data = hand.model, hand.data
-    frames = [model.getFrameId(s) for s in _FINGERTIP_SEGMENTS]
-    offsets = []
-    for seg in _FINGERTIP_SEGMENTS:
-        c = hand.description.link(seg).collisions[0]
-        offsets.append(c.origin.xyz + c.origin.rotation[:, 2] * c.length / 2)
+    frames = [model.getFrameId(name) for name, _ in hand.fingertip_links]
+    offsets = [tip for _, tip in hand.fingertip_links]
     out = np.empty((len(qs), 5, 3))
     for k, q in enumerate(qs):
         pin.forwardKinematics(model, data, q)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .exceptions import ConfigurationError, UnknownJointError
-from .model import _FINGERTIP_SEGMENTS, HandModel
+from .model import HandModel
 
 __all__ = ["CHUNK", "BatchKinematics", "pinocchio_fingertips"]
 
@@ -210,11 +210,8 @@ class BatchKinematics:
     def fingertips(self, qs) -> np.ndarray:
         """(N, 5, 3) world positions (metres) of the tips of thumb, index, middle, ring and little finger, as
         :meth:`HandModel.fingertips`: the far end of each distal segment's cylinder axis."""
-        offsets = []
-        for seg in _FINGERTIP_SEGMENTS:
-            c = self.hand.description.link(seg).collisions[0]
-            offsets.append(c.origin.xyz + c.origin.rotation[:, 2] * c.length / 2)
-        return self.frame_points(qs, _FINGERTIP_SEGMENTS, np.array(offsets))
+        links = self.hand.fingertip_links
+        return self.frame_points(qs, [name for name, _ in links], np.array([tip for _, tip in links]))
 
 
 def pinocchio_fingertips(hand: HandModel, qs) -> np.ndarray:

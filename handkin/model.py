@@ -592,6 +592,18 @@ class HandModel:
         return mu, R, J
 
     @cached_property
+    def fingertip_links(self) -> tuple[tuple[str, np.ndarray], ...]:
+        """(link name, tip point (3,) in that link's frame, metres) of thumb, index, middle, ring and little finger:
+        the far end of each distal segment's cylinder axis, the point :meth:`fingertips` places."""
+        out = []
+        for seg in _FINGERTIP_SEGMENTS:
+            c = self.description.link(seg).collisions[0]
+            tip = c.origin.xyz + c.origin.rotation[:, 2] * c.length / 2
+            tip.setflags(write=False)
+            out.append((seg, tip))
+        return tuple(out)
+
+    @cached_property
     def _tip_offsets(self) -> list[tuple[int, np.ndarray]]:
         """(segment index, tip point in the component frame) of each fingertip."""
         out = []
