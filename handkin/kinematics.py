@@ -6,8 +6,7 @@ per call, so 100,000 configurations are 100,000 calls from Python (``bench/bench
 :class:`BatchKinematics` is written by hand for that reason. It reads every joint's parent, placement and axis
 from the Pinocchio model itself (the same kinematics by construction; a test holds it to Pinocchio's numbers to
 1e-12 m), then walks the tree once, joint by joint, each step a few elementwise array operations over all N
-configurations: a joint about a frame axis turns two columns of its parent's rotation, any other axis goes
-through Rodrigues' formula.
+configurations: each joint, about a frame axis of its frame, turns two columns of its parent's rotation.
 
 >>> import numpy as np, handkin
 >>> from handkin.kinematics import BatchKinematics
@@ -95,10 +94,12 @@ class BatchKinematics:
             data = jm.createData()
             jm.calc(data, np.zeros(model.nq))
             S = np.asarray(data.S).reshape(6)
-            if np.abs(S[:3]).max() > 1e-12 or not np.isclose(np.linalg.norm(S[3:]), 1.0, atol=1e-12):
-                raise ValueError(f"joint {model.names[i]!r} ({jm.shortname()}) is not a revolute joint")
+            axis = S[3:]
+            if np.abs(S[:3]).max() > 1e-12 or np.sort(np.abs(axis)).tolist() != [0.0, 0.0, 1.0]:
+                raise ValueError(f"joint {model.names[i]!r} ({jm.shortname()}) is not a revolute joint about a frame "
+                                 "axis (the hand's joints all are, HandModel checks it)")
             M = model.jointPlacements[i]
-            self._joints.append((i, model.parents[i], jm.idx_q, M.rotation.copy(), M.translation.copy(), S[3:].copy()))
+            self._joints.append((i, model.parents[i], jm.idx_q, M.rotation.copy(), M.translation.copy(), axis.copy()))
         self.njoints = model.njoints
 
     # ------------------------------------------------------------------ placements
@@ -151,19 +152,17 @@ class BatchKinematics:
             Rp = Rs[parent]
             A = Rp if np.array_equal(Rm, np.eye(3)) else _times(Rp, Rm)
             theta = angles[iq]
+            # A joint about +-axis k (a frame axis, checked on construction) turns two columns of A: with (k, b, d)
+            # a cyclic order of (x, y, z), A R_k(t) has columns A_k, c A_b + s A_d, c A_d - s A_b.
             k = int(np.argmax(np.abs(axis)))
-            if abs(abs(axis[k]) - 1.0) <= 1e-15:  # about a frame axis: only two columns turn
-                c, s = np.cos(theta), np.sin(axis[k] * theta)
-                b, d = (k + 1) % 3, (k + 2) % 3
-                R = np.empty_like(A)
-                R[:, k] = A[:, k]
-                np.multiply(A[:, b], c, out=R[:, b])
-                R[:, b] += s * A[:, d]
-                np.multiply(A[:, d], c, out=R[:, d])
-                R[:, d] -= s * A[:, b]
-            else:  # Rodrigues: A exp(theta K) = A + sin(theta) A K + (1 - cos(theta)) A K^2
-                K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-                R = A + np.sin(theta) * _times(A, K) + (1.0 - np.cos(theta)) * _times(A, K @ K)
+            c, s = np.cos(theta), np.sin(axis[k] * theta)
+            b, d = (k + 1) % 3, (k + 2) % 3
+            R = np.empty_like(A)
+            R[:, k] = A[:, k]
+            np.multiply(A[:, b], c, out=R[:, b])
+            R[:, b] += s * A[:, d]
+            np.multiply(A[:, d], c, out=R[:, d])
+            R[:, d] -= s * A[:, b]
             Rs[i] = R
             ps[i] = ps[parent] + _apply(Rp, pm)
         return Rs, ps
