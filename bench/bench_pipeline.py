@@ -1,15 +1,16 @@
 """Speed of the multi-camera pipeline without the renderer: 4 color + 4 thermal silhouettes, carving, tracking.
 
 The demo's rig (:class:`estimation.rig.SyntheticRig`, four 640 x 480 color + thermal cameras) renders the demo's
-wave first (``--frames`` frames, not timed); the frames are then fed from memory to
+wave and the harder fist-and-pinch with the palm rolling (:data:`estimation.demo.SEQUENCES`, ``--frames`` frames
+each, not timed) first; the frames are then fed from memory to
 :class:`estimation.pipeline.RigPipeline`, once with every stage in the calling thread (per-stage times, a stage
 alone) and once with the stages in threads of their own (the end-to-end rate, stages overlapping on the cores).
 At 2.5 mm (the target: 30 frames/s end to end) and 6 mm. Beside it, in the same run on the same frames: Horprasert
 per color frame against OpenCV's ``BackgroundSubtractorMOG2.apply`` (shadows on, history warmed on the background
 frames), and the accuracy of the threaded run against the rendered truth.
 
-Run: ``.venv/bin/python bench/bench_pipeline.py [--frames 40] [--voxel-sizes 0.0025 0.006]``. Prints figures;
-asserts nothing. The machine's load matters: note ``uptime`` beside the figures.
+Run: ``.venv/bin/python bench/bench_pipeline.py [--frames 40] [--voxel-sizes 0.0025 0.006] [--sequences ...]``.
+Prints figures; asserts nothing. The machine's load matters: note ``uptime`` beside the figures.
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ import time
 import cv2
 import numpy as np
 
+from estimation.demo import SEQUENCES, demo_poses
 from estimation.metrics import evaluate_tracks
 from estimation.pipeline import RigPipeline
 from estimation.rig import SilhouettePipeline, SyntheticRig
 from handkin import HandModel
 from handkin.io import PoseTrack
-from handkin.sequences import make_sequence
 
 TARGET_FPS = 30.0
 
@@ -39,23 +40,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40, help="frames of the demo's wave")
     parser.add_argument("--voxel-sizes", type=float, nargs="+", default=[0.0025, 0.006])
+    parser.add_argument("--sequences", nargs="+", default=list(SEQUENCES), choices=SEQUENCES,
+                        help="the demo's wave, and the harder fist and pinch with the palm rolling")
     args = parser.parse_args()
 
     hand = HandModel()
     rig = SyntheticRig(seed=0)
-    qs = make_sequence("wave", hand, 200)[np.linspace(0, 199, args.frames).round().astype(int)]
-    qs = np.array([rig.place(hand, q) for q in qs])
     rng = np.random.default_rng(1)
     color_bg, thermal_bg = rig.backgrounds(rng, 20)
     t0 = time.perf_counter()
     silhouettes = SilhouettePipeline().fit(color_bg, thermal_bg)
     fit = time.perf_counter() - t0
-    frames = list(rig.frames(hand, qs, rng))
-    positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
-    truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
-                      positions=np.array(positions), rotations=np.array(rotations))
+    rendered = {}
+    for name in args.sequences:
+        qs = demo_poses(hand, rig, name, args.frames)
+        positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
+        truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
+                          positions=np.array(positions), rotations=np.array(rotations))
+        rendered[name] = (qs, list(rig.frames(hand, qs, rng)), truth)
+    frames = rendered[args.sequences[0]][1]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"{args.frames} frames of the demo's wave, 4 cameras 640x480 color + thermal, background models "
+    print(f"{args.frames} frames of each sequence, 4 cameras 640x480 color + thermal, background models "
           f"{fit:.1f} s (20 frames); load average {load:.2f} on {os.cpu_count()} cores at the start")
 
     # Horprasert against MOG2, the same color frames
@@ -82,9 +87,9 @@ def main() -> None:
     print(f"per color frame: Horprasert {1000 * timings['horprasert'] / n:.2f} ms, OpenCV MOG2 apply (shadows on) "
           f"{1000 * timings['mog2'] / n:.2f} ms; thermal window with gain {1000 * timings['thermal'] / n:.2f} ms")
     print()
-    print(f"{'voxel':>6} {'silh ms':>8} {'carve ms':>9} {'view ms':>8} {'track ms':>9} {'serial f/s':>11} "
-          f"{'threaded f/s':>13} {'target':>7} {'voxels':>7} {'geo deg':>8} {'mm':>6} {'lost':>5}")
-    for vs in args.voxel_sizes:
+    print(f"{'sequence':>16} {'voxel':>6} {'silh ms':>8} {'carve ms':>9} {'view ms':>8} {'track ms':>9} "
+          f"{'serial f/s':>11} {'threaded f/s':>13} {'target':>7} {'voxels':>7} {'geo deg':>8} {'mm':>6} {'lost':>5}")
+    for (name, (qs, frames, truth)), vs in ((item, vs) for item in rendered.items() for vs in args.voxel_sizes):
         pipe = RigPipeline(rig.rig, silhouettes, rig.bounds, voxel_size=vs)
         list(pipe.stream(frames[:2], qs[0], hand=hand, threads=False))  # warm up: compilation, caches
         t0 = time.perf_counter()
@@ -99,7 +104,7 @@ def main() -> None:
         stages = [1000 * _per_frame(serial, k) for k in ("silhouettes", "carving", "view")]
         track_ms = 1000 * float(np.mean([f.seconds for f in serial]))
         voxels = np.mean([o.data.hull.n_points for o in kept])
-        print(f"{vs * 1000:>4.1f}mm {stages[0]:>8.1f} {stages[1]:>9.1f} {stages[2]:>8.1f} {track_ms:>9.1f} "
+        print(f"{name:>16} {vs * 1000:>4.1f}mm {stages[0]:>8.1f} {stages[1]:>9.1f} {stages[2]:>8.1f} {track_ms:>9.1f} "
               f"{serial_fps:>11.1f} {threaded_fps:>13.1f} {TARGET_FPS:>7.0f} {voxels:>7.0f} "
               f"{acc.rms_geodesic_deg:>8.2f} {acc.rms_distance_mm:>6.2f} {acc.lost_frames:>5d}")
 

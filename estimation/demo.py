@@ -35,7 +35,7 @@ from handkin.io import atomic_write
 
 from .pipeline import OUTLIER_WEIGHT as _RIG_OUTLIER_WEIGHT
 
-__all__ = ["OUTLIER_WEIGHT", "run_demo"]
+__all__ = ["OUTLIER_WEIGHT", "SEQUENCES", "TURN_DEG", "demo_poses", "run_demo"]
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +63,41 @@ def _capture_mosaic(color, thermal, masks, truth_masks, scale: float = 0.5) -> n
 OUTLIER_WEIGHT = _RIG_OUTLIER_WEIGHT
 
 
+#: The rendered sequences: the demo's wave, and a harder case, the fingers closing into a fist and then thumb and
+#: index pinching (:func:`handkin.stress.fist_pinch_sequence`: fingers side by side, tips touching, which a visual hull
+#: merges) while the palm rolls :data:`TURN_DEG` degrees about the hand's long axis (the views' aspect of the
+#: hand changes as the fingers close).
+SEQUENCES = ("wave", "fist-pinch-turn")
+#: How far the palm rolls over the harder sequence, degrees.
+TURN_DEG = 60.0
+
+
+def demo_poses(hand, rig, sequence: str = "wave", frames: int = 40) -> np.ndarray:
+    """World poses (frames, nq) of one of :data:`SEQUENCES`, placed in the rig's workspace: its 200-frame form
+    sampled at ``frames`` evenly spaced instants."""
+    import pinocchio as pin
+
+    from handkin.sequences import make_sequence
+    from handkin.stress import fist_pinch_sequence
+
+    if sequence not in SEQUENCES:
+        raise ValueError(f"sequence must be one of {SEQUENCES}, got {sequence!r}")
+    pick = np.linspace(0, 199, frames).round().astype(int)
+    if sequence == "wave":
+        return np.array([rig.place(hand, q) for q in make_sequence("wave", hand, 200)[pick]])
+    qs = np.array([rig.place(hand, q) for q in fist_pinch_sequence(hand, 200)[pick]])
+    for k, q in enumerate(qs):  # roll about the world x axis (the fingers' direction) through the hand's centre
+        mu, _ = hand.segment_frames(q)
+        centre = mu.mean(axis=0)
+        angle = np.radians(TURN_DEG) * k / max(frames - 1, 1)
+        roll = pin.SE3(pin.utils.rotate("x", angle), np.zeros(3))
+        move = pin.SE3(np.eye(3), centre) * roll * pin.SE3(np.eye(3), -centre)
+        qs[k, :7] = pin.SE3ToXYZQUAT(move * pin.XYZQUATToSE3(q[:7]))
+    return qs
+
+
 def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, quiet: bool = False,
-             seed: int = 0, outlier_weight: float = OUTLIER_WEIGHT) -> Path:
+             seed: int = 0, outlier_weight: float = OUTLIER_WEIGHT, sequence: str = "wave") -> Path:
     """Run the demo and return the report folder.
 
     Parameters
@@ -75,6 +108,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     quiet : bool, no progress bars and no printed table
     seed : int, the rig's backgrounds and the sensor noise
     outlier_weight : float, the tracker's ECM outlier prior (see :data:`OUTLIER_WEIGHT`; 0 is the ECM default)
+    sequence : one of :data:`SEQUENCES`, the rendered motion (default the wave)
 
     Returns
     -------
@@ -84,7 +118,6 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
 
     from handkin import HandModel
     from handkin.io import PoseTrack, SequenceWriter, VoxelImage, save_poses
-    from handkin.sequences import make_sequence
 
     from .export import write_trajectory
     from .figures import make_report_figures
@@ -101,8 +134,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     hand = HandModel()
     rig = SyntheticRig(seed=seed)
     surface = rig.surface(hand)
-    qs = make_sequence("wave", hand, 200)[np.linspace(0, 199, frames).round().astype(int)]
-    qs = np.array([rig.place(hand, q) for q in qs])
+    qs = demo_poses(hand, rig, sequence, frames)
     positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
     truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
                       positions=np.array(positions), rotations=np.array(rotations))
@@ -142,7 +174,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
         ious.append(float(np.count_nonzero(grid & solid) / max(np.count_nonzero(grid | solid), 1)))
     images = [VoxelImage(points=o.data.hull.points, voxel_size=o.data.hull.voxel_size)  # no grids on disk
               for o in observations]
-    meta = {"name": "wave", "frames": frames, "voxel_size": voxel_size, "hand_scale": 1.0,
+    meta = {"name": sequence, "frames": frames, "voxel_size": voxel_size, "hand_scale": 1.0,
             "source": "handpose demo: estimation.rig.SyntheticRig, 4 color + 4 thermal cameras, "
                       "Horprasert AND thermal-window silhouettes, shape-from-silhouette"}
     with SequenceWriter(out / "sequence", meta, overwrite=True) as writer:
@@ -158,7 +190,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     save_poses(out / "poses.npz", track)
     write_trajectory(out / "poses.csv", hand, track)
     acc = evaluate_tracks(track, truth)
-    table = format_table1({"wave": acc}, title=f"handpose demo: rendered wave, {frames} frames, "
+    table = format_table1({sequence: acc}, title=f"handpose demo: rendered {sequence}, {frames} frames, "
                                                f"{voxel_size * 1000:g} mm voxels, 4 color + 4 thermal cameras")
     lines = [
         table,
@@ -176,7 +208,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     lines.append(f"wall time {wall:.1f} s")
     atomic_write(out / "accuracy.txt", "\n".join(lines) + "\n")
     report = {
-        "wave": acc.as_dict(),
+        sequence: acc.as_dict(),
         "hull_iou": {"mean": float(np.mean(ious)), "min": float(np.min(ious)), "max": float(np.max(ious)),
                      "per_frame": ious},
         "seconds_per_frame": {**per_frame, "tracking": float(np.mean(track.seconds))},
