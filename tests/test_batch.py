@@ -111,6 +111,7 @@ def test_rerun_recomputes_nothing_and_exits_1_with_the_count(first, client, tmp_
     captured = capsys.readouterr()
     assert "1 of 8 inputs failed" in captured.err and CORRUPT in captured.err
     assert "7 skipped, 1 failed" in captured.out
+    assert "[8/8] " in captured.err  # progress as plain lines when standard error is not a terminal
     assert {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in again.glob("*.npz")} == before
     data = json.loads((again / "summary.json").read_text())
     assert (data["skipped"], data["failed"], data["done"]) == (7, 1, 0)
@@ -241,3 +242,12 @@ def test_worker_killed_mid_task_loses_nothing(client, sequences, reference, tmp_
         assert load_poses(out / f"{folder.name}.npz").frames == FRAMES
         assert_same_as_track(out / f"{folder.name}.npz", reference / f"{folder.name}.npz")
     client.wait_for_workers(2, timeout=60)  # the nanny restarts the killed worker
+
+
+def test_embedded_cluster_of_the_command(sequences, reference, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["batch", str(sequences[0]), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == ""  # --quiet
+    assert pose_files(out) == [f"{sequences[0].name}.npz"]
+    assert_same_as_track(out / f"{sequences[0].name}.npz", reference / f"{sequences[0].name}.npz")
