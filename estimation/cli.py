@@ -553,6 +553,11 @@ def cmd_track(args) -> int:
     args.method, args.projection = args.method or "joint", args.projection or "newton"
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: no such folder")
+    from .rigfolder import is_rig_folder
+
+    if not (Path(args.dir) / "meta.json").is_file() and is_rig_folder(args.dir):
+        raise UsageError(f"{args.dir} is a recorded rig folder: give --calibration CALIBRATION (a folder of "
+                         "<camera>/config.xml, or a rig JSON file) to track it")
     if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):
         raise UsageError(f"{args.dir} holds PNG images, not a voxel sequence: give --intrinsics FILE to track "
                          "depth images")

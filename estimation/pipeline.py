@@ -63,8 +63,9 @@ VIEW_OPTIONS = {"sigma": 0.001, "inset": 0.8, "ray_weight": 1.0, "rays_per_camer
 #: The fit takes an even stride through the hull's voxels, at most this many of them (the carved hull itself is
 #: kept whole). The E-step's cost grows with the voxels, and a hull of 20,000 voxels (2.5 mm) holds no more about the
 #: pose than a quarter of them once the silhouettes' view terms hold the fine detail: on the demo's wave, every 4th
-#: voxel tracks better than all of them (3.1 against 3.3 deg, the silhouettes weighing more), every 8th worse.
-MAX_FIT_VOXELS = 5000
+#: voxel tracks better than all of them (3.1 against 3.3 deg, the silhouettes weighing more), every 8th worse; 6000
+#: takes every 4th of the demo's 20,600.
+MAX_FIT_VOXELS = 6000
 
 
 def rig_ecm(hand: HandModel, **options) -> ECM:

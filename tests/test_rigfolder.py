@@ -141,3 +141,5 @@ def test_rig_folder_options_are_checked(recorded, tmp_path, capsys):
     code = main(["track", str(recorded), "--calibration", str(tmp_path / "nowhere"), "--out",
                  str(tmp_path / "p.npz")])
     assert code == 2 and "no such file or folder" in capsys.readouterr().err
+    code = main(["track", str(recorded), "--out", str(tmp_path / "p.npz")])
+    assert code == 2 and "is a recorded rig folder: give --calibration" in capsys.readouterr().err
