@@ -52,7 +52,7 @@ JOINT_PRIOR = 0.5
 #: Girard 1991, as :class:`estimation.ecm.ECM` ``dip_coupling``): loose, a quarter of a radian, so that it does not
 #: hold a bent DIP, but enough that a distal segment the data show poorly (a few voxels) does not fold into its
 #: middle one while that one grows over the whole finger, a solution whose cost is as low as the true one's.
-DIP_COUPLING = 0.25
+DIP_COUPLING = 0.1
 DIP_RATIO = 2.0 / 3.0
 #: The Huber loss is quadratic up to this many noise units.
 HUBER = 2.0
@@ -310,15 +310,16 @@ class _Problem:
         c = float(np.sum(((theta - p.prior) / p.sigma) ** 2))
         return c + float(np.sum(self._joint_residuals(X) ** 2))
 
-    def normal_equations(self, theta, X, R0s, free):
-        """Per frame (A_f, B_f, g_x) and the parameters' (C, g_theta) of the Gauss-Newton system (IRLS weights of
-        the Huber loss), the prior included; only the ``free`` parameters' columns."""
+    def normal_equations(self, theta, X, R0s, basis):
+        """Per frame (A_f, B_f, g_x) and the parameters' (C, C_prior, g) of the Gauss-Newton system (IRLS weights
+        of the Huber loss), the prior included, in the coordinates z of the parameters' steps ``theta + basis @ z``
+        (``basis`` (P, K))."""
         blocks, C, g_t = [], 0.0, 0.0
         joint_r = self._joint_residuals(X)
         for f in range(len(self.points)):
             r, J = self._residuals(theta, X, R0s, f, True)
             w = _huber_weight(r)
-            Jx, Jt = J[:, :27], J[:, 27:][:, free]
+            Jx, Jt = J[:, :27], J[:, 27:] @ basis
             wJx, wJt = Jx * w[:, None], Jt * w[:, None]
             A = Jx.T @ wJx
             A[6:, 6:] += self._D.T @ self._D
@@ -328,8 +329,8 @@ class _Problem:
             C = C + Jt.T @ wJt
             g_t = g_t - wJt.T @ r
         p = self.params
-        C_prior = np.diag(1.0 / p.sigma[free] ** 2)
-        g_t = g_t - (theta[free] - p.prior[free]) / p.sigma[free] ** 2
+        C_prior = basis.T @ (basis / p.sigma[:, None] ** 2)
+        g_t = g_t - basis.T @ ((theta - p.prior) / p.sigma**2)
         return blocks, C, C_prior, g_t
 
 
@@ -356,7 +357,7 @@ def _schur(blocks, C, damping: float):
 
 
 def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters, *, noise, offsets=None,
-                    max_iter: int = 30, tol: float = 1e-4, theta0=None,
+                    max_iter: int = 30, tol: float = 1e-6, theta0=None,
                     unconstrained_ratio: float = UNCONSTRAINED_RATIO, hold=()) -> CalibrationResult:
     """Fit the parameters and the frames' poses jointly (module docstring).
 
@@ -433,10 +434,16 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     theta[~free] = params.prior[~free]
     cost, start_rms = problem.cost(theta, X, R0s)
     iterations = 0
+    # First the proportions' coarse shape (each digit's length, the palm, one factor on the radii), then each
+    # parameter: a segment the start poses place badly can otherwise settle in a basin of its own (a middle
+    # phalanx grown over its distal one).
+    theta, X, R0s, cost, iterations = _levenberg_marquardt(problem, theta, X, R0s, cost,
+                                                           _coarse_basis(params, theta, free), lo, hi, params,
+                                                           max_iter, tol)
     sigma = np.array(params.sigma)
     for _pass in range(3):
-        theta, X, R0s, cost, n = _levenberg_marquardt(problem, theta, X, R0s, cost, free, lo, hi, params,
-                                                      max_iter, tol)
+        theta, X, R0s, cost, n = _levenberg_marquardt(problem, theta, X, R0s, cost, np.eye(len(params))[:, free],
+                                                      lo, hi, params, max_iter, tol)
         iterations += n
         sigma = _posterior_sigma(problem, theta, X, R0s, free, params)
         weak = free & (sigma > unconstrained_ratio * params.sigma)
@@ -459,20 +466,36 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     return CalibrationResult(dims, estimates, q, rms, iterations, seconds, start_rms)
 
 
-def _levenberg_marquardt(problem, theta, X, R0s, cost, free, lo, hi, params, max_iter, tol):
+def _coarse_basis(params: Parameters, theta: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(P, K): the coarse steps of the proportions: a factor on each digit's segment lengths, on all the radii, and
+    each palm parameter (metacarpals, width, carpal length) alone; held parameters take no part."""
+    from .parameters import DIGIT_SEGMENTS
+
+    columns = []
+    for digit in ("thumb", "index", "middle", "ring", "little"):
+        columns.append([theta[i] if n in DIGIT_SEGMENTS and n.startswith(digit + "_") else 0.0
+                        for i, n in enumerate(params.names)])
+    columns.append([theta[i] if n.startswith("radius:") else 0.0 for i, n in enumerate(params.names)])
+    for i, n in enumerate(params.names):
+        if n not in DIGIT_SEGMENTS and not n.startswith("radius:"):
+            columns.append(np.eye(len(params))[i] * 1.0)
+    basis = np.array(columns, dtype=float).T * free[:, None]
+    return basis[:, np.abs(basis).sum(axis=0) > 0]
+
+
+def _levenberg_marquardt(problem, theta, X, R0s, cost, basis, lo, hi, params, max_iter, tol):
     import pinocchio as pin
 
-    damping = 1e-3
+    damping = 1.0
     n = 0
     for n in range(1, max_iter + 1):  # noqa: B007 - n is the count of iterations made
-        blocks, C, C_prior, g_t = problem.normal_equations(theta, X, R0s, free)
+        blocks, C, C_prior, g_t = problem.normal_equations(theta, X, R0s, basis)
         improved = False
         for _ in range(8):
             S, factors = _schur(blocks, C + C_prior + damping * np.diag(np.diag(C + C_prior)), damping)
             rhs = g_t - sum(B.T @ AiB[:, -1] for (_, B, _), (_, AiB) in zip(blocks, factors, strict=True))
             d_theta = np.linalg.solve(S, rhs)
-            new_theta = theta.copy()
-            new_theta[free] = np.clip(theta[free] + d_theta, params.lower[free], params.upper[free])
+            new_theta = np.clip(theta + basis @ d_theta, params.lower, params.upper)
             new_X, new_R = X.copy(), R0s.copy()
             for f, (_, AiB) in enumerate(factors):
                 dx = AiB[:, -1] - AiB[:, :-1] @ d_theta
@@ -497,7 +520,7 @@ def _levenberg_marquardt(problem, theta, X, R0s, cost, free, lo, hi, params, max
 def _posterior_sigma(problem, theta, X, R0s, free, params) -> np.ndarray:
     """Each parameter's posterior standard deviation (metres): the inverse of the Schur complement (poses
     eliminated) plus the prior, the residuals' unit rescaled to their weighted RMS; the prior's for held ones."""
-    blocks, C, C_prior, _ = problem.normal_equations(theta, X, R0s, free)
+    blocks, C, C_prior, _ = problem.normal_equations(theta, X, R0s, np.eye(len(params))[:, free])
     r = np.concatenate([problem._residuals(theta, X, R0s, f, False)[0] for f in range(len(problem.points))])
     w = _huber_weight(r)
     scale = float(np.sum(w * r * r) / max(np.sum(w), 1e-12))  # the residuals' variance in noise units

@@ -80,13 +80,13 @@ def calibration_poses(hand: HandModel, *, frames: int = CALIBRATION_FRAMES) -> n
     poses: list[dict] = [together, {}, spread, {**spread, "thumb_cmc_abduction": deg(40.0)}]
     bends = []
     for digit in ("thumb",) + FINGERS:
-        for depth in (0.45, 0.9):
+        for depth in (0.45, 0.8):
             if digit == "thumb":
                 bends.append({"thumb_cmc_flexion": deg(35.0) * depth, "thumb_mcp_flexion": deg(50.0) * depth,
                               "thumb_ip_flexion": deg(70.0) * depth})
             else:
                 bends.append({f"{digit}_mcp_flexion": deg(70.0) * depth, f"{digit}_pip_flexion": deg(90.0) * depth,
-                              f"{digit}_dip_flexion": deg(45.0) * depth})
+                              f"{digit}_dip_flexion": deg(60.0) * depth})
     extra = frames - len(poses)
     chosen = [bends[int(i)] for i in np.round(np.linspace(0, len(bends) - 1, extra))] if extra < len(bends) else (
         bends + [{}] * (extra - len(bends)))
