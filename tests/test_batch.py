@@ -9,6 +9,7 @@ import threading
 import time
 
 import cv2
+import distributed
 import numpy as np
 import pytest
 
@@ -17,8 +18,6 @@ from estimation.cli import main
 from estimation.depth import SR305_INTRINSICS, save_intrinsics
 from handkin.io import load_poses
 from handkin.synth import make_synthetic_sequence
-
-distributed = pytest.importorskip("distributed")
 
 FRAMES = 5
 KINDS = ("fold", "fold-turn", "wave")
