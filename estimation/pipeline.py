@@ -40,6 +40,7 @@ from .multiview import SilhouetteView
 from .tracker import Observation, TrackedFrame, Tracker, VoxelHooks
 
 __all__ = [
+    "LM_ITER",
     "MAX_FIT_VOXELS",
     "OUTLIER_WEIGHT",
     "VIEW_OPTIONS",
@@ -68,9 +69,17 @@ VIEW_OPTIONS = {"sigma": 0.001, "inset": 0.8, "ray_weight": 1.0, "rays_per_camer
 MAX_FIT_VOXELS = 6000
 
 
+#: Levenberg-Marquardt iterations per M-step in the rig's fits: one (the ECM's default is 3). With the view's
+#: terms, each costs a Jacobian of the view too; on the demo's wave one per M-step tracks as well (3.10 deg, 1.15
+#: mm, none lost, against 3.10 / 1.13) with 26 evaluations of the residuals a frame instead of 64.
+LM_ITER = 1
+
+
 def rig_ecm(hand: HandModel, **options) -> ECM:
-    """The joint-space ECM of carved hulls: :data:`OUTLIER_WEIGHT` unless ``options`` say otherwise."""
+    """The joint-space ECM of carved hulls: :data:`OUTLIER_WEIGHT` and :data:`LM_ITER` unless ``options`` say
+    otherwise."""
     options.setdefault("outlier_weight", OUTLIER_WEIGHT)
+    options.setdefault("lm_iter", LM_ITER)
     return ECM(hand, **options)
 
 

@@ -597,8 +597,12 @@ class SilhouettePipeline:
         when the camera has no such modality, or dropped that frame); None when there is neither. With
         ``details``, ``(mask, color_mask, thermal_mask)`` (None for a missing modality)."""
         model, therm = self.color_[c], self.thermal_[c]
-        cm = model.segment(color) if model is not None and color is not None else None
         tm = therm.segment(thermal) if therm is not None and thermal is not None else None
+        cm = None
+        if model is not None and color is not None:
+            # combined by AND, the color model is needed only where the thermal window holds (the same mask)
+            where = tm if (tm is not None and self.combine == "and" and not details) else None
+            cm = model.segment(color, where=where)
         if cm is None and tm is None:
             m = None
         elif cm is None or tm is None:
@@ -614,13 +618,15 @@ class SilhouettePipeline:
         if len(color) != n or len(thermal) != n:
             raise ValueError(f"need {n} color and thermal frames (None for one a camera lacks), got {len(color)} and "
                              f"{len(thermal)}")
+        if not details:
+            return [self.camera_mask(c, color[c], thermal[c]) for c in range(n)]
         out, cms, tms = [], [], []
         for c in range(n):
             m, cm, tm = self.camera_mask(c, color[c], thermal[c], details=True)
             out.append(m)
             cms.append(cm)
             tms.append(tm)
-        return (out, cms, tms) if details else out
+        return out, cms, tms
 
     def _clean(self, mask: np.ndarray, pad: int = 16) -> np.ndarray:
         """:func:`clean_mask` on the bounding box of the mask (plus ``pad`` pixels): the same result, faster."""

@@ -191,6 +191,11 @@ def test_compiled_silhouettes_against_the_array_forms(setting):
             lo, hi = thermal.window
             temp = thermal.temperature(frame.thermal[c])
             np.testing.assert_array_equal(thermal.segment(frame.thermal[c]), (temp >= lo) & (temp <= hi))
+    for frame in frames:  # combined by AND, the color model tested only inside the thermal window: the same masks
+        restricted = sil.masks(frame.color, frame.thermal)
+        whole, color_masks, _ = sil.masks(frame.color, frame.thermal, details=True)
+        assert all(np.array_equal(a, b) for a, b in zip(restricted, whole, strict=True))
+        assert all(c.sum() > m.sum() for c, m in zip(color_masks, whole, strict=True))  # the raw ones are whole
     rng = np.random.default_rng(5)
     background = rng.integers(1000, 3000, (60, 80)).astype(np.uint16)
     image = (background * 1.1).astype(np.uint16)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["gain_window", "horprasert_foreground"]
+__all__ = ["gain_window", "horprasert_foreground", "horprasert_foreground_at"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -42,6 +42,29 @@ def horprasert_foreground(frame, table, tau_cd, tau_lo, min_brightness, out):  #
     tau_cd32 = np.float32(tau_cd)
     for y in range(h):
         for x in range(w):
+            t = table[y, x]
+            i0 = np.float32(frame[y, x, 0])
+            i1 = np.float32(frame[y, x, 1])
+            i2 = np.float32(frame[y, x, 2])
+            alpha = (i0 * t[0] + i1 * t[1] + i2 * t[2]) * t[9]
+            r0 = (i0 - alpha * t[3]) * t[6]
+            r1 = (i1 - alpha * t[4]) * t[7]
+            r2 = (i2 - alpha * t[5]) * t[8]
+            cd_hat = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) * t[11]
+            alpha_hat = (alpha - np.float32(1.0)) * t[10]
+            out[y, x] = cd_hat > tau_cd32 or alpha_hat < tau_lo or alpha < min_brightness
+
+
+@numba.njit(cache=True, nogil=True)
+def horprasert_foreground_at(frame, table, tau_cd, tau_lo, min_brightness, where, out):  # pragma: no cover
+    """:func:`horprasert_foreground` at the pixels of ``where`` ((H, W) bool) only; ``out`` False elsewhere."""
+    h, w = out.shape
+    tau_cd32 = np.float32(tau_cd)
+    for y in range(h):
+        for x in range(w):
+            if not where[y, x]:
+                out[y, x] = False
+                continue
             t = table[y, x]
             i0 = np.float32(frame[y, x, 0])
             i1 = np.float32(frame[y, x, 1])

@@ -245,20 +245,29 @@ class HorprasertModel:
         labels[fg] = Label.FOREGROUND
         return labels
 
-    def segment(self, frame) -> np.ndarray:
+    def segment(self, frame, *, where=None) -> np.ndarray:
         """Foreground mask of an (H, W, 3) frame, (H, W) bool (shadows and highlights are background).
 
         :meth:`classify`'s foreground in one compiled pass over the frame (:mod:`._kernels` says why); it
-        differs from ``classify(frame) == Label.FOREGROUND`` only where float32 rounding meets a threshold."""
-        from ._kernels import horprasert_foreground
+        differs from ``classify(frame) == Label.FOREGROUND`` only where float32 rounding meets a threshold.
+        ``where`` ((H, W) bool): test only those pixels, the others are background (a silhouette combined by AND
+        with another one needs only that one's pixels)."""
+        from ._kernels import horprasert_foreground, horprasert_foreground_at
 
         img = self._frame(frame)
         if img.dtype != np.uint8 and img.dtype != np.float32:
             img = img.astype(np.float32)
         out = np.empty(img.shape[:2], dtype=bool)
-        horprasert_foreground(np.ascontiguousarray(img), self._table, self.tau_cd_,
-                              -np.inf if self.tau_alpha_lo is None else float(self.tau_alpha_lo),
-                              -np.inf if self.min_brightness is None else float(self.min_brightness), out)
+        lo = -np.inf if self.tau_alpha_lo is None else float(self.tau_alpha_lo)
+        dark = -np.inf if self.min_brightness is None else float(self.min_brightness)
+        if where is None:
+            horprasert_foreground(np.ascontiguousarray(img), self._table, self.tau_cd_, lo, dark, out)
+        else:
+            where = np.asarray(where, dtype=bool)
+            if where.shape != out.shape:
+                raise SilhouetteError(f"where must be the frame's {out.shape}, got {where.shape}")
+            horprasert_foreground_at(np.ascontiguousarray(img), self._table, self.tau_cd_, lo, dark,
+                                     np.ascontiguousarray(where), out)
         return out
 
     @property
