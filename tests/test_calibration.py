@@ -141,7 +141,9 @@ def test_an_unseen_finger_is_unconstrained():
     "shared", "data", "sr305_hand_depth").is_dir(), reason="SR305 depth frames not found at ../shared/data")
 def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
     """handpose calibrate on the real open palm writes a URDF whose tracks cover the hand's pixels better (median
-    IoU) than the adult hand's, and whose fingertips reach past the hand's pixels less often."""
+    IoU) than the adult hand's, and whose four fingertips reach less far past the hand's pixels (the mean distance,
+    pixels, from each fingertip's image to the nearest hand pixel)."""
+    import cv2
     from depth._sr305 import OPEN  # noqa: PLC0415
 
     from estimation.cli import main
@@ -161,7 +163,7 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
     scores = {}
     for name, hand in (("own", HandModel(out)), ("adult", HandModel.adult())):
         track, _, _ = track_depth_sequence(OPEN, SR305_INTRINSICS, hand=hand, observations=observations)
-        ious, past = [], 0
+        ious, past = [], []
         for q, obs in zip(track.q, observations, strict=True):
             if obs.data is None:
                 continue
@@ -170,8 +172,8 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
             u = np.rint(SR305_INTRINSICS.fx * tips[:, 0] / tips[:, 2] + SR305_INTRINSICS.cx).astype(int)
             v = np.rint(SR305_INTRINSICS.fy * tips[:, 1] / tips[:, 2] + SR305_INTRINSICS.cy).astype(int)
             mask = np.asarray(obs.data.mask, bool)
-            inside = (u >= 0) & (u < mask.shape[1]) & (v >= 0) & (v < mask.shape[0])
-            past += int(np.sum(~inside)) + int(np.sum(~mask[v[inside], u[inside]]))
-        scores[name] = (float(np.median(ious)), past)
+            outside = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+            past += list(outside[np.clip(v, 0, mask.shape[0] - 1), np.clip(u, 0, mask.shape[1] - 1)])
+        scores[name] = (float(np.median(ious)), float(np.mean(past)))
     assert scores["own"][0] > scores["adult"][0], scores
     assert scores["own"][1] < scores["adult"][1], scores
