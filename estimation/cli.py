@@ -409,6 +409,16 @@ def _box(args):
     return box
 
 
+def _depth_size(args) -> dict:
+    """A depth track estimates the hand's size unless --scale, --urdf or --fix-scale gives it
+    (:func:`estimation.depth.track_depth_sequence`'s ``size``)."""
+    from handkin import HandDimensions
+
+    if getattr(args, "size_given", True):
+        return {"size": "fixed"}
+    return {"size": "estimate", "dimensions": HandDimensions.adult(side=args.side)}
+
+
 def _track_depth(args, hand) -> int:
     from .depth import (
         DEFAULT_VOXEL_SIZE,
@@ -426,8 +436,6 @@ def _track_depth(args, hand) -> int:
         if value is not None:
             raise UsageError(f"{option} is for voxel sequences: depth images are tracked by the depth fit "
                              "(estimation.depth) alone")
-    if args.fix_scale:
-        raise UsageError("--fix-scale is for voxel sequences: a depth fit keeps the hand at its --scale always")
     args.init, args.redetect = "auto", args.redetect or "always"
     voxel_size = _voxel_size(args, DEFAULT_VOXEL_SIZE)
     weight = POINT_WEIGHT if args.point_weight is None else args.point_weight
@@ -444,7 +452,7 @@ def _track_depth(args, hand) -> int:
     with _progress(total, "tracking depth", args.quiet) as bar:
         track, _, flags = track_depth_sequence(args.dir, intrinsics, voxel_size=voxel_size, hand=hand,
                                                box=box, redetect=args.redetect, point_weight=weight,
-                                               progress=lambda k: bar.update(1))
+                                               progress=lambda k: bar.update(1), **_depth_size(args))
     kept = _save_track(args, hand, track)
     if not args.quiet:
         no_hand = [k for k, f in enumerate(flags) if "no-hand" in f]
@@ -533,6 +541,7 @@ def cmd_track(args) -> int:
 
     from .metrics import evaluate_tracks, format_table1
 
+    args.size_given = args.urdf is not None or args.scale is not None or args.fix_scale
     hand = _hand(args)
     if args.calibration is not None:
         return _track_rig(args, hand)
@@ -902,7 +911,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size of the hand against the adult model's (default 1; a voxel track estimates one size "
                         "for the whole track from its first 10 frames, unless --fix-scale)")
     s.add_argument("--fix-scale", action="store_true",
-                   help="voxel input: track at exactly --scale (or the --urdf hand's size), without estimating it")
+                   help="track at exactly --scale (or the --urdf hand's size), without estimating it (a depth "
+                        "track estimates it only without --scale and --urdf)")
     s.add_argument("--urdf", type=Path, help="track with the hand of this URDF (e.g. from handpose urdf "
                    "--digit-lengths) instead of the adult hand of --side / --scale")
     s.set_defaults(func=cmd_track)

@@ -37,6 +37,7 @@ __all__ = [
     "CalibrationResult",
     "ParameterEstimate",
     "fit_calibration",
+    "fit_size",
     "surface_distances",
     "surface_points",
 ]
@@ -529,3 +530,55 @@ def _posterior_sigma(problem, theta, X, R0s, free, params) -> np.ndarray:
     sigma = np.array(params.sigma, dtype=float)
     sigma[free] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     return sigma
+
+
+def fit_size(points: list[np.ndarray], q0: np.ndarray, dims: HandDimensions, *, noise, offsets=None,
+             max_iter: int = 20, tol: float = 1e-6) -> tuple[float, np.ndarray]:
+    """The hand's overall size against ``dims``, fitted jointly with the frames' poses: :func:`fit_calibration` with
+    the one parameter that scales every length and radius (no prior on it).
+
+    Parameters
+    ----------
+    points, noise, offsets, max_iter, tol
+        As :func:`fit_calibration`.
+    q0 : (F, nq) float
+        Start poses of the hand ``dims``.
+    dims : HandDimensions
+
+    Returns
+    -------
+    scale : float
+        Multiply ``dims`` by it (:meth:`HandDimensions.scaled`).
+    q : (F, nq) float
+        The frames' poses, of the hand at that size.
+    """
+    from ..ecm import single_thread_blas
+
+    q0 = np.atleast_2d(np.asarray(q0, dtype=float))
+    F = len(points)
+    if F == 0 or len(q0) != F:
+        raise ValueError(f"need one start pose per frame: {F} frames of points, {len(q0)} poses")
+    points = [np.asarray(p, dtype=float).reshape(-1, 3) for p in points]
+    noise = np.broadcast_to(np.asarray(noise, float), (F,)).copy()
+    offsets = [np.broadcast_to(np.asarray(0.0 if offsets is None else o, float), (len(p),))
+               for o, p in zip(offsets if offsets is not None else [0.0] * F, points, strict=True)]
+    # A prior so wide that it says nothing: the size is the data's alone.
+    params = Parameters.about(dims, length_prior=10.0, radius_prior=10.0)
+    params = Parameters(params.names, params.prior, params.sigma, 0.5 * params.prior, 2.0 * params.prior, dims)
+    surface = _surface_model(dims.side)
+    hand = HandModel.from_dimensions(dims)
+    X = np.empty((F, 27))
+    R0s = np.empty((F, 3, 3))
+    for f in range(F):
+        X[f], R0s[f] = surface.pose_of(hand, q0[f])
+    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy())
+    lo = np.array([hand.joint_lower[hand.joint_names.index(n)] for n in surface.joint_names])
+    hi = np.array([hand.joint_upper[hand.joint_names.index(n)] for n in surface.joint_names])
+    theta = np.array(params.prior)
+    with single_thread_blas():
+        cost, _ = problem.cost(theta, X, R0s)
+        theta, X, R0s, _, _ = _levenberg_marquardt(problem, theta, X, R0s, cost, theta[:, None], lo, hi, params,
+                                                   max_iter, tol)
+    scale = float(theta[0] / params.prior[0])
+    sized = HandModel.from_dimensions(dims.scaled(scale))
+    return scale, np.array([surface.configuration(sized, X[f], R0s[f]) for f in range(F)])

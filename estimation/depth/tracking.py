@@ -9,10 +9,19 @@ that back each segment (:func:`~estimation.depth.segment_support`). :func:`track
 folder, :func:`stream_depth` any iterable of depth images (a live camera), yielding each pose as it is fitted.
 :func:`fit_finger_lengths` scores tracks made with longer and shorter fingers by the model's image against the
 hand's pixels.
+
+The hand's overall size: a track of the default adult hand (``hand`` not given, ``size="auto"``) estimates it as it
+goes, as voxel tracks do. Its first :data:`SIZE_FRAMES` frames with a hand are tracked at the adult's size, then the
+one scale of all lengths and radii is fitted jointly with those frames' poses to their seen points
+(:func:`estimation.calibration.fit.fit_size`: the seen surface's signed distance to the rendered hand's capsules,
+which tells the size where the voxels' extent does not), and every frame is tracked with the hand at that size.
+A hand given (one's own, or the adult at a ``--scale``) is held at its size unless ``size="estimate"``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import logging
 import math
 import os
@@ -39,6 +48,7 @@ __all__ = [
     "DEPTH_FLAG_BITS",
     "FINGER_LENGTH_FACTORS",
     "REDETECT_DISTANCE",
+    "SIZE_FRAMES",
     "SURFACE_REFINE",
     "DepthHooks",
     "fit_finger_lengths",
@@ -60,6 +70,10 @@ REDETECT_DISTANCE = 0.004
 #: cylinders follow; the rendered hand's domed back and the curled fingers hidden behind it are where the term
 #: hurts).
 SURFACE_REFINE = 1.0
+#: How many frames with a hand a depth track estimates the hand's size from (``size="estimate"``).
+SIZE_FRAMES = 6
+#: The seen points per frame the size is fitted to.
+_SIZE_POINTS = 1000
 
 
 class DepthHooks(FrameHooks):
@@ -139,11 +153,60 @@ def _check_start(q0) -> None:
         raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
 
 
+def _size_mode(size: str, hand, dimensions):
+    """The hand to track with before its size is known, its dimensions, and whether to estimate the size."""
+    if size not in ("auto", "estimate", "fixed"):
+        raise ValueError(f"size must be 'auto', 'estimate' or 'fixed', got {size!r}")
+    estimate = size == "estimate" or (size == "auto" and hand is None)
+    if hand is None:
+        dimensions = dimensions or HandDimensions.adult()
+        hand = HandModel.from_dimensions(dimensions) if dimensions != HandDimensions.adult() else HandModel()
+    if estimate and dimensions is None:
+        raise ValueError("size='estimate' with a hand of one's own needs its dimensions (HandDimensions)")
+    return hand, dimensions, estimate
+
+
+def _estimated_size(first: list[Observation], intrinsics: Intrinsics, hand: HandModel, dims: HandDimensions,
+                    tracker: Tracker, q0) -> float:
+    """The hand's size against ``dims`` from a few frames: tracked with ``hand``, then the one scale fitted jointly
+    with their poses to their seen points (module docstring)."""
+    from ..calibration.fit import fit_size
+    from ..calibration.sequence import DEPTH_NOISE
+
+    with_hand = [obs for obs in first if obs.image is not None and obs.data is not None]
+    if not with_hand:
+        return 1.0
+    track = tracker.track(with_hand, q0)
+    points = [visible_points(obs.data, intrinsics, _SIZE_POINTS) for obs in with_hand]
+    scale, _ = fit_size(points, track.q, dims, noise=DEPTH_NOISE)
+    log.info("the hand's size: %.4f times the model's (fitted to %d frames' seen points)", scale, len(with_hand))
+    return scale
+
+
+def _sized_stream(observations: Iterable[Observation], intrinsics: Intrinsics, hand: HandModel, dims, estimate: bool,
+                  q0, make_tracker, progress) -> Iterator[TrackedFrame]:
+    """Track observations, estimating the hand's size from the first :data:`SIZE_FRAMES` with a hand first if
+    ``estimate``; each frame's ``scale`` is the size against ``hand``'s."""
+    if not estimate:
+        yield from make_tracker(hand).stream(observations, q0, progress=progress)
+        return
+    observations = iter(observations)
+    first: list[Observation] = []
+    for obs in observations:
+        first.append(obs)
+        if sum(1 for o in first if o.image is not None) >= SIZE_FRAMES:
+            break
+    scale = _estimated_size(first, intrinsics, hand, dims, make_tracker(hand), q0)
+    sized = hand.scaled(scale)
+    for frame in make_tracker(sized).stream(itertools.chain(first, observations), q0, progress=progress):
+        yield dataclasses.replace(frame, scale=scale)
+
+
 def stream_depth(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | str | os.PathLike, *,
                  hand: HandModel | None = None, q0="auto", ecm=None, redetect: str = "on-failure",
                  digit_search: bool = True, surface_refine: float = SURFACE_REFINE,
-                 redetect_distance: float = REDETECT_DISTANCE, names=None, progress=None,
-                 **options) -> Iterator[TrackedFrame]:
+                 redetect_distance: float = REDETECT_DISTANCE, names=None, progress=None, size: str = "auto",
+                 dimensions: HandDimensions | None = None, **options) -> Iterator[TrackedFrame]:
     """Track depth images as they come, a live camera's one at a time, yielding each frame's pose as soon as it is
     fitted (:meth:`estimation.tracker.Tracker.stream`): the loop :func:`track_depth_sequence` runs on a folder.
 
@@ -156,6 +219,9 @@ def stream_depth(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | st
         Video's default, "on-failure"; see :func:`track_depth_sequence`.
     names : iterable of str, optional
         Labels of the frames in messages.
+    size, dimensions :
+        As :func:`track_depth_sequence`; an estimated size holds back the first :data:`SIZE_FRAMES` frames with a
+        hand until it is known. Each frame's ``scale`` is the size against ``hand``'s.
     options :
         ``voxel_size``, ``box``, ``fill_back``, ``fill``, ``free_space``, ``point_weight`` of
         :func:`~estimation.depth.depth_observation`.
@@ -164,10 +230,14 @@ def stream_depth(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | st
     _check_start(q0)
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
-    tracker = _tracker(hand or HandModel(), intrinsics, ecm, redetect, digit_search, surface_refine,
-                       redetect_distance)
-    yield from tracker.stream(depth_observations(depth_images, intrinsics, names=names, **options), q0,
-                              progress=progress)
+    hand, dimensions, estimate = _size_mode(size, hand, dimensions)
+
+    def make_tracker(h):
+        return _tracker(h, intrinsics, None if h is not hand else ecm, redetect, digit_search, surface_refine,
+                        redetect_distance)
+
+    yield from _sized_stream(depth_observations(depth_images, intrinsics, names=names, **options), intrinsics,
+                             hand, dimensions, estimate, q0, make_tracker, progress)
 
 
 def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
@@ -175,7 +245,8 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
                          fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", q0="auto", ecm=None, progress=None,
                          free_space: bool = True, digit_search: bool = True, redetect: str = "always",
                          redetect_distance: float = REDETECT_DISTANCE, point_weight: float = POINT_WEIGHT,
-                         surface_refine: float = SURFACE_REFINE, observations: list[Observation] | None = None
+                         surface_refine: float = SURFACE_REFINE, observations: list[Observation] | None = None,
+                         size: str = "auto", dimensions: HandDimensions | None = None
                          ) -> tuple[PoseTrack, list, list[set[str]]]:
     """Track the hand over a folder of depth images (files in numeric order).
 
@@ -189,7 +260,7 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     box : (2, 3) float, metres, optional
         Camera-frame box holding the hand; default the nearest blob.
     hand : HandModel, optional
-        Default the default right hand.
+        Default the default right hand (of ``dimensions``).
     fill_back : float, metres
         Back-side extrusion, see :func:`~estimation.depth.depth_to_voxels`.
     fill : {"chord", "constant"}
@@ -220,6 +291,13 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         The folder's frames already read (:func:`~estimation.depth.folder_observations`): tracked instead of
         reading the folder again (``voxel_size``, ``box``, ``fill_back``, ``fill``, ``free_space`` and
         ``point_weight`` were theirs).
+    size : {"auto", "estimate", "fixed"}
+        The hand's overall size (module docstring): ``"estimate"`` fits it to the first :data:`SIZE_FRAMES` frames
+        with a hand, ``"fixed"`` keeps ``hand``'s; ``"auto"``, the default, estimates it when ``hand`` is not
+        given (the adult hand is not the user's) and keeps a given hand's.
+    dimensions : HandDimensions, optional
+        The hand's dimensions, which the size scales (default the adult right hand's; needed to estimate the size
+        of a given ``hand``).
 
     Returns
     -------
@@ -227,7 +305,9 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         One pose per depth image, camera frame. A frame without a usable hand keeps the previous pose (the
         next one at the start) and has ``flags`` bits ``kept-previous`` (16) and ``no-hand`` (32).
         ``extras["support"]`` (T, 16) int: per frame and segment, how many of the hand's pixels back the fit there
-        (:func:`segment_support`; 0 in frames without a hand); ``extras["explained"]`` (T,).
+        (:func:`segment_support`; 0 in frames without a hand); ``extras["explained"]`` (T,). With the size
+        estimated, ``extras["scale"]`` (T,) holds it (the track's one size against ``hand``'s, as a voxel track's)
+        and the poses and centroids are those of ``hand.scaled(scale)``.
     images : list of VoxelImage or None
         The voxel images (None for unusable frames).
     flags : list of set of str
@@ -241,8 +321,12 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     _check_start(q0)
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
-    tracker = _tracker(hand or HandModel(), intrinsics, ecm, redetect, digit_search, surface_refine,
-                       redetect_distance)
+    hand, dimensions, estimate = _size_mode(size, hand, dimensions)
+
+    def make_tracker(h):
+        return _tracker(h, intrinsics, None if h is not hand else ecm, redetect, digit_search, surface_refine,
+                        redetect_distance)
+
     if observations is None:
         observations = folder_observations(folder, intrinsics, voxel_size=voxel_size, box=box, fill_back=fill_back,
                                            fill=fill, free_space=free_space, point_weight=point_weight)
@@ -254,7 +338,13 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
             yield obs
 
     try:
-        track = tracker.track(remember(observations), q0, progress=progress)
+        frames = list(_sized_stream(remember(observations), intrinsics, hand, dimensions, estimate, q0,
+                                    make_tracker, progress))
+        if not frames:
+            raise ValueError("no frames to track")
+        track = make_tracker(hand).pose_track(frames)
+        if estimate:
+            track = dataclasses.replace(track, extras={**track.extras, "scale": np.array([f.scale for f in frames])})
     except ValueError as exc:
         if "usable hand" not in str(exc):
             raise
