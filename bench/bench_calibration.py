@@ -7,7 +7,7 @@ shape-from-silhouette voxels of the 4-camera rig at 2.5 mm; ``depth``, single-vi
 calibration sequence (:func:`~estimation.calibration.calibration_poses`, 20 frames) is calibrated and the test
 sequences (fold, fold-turn, wave, fist-pinch; ``--frames`` each) tracked from the first frame's true pose with
 three hands: the adult model at its size ("adult"), the adult model with its overall size estimated as it tracks
-("scaled"; depth tracks hold the size), and the calibrated hand ("calibrated"). Printed per input: the lengths'
+("scaled"), and the calibrated hand ("calibrated"). Printed per input: the lengths'
 RMS error (the 19 digit and metacarpal lengths, palm width and carpal length) against the truth, in mm, for the
 adult, the adult at the tracked size and the calibration; the calibration's seconds; and the test sequences' mean
 fingertip and joint-centre errors (mm) of the three hands side by side.
@@ -91,8 +91,9 @@ def _track(kind: str, hand: HandModel, frames, q0, size: str):
     if kind == "depth":
         from estimation.depth import SR305_INTRINSICS, track_depth_sequence
 
+        sizing = {"size": "estimate", "dimensions": HandDimensions.adult()} if size == "estimate" else {}
         track, _, _ = track_depth_sequence(None, SR305_INTRINSICS, hand=hand, observations=frames, q0=q0,
-                                           redetect="on-failure")
+                                           redetect="on-failure", **sizing)
         return track
     return Tracker(hand, size=size).track(frames, q0)
 

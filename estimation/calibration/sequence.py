@@ -115,7 +115,8 @@ def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None
     side : {"right", "left"}
     track : PoseTrack, optional
         The frames already tracked (:func:`estimation.depth.track_depth_sequence` with the adult hand of
-        ``side``; its size, if estimated, in ``extras["scale"]``).
+        ``side``; its size, if estimated, in ``extras["scale"]``); by default they are tracked here, the size
+        estimated.
     max_points : int
         Seen points per frame.
     noise : float, metres
@@ -142,7 +143,8 @@ def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None
     t0 = time.perf_counter()
     if track is None:
         track, _, _ = track_depth_sequence(None, intrinsics, hand=HandModel.adult(side=side),
-                                           observations=observations)
+                                           observations=observations, size="estimate",
+                                           dimensions=HandDimensions.adult(side=side))
     scale = float(np.asarray(track.extras.get("scale", [1.0]))[0])
     t1 = time.perf_counter()
     keep = [k for k, obs in enumerate(observations) if obs.image is not None and obs.data is not None]
