@@ -59,8 +59,11 @@ log = logging.getLogger(__name__)
 #: over. Measured on the demo's wave with the silhouette view and :data:`MAX_FIT_VOXELS`: 0.65 does better than 0.5,
 #: 0.35 and 0.2, 0.8 no better (``docs/benchmarks.md``, "The multi-camera pipeline").
 OUTLIER_WEIGHT = 0.65
-#: Keywords of :class:`~estimation.multiview.SilhouetteView` in the rig's fits (measured on the demo's wave).
-VIEW_OPTIONS = {"sigma": 0.001, "inset": 0.8, "ray_weight": 1.0, "rays_per_camera": 150}
+#: Keywords of :class:`~estimation.multiview.SilhouetteView` in the rig's fits, measured on the demo's wave: sigma
+#: 1 mm (at 3 mm the terms barely count against the voxels); inset 0.85 tracked best on three rig seeds (RMS
+#: geodesic 2.96 / 3.05 / 3.11 deg against 3.10 / 3.21 / 3.31 at 0.8; at 0.9 one seed loses a frame, at 1.0 the
+#: model, thicker than the rendered fingers, is pushed off them).
+VIEW_OPTIONS = {"sigma": 0.001, "inset": 0.85, "ray_weight": 1.0, "rays_per_camera": 150}
 #: The fit takes an even stride through the hull's voxels, at most this many of them (the carved hull itself is
 #: kept whole). The E-step's cost grows with the voxels, and a hull of 20,000 voxels (2.5 mm) holds no more about the
 #: pose than a quarter of them once the silhouettes' view terms hold the fine detail: on the demo's wave, every 4th
