@@ -69,6 +69,7 @@ JOBS: tuple[Job, ...] = (
     Job("tracking", "Speed per stage", ("bench/bench_tracking.py", "--frames", "100", "--paper-frames", "20"),
         ("--frames", "3", "--paper-frames", "1")),
     Job("carving", "Shape-from-silhouette", ("bench/bench_carving.py",), ("--repeats", "2")),
+    Job("calibration", "Calibrating hands that are not the model", ("bench/bench_calibration.py",), ("--quick",)),
     Job("pipeline", "The multi-camera pipeline", ("bench/bench_pipeline.py",),
         ("--frames", "3", "--voxel-sizes", "0.006", "--sequences", "wave")),
     Job("demo", "The demo", ("handpose", "demo", "--out", TMP), ("demo", "--out", TMP, "--frames", "2")),
