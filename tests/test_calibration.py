@@ -177,3 +177,30 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
         scores[name] = (float(np.median(ious)), float(np.mean(past)))
     assert scores["own"][0] > scores["adult"][0], scores
     assert scores["own"][1] < scores["adult"][1], scores
+
+
+def test_calibrate_command_on_a_voxel_sequence(tmp_path, capsys):
+    """handpose calibrate on a voxel sequence folder writes a URDF that loads, of a hand nearer the truth than the
+    adult's, and prints the per-parameter table; a folder that is not a sequence is a usage error."""
+    from estimation.cli import main
+    from handkin.io import write_sequence
+    from handkin.synth import truth_track
+    from handkin.urdf import read_urdf
+
+    dims = random_hand(1)
+    hand = HandModel.from_dimensions(dims)
+    qs = calibration_poses(hand, frames=12)
+    folder = tmp_path / "calibration"
+    write_sequence(folder, rendered_voxels(hand, qs, 0.006),
+                   {"name": "calibration", "voxel_size": 0.006, "hand_scale": 1.0, "source": "rendered solid"},
+                   truth=truth_track(hand, qs))
+    out = tmp_path / "own.urdf"
+    assert main(["calibrate", str(folder), "--init", "first-truth", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "palm_width" in printed and "unconstrained" in printed  # the table, and its summary line
+    own = HandModel(out)
+    truth = hand.fingertips(hand.neutral())
+    assert (np.abs(own.fingertips(own.neutral()) - truth).max()
+            < np.abs(HandModel.adult().fingertips(hand.neutral()) - truth).max())
+    assert read_urdf(out).link("index_distal").collisions
+    assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "x.urdf")]) == 2
