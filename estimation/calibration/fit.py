@@ -14,7 +14,10 @@ eliminates the 27 pose unknowns of every frame (a 27 x 27 solve each) and solves
 instead of a dense (27 F + 36)-square system; and that Schur complement, the information the data carry about the
 parameters once the poses are free, is what says how well each parameter is constrained
 (:class:`CalibrationResult`). The Jacobians are exact: the surface's by CasADi, the distances' in closed form.
-A parameter whose posterior standard deviation is more than :data:`UNCONSTRAINED_RATIO` of its prior's is held
+A first pass fits the proportions' coarse shape only (a factor on each digit's lengths, one on the radii, the palm's
+parameters), then every parameter: from poses tracked with the adult hand, a full first pass can let one segment
+grow over its neighbour (a middle phalanx over a distal one folded inside it), a basin the coarse pass stays out
+of. A parameter whose posterior standard deviation is more than :data:`UNCONSTRAINED_RATIO` of its prior's is held
 at its prior value and reported unconstrained, and the rest fitted again.
 """
 
@@ -193,6 +196,8 @@ class ParameterEstimate:
     constrained : bool
         Whether the data told the parameter (``sigma <= UNCONSTRAINED_RATIO * prior_sigma``); if not, ``value`` is
         the prior's.
+    held : bool
+        Held at the prior by the caller (``fit_calibration(hold=...)``), not fitted.
     """
 
     name: str
@@ -201,6 +206,7 @@ class ParameterEstimate:
     prior_sigma: float
     sigma: float
     constrained: bool
+    held: bool = False
 
 
 @dataclass
@@ -239,15 +245,16 @@ class CalibrationResult:
 
     @property
     def unconstrained(self) -> list[str]:
-        """Names of the parameters the data did not tell."""
-        return [p.name for p in self.parameters if not p.constrained]
+        """Names of the parameters the data did not tell (those held by the caller aside)."""
+        return [p.name for p in self.parameters if not p.constrained and not p.held]
 
     def table(self) -> str:
         """The per-parameter table: value, prior, posterior and prior standard deviations (mm), status."""
         rows = [f"{'parameter':<24} {'value mm':>9} {'prior mm':>9} {'+- mm':>7} {'prior +-':>8}  status"]
         for p in self.parameters:
+            status = "held (prior)" if p.held else "constrained" if p.constrained else "unconstrained (prior)"
             rows.append(f"{p.name:<24} {p.value * 1e3:9.2f} {p.prior * 1e3:9.2f} {p.sigma * 1e3:7.2f} "
-                        f"{p.prior_sigma * 1e3:8.2f}  {'constrained' if p.constrained else 'unconstrained (prior)'}")
+                        f"{p.prior_sigma * 1e3:8.2f}  {status}")
         rows.append(f"{'palm_length (derived)':<24} {palm_length(self.dimensions) * 1e3:9.2f}")
         return "\n".join(rows)
 
@@ -459,8 +466,9 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     dims = params.dimensions(theta)
     hand = HandModel.from_dimensions(dims)
     q = np.array([surface.configuration(hand, X[f], R0s[f]) for f in range(F)])
+    held = set(hold)
     estimates = [ParameterEstimate(n, float(theta[i]), float(params.prior[i]), float(params.sigma[i]),
-                                   float(sigma[i]), bool(free[i])) for i, n in enumerate(params.names)]
+                                   float(sigma[i]), bool(free[i]), n in held) for i, n in enumerate(params.names)]
     seconds = time.perf_counter() - t_start
     log.info("calibrated %d parameters on %d frames in %d iterations, %.2f s: RMS %.2f -> %.2f mm",
              int(free.sum()), F, iterations, seconds, start_rms * 1e3, rms * 1e3)

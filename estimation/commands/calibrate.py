@@ -100,6 +100,6 @@ def cmd_calibrate(args) -> int:
         timing = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
         print(f"calibrated from {what} in {result.seconds:.1f} s ({timing}); the points' RMS distance to the "
               f"surface {result.start_rms * 1e3:.2f} -> {result.rms * 1e3:.2f} mm; "
-              f"{len(result.unconstrained)} of {len(result.parameters)} parameters unconstrained (kept at the "
-              f"prior); wrote {args.out}")
+              f"{len(result.unconstrained)} of {len(result.parameters)} parameters unconstrained and "
+              f"{sum(p.held for p in result.parameters)} held (kept at the prior); wrote {args.out}")
     return 0
