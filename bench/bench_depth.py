@@ -10,8 +10,9 @@ with the camera's free space and silhouette (``free_space``). Every ``--step``-t
 (:func:`estimation.depth.segment_support`, fewer than 20 of the hand's pixels = unseen): how many are unseen,
 their centroids' RMS distance from the truth against the seen ones', and how many of those more than 10 mm off
 are unseen. Speed is of the whole frame (reading the PNG, segmenting, voxelising, fitting, diagnostics), frames
-streamed one at a time through :func:`estimation.depth.stream_depth` as from a camera, with the time of each stage
-a frame (milliseconds) and the share of frames that re-detected.
+streamed one at a time through :func:`estimation.depth.stream_depth` as from a camera, over all frames and over
+those after the first (the sustained rate: the first frame's detection, and the loading of the compiled kernels,
+left out), with the time of each stage a frame (milliseconds) and the share of frames that re-detected.
 
 Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10] [--views off]``. Prints
 figures; asserts nothing.
@@ -59,10 +60,13 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
         if surface_refine is not None:
             extra["surface_refine"] = surface_refine
         t0 = time.perf_counter()
+        frames, done = [], []  # done: when each frame was yielded
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            frames = list(stream_depth(read(list_depth_images(Path(tmp))), SR305_INTRINSICS, hand=model,
-                                       free_space=free_space, redetect=redetect, **extra))
+            for frame in stream_depth(read(list_depth_images(Path(tmp))), SR305_INTRINSICS, hand=model,
+                                      free_space=free_space, redetect=redetect, **extra):
+                frames.append(frame)
+                done.append(time.perf_counter())
         seconds = time.perf_counter() - t0
     from estimation.tracker import Tracker
 
@@ -81,7 +85,9 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
     joint_err = wrap_degrees(np.degrees(track.q[:, idx] - truth[:, idx]))
     return {"geo": acc.rms_geodesic_deg, "mm": acc.rms_distance_mm, "lost": acc.lost_frames, "frames": len(truth),
             "flex_rms": float(np.sqrt(np.mean(joint_err**2))), "flex_max": float(np.abs(joint_err).max()),
-            "s_per_frame": seconds / len(truth), "flagged": sum(bool(f) for f in flags),
+            "s_per_frame": seconds / len(truth),
+            "sustained": (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else float("nan"),
+            "flagged": sum(bool(f) for f in flags),
             "redetected": sum("re-detected" in f for f in flags), "stages": stages,
             "unseen": int(unseen.sum()), "unseen_mm": _rms(off[unseen]), "seen_mm": _rms(off[~unseen]),
             "far_unseen": int(np.sum(unseen & (off > 10.0))), "far": int(np.sum(off > 10.0))}
@@ -115,7 +121,8 @@ def main() -> None:
     hand = HandModel.adult(scale=args.hand_scale)
     model = hand if args.model_scale is None else HandModel.adult(scale=args.model_scale)
     print(f"{'sequence':10s} {'facing':6s} {'view':5s} {'redetect':10s} {'points':>6s} {'geo deg':>8s} {'mm':>6s} "
-          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'frames/s':>8s} {'re-det':>6s}   unseen segments: n, "
+          f"{'lost':>6s} {'finger flexion RMS/max deg':>27s} {'frames/s':>8s} {'after 1st':>9s} {'re-det':>6s}   "
+          f"unseen segments: n, "
           f"RMS mm (seen), of those >10 mm off")
     for name in args.sequences:
         for palm in (facing == "palm" for facing in args.facings):
@@ -128,6 +135,7 @@ def main() -> None:
                       f"{shown:>6s} "
                       f"{r['geo']:8.2f} {r['mm']:6.2f} {r['lost']:>3d}/{r['frames']:<3d}"
                       f"{r['flex_rms']:14.1f} / {r['flex_max']:5.1f}    {1.0 / r['s_per_frame']:8.1f} "
+                      f"{r['sustained']:9.1f} "
                       f"{r['redetected'] / r['frames']:6.0%}   "
                       f"{r['unseen']:3d}, {r['unseen_mm']:5.1f} ({r['seen_mm']:4.1f}), {r['far_unseen']} of {r['far']}",
                       flush=True)

@@ -8,12 +8,18 @@ most.
 * :func:`nearest_solid`, for :func:`~estimation.depth.segment_support` and the other matches of seen points to
   the model's 20 cylinders: each of a hand's 15,000 points against each cylinder, where the whole-array form
   made (N, 20, 3) arrays of differences and reduced them with einsums: 20-40 ms, 3 here.
+* :func:`support_counts`, for :func:`~estimation.depth.segment_support`, a diagnostic every tracked frame
+  keeps: the solid each of the hand's 15,000 seen points lies nearest to and its distance to that solid's surface,
+  counted per segment, in one pass, without the (N,) and (N, 3) arrays of the matched geometry that the general
+  match (:func:`~estimation.depth.nearest_surface`) builds: about 3 ms against 9.
 * :func:`far_side`, for :func:`~estimation.depth.segmentation.segment_hand`'s blobs: the pixels behind a depth
   jump, one pass over the whole image instead of eight whole-image array operations: 0.5 ms against 4.
 * :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
   back-side fill, written point by point instead of through (10^5, 3) arrays of repeated points, offsets and
   coordinates: 1.4 ms against 8.
 
+They release the interpreter's lock (``nogil``), so that one frame's segmentation and voxels, made in a thread of
+their own (:func:`~estimation.depth.depth_observations`), run while the tracker fits the frame before.
 All are the plain loops of what their callers document, in IEEE arithmetic (no fast-math, so no reordered sums
 and no fused multiply-adds). They are imported by the functions that use them, not with the package: numba's
 import and the first call's compilation (a few seconds, cached on disk after that) come with the first frame.
@@ -26,10 +32,10 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["extruded_keys", "far_side", "nearest_solid", "ring_sums"]
+__all__ = ["extruded_keys", "far_side", "nearest_solid", "ring_sums", "support_counts"]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def ring_sums(cumulative, rows, cols, lo, hi):  # pragma: no cover - compiled
     """Sums of an image over a disc (any shape of one run of columns per row) centred at given pixels.
 
@@ -64,7 +70,7 @@ def ring_sums(cumulative, rows, cols, lo, hi):  # pragma: no cover - compiled
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - compiled
     """Lattice keys of the surface points extruded along their rays: point p, sample i < counts[n], at
     ``p (1 + i spacing / z)``, key ``floor(x / voxel_size + 0.5)`` per coordinate, in the order point by point.
@@ -91,7 +97,7 @@ def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - c
     return keys
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - compiled
     """Per point, the cylinder it is deepest in, or else the nearest one (the first of equals).
 
@@ -136,7 +142,75 @@ def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - com
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
+def support_counts(points, segment, radius, half, centre, axis, tolerance, n_segments):  # pragma: no cover
+    """Per segment, how many points lie within ``tolerance`` of the surface of the solid they are matched to.
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres
+    segment : (S,) int
+        Each solid's segment.
+    radius, half, centre, axis :
+        As :func:`nearest_solid`, whose match each point takes.
+    tolerance : float, metres
+    n_segments : int
+
+    Returns
+    -------
+    (n_segments,) int64
+        The points whose signed distance to their solid's surface (``max(dr, dt)`` inside, ``hypot(max(dr, 0),
+        max(dt, 0))`` outside) is below ``tolerance``, counted by their solid's segment.
+    """
+    counts = np.zeros(n_segments, np.int64)
+    # A solid's key outside it is at least (|d| - its circumscribed radius)^2: a solid that cannot beat the best
+    # so far is skipped. The previous point's solid (the next pixel's, mostly the same) is tried first; the others
+    # then in order, an earlier one winning ties: the first of equals, as in :func:`nearest_solid`.
+    reach = np.sqrt(radius * radius + half * half)
+    j_prev = 0
+    for n in range(len(points)):
+        p0, p1, p2 = points[n, 0], points[n, 1], points[n, 2]
+        best = np.inf
+        j = j_prev
+        best_dr = 0.0
+        best_dt = 0.0
+        for k in range(-1, len(radius)):
+            s = j_prev if k < 0 else k
+            if k == j_prev:
+                continue
+            d0 = p0 - centre[s, 0]
+            d1 = p1 - centre[s, 1]
+            d2 = p2 - centre[s, 2]
+            if k >= 0:
+                gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - reach[s]
+                if gap > 0.0 and gap * gap > best * (1.0 + 1e-9) + 1e-30:
+                    continue
+            t = d0 * axis[s, 0] + d1 * axis[s, 1] + d2 * axis[s, 2]
+            r0 = d0 - t * axis[s, 0]
+            r1 = d1 - t * axis[s, 1]
+            r2 = d2 - t * axis[s, 2]
+            dr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - radius[s]
+            dt = abs(t) - half[s]
+            if dr <= 0.0 and dt <= 0.0:
+                key = max(dr, dt)
+            else:
+                key = max(dr, 0.0) ** 2 + max(dt, 0.0) ** 2
+            if key < best or (key == best and s < j):
+                best = key
+                j = s
+                best_dr = dr
+                best_dt = dt
+        j_prev = j
+        if best_dr <= 0.0 and best_dt <= 0.0:
+            signed = max(best_dr, best_dt)
+        else:
+            signed = math.hypot(max(best_dr, 0.0), max(best_dt, 0.0))
+        if signed < tolerance:
+            counts[segment[j]] += 1
+    return counts
+
+
+@numba.njit(cache=True, nogil=True)
 def far_side(z, jump):  # pragma: no cover - compiled
     """(H, W) bool: the valid pixels (z > 0) more than ``jump`` behind a valid 4-neighbour, ``z - z_nb > jump``.
 

@@ -24,7 +24,9 @@ from .view import DepthView
 __all__ = [
     "DIGIT_CURLS",
     "DIP_COUPLING",
+    "LM_ITER",
     "OUTLIER_WEIGHT",
+    "POSE_TOL",
     "WRIST_WEIGHT",
     "depth_ecm",
     "initial_pose_from_depth",
@@ -47,6 +49,17 @@ DIP_COUPLING = 0.05
 #: voxel data): the wrist cut of :func:`segment_hand` leaves little forearm, and 0.5 helps some rendered rows and
 #: hurts others.
 WRIST_WEIGHT = 0.2
+#: Levenberg-Marquardt iterations per M-step of the depth path's fits (:class:`estimation.ecm.ECM` ``lm_iter``;
+#: its default is 3). Each iteration evaluates the view's terms and their Jacobian again, and the E-step that
+#: follows moves the pose on anyway: on rendered depth video (wave and fold, every frame) one per M-step tracks
+#: as well as three in about three quarters of the fit's time (``docs/benchmarks.md``).
+LM_ITER = 1
+#: The depth path's fits stop once an M-step moves no segment by more than this (metres; :class:`estimation.ecm.ECM`
+#: ``pose_tol``, whose default is a 25th of the voxel, 0.16 mm at 4 mm). One view's noisy surface does not hold the
+#: pose finer than that, and the previous frame's pose is a close start: on rendered depth video (wave and fold,
+#: every frame) 0.6 mm tracks as well (5.85 / 6.52 deg against 5.82 / 6.54) with 4.0 ECM iterations a fit instead
+#: of 5.4 (``docs/benchmarks.md``).
+POSE_TOL = 0.0006
 
 
 def palm_faces_camera(hand: HandModel, q) -> bool:
@@ -68,12 +81,14 @@ def palm_roll(hand: HandModel, q) -> float:
 def depth_ecm(hand: HandModel, **options):
     """The estimator of the depth path: :class:`~estimation.ecm.ECM` with an outlier component
     (:data:`OUTLIER_WEIGHT`), the DIP coupling prior (:data:`DIP_COUPLING`), the depth path's wrist prior
-    (:data:`WRIST_WEIGHT`) and the hand's size held (a single view's extent says little about it); ``options``
-    override these or set any other ``ECM`` option."""
+    (:data:`WRIST_WEIGHT`), :data:`LM_ITER` Levenberg-Marquardt iterations per M-step, the stop at
+    :data:`POSE_TOL` and the hand's size held (a single view's extent says little about it); ``options`` override
+    these or set any other ``ECM`` option."""
     from ..ecm import ECM
 
     return ECM(hand, **{"outlier_weight": OUTLIER_WEIGHT, "estimate_scale": False, "dip_coupling": DIP_COUPLING,
-                        "wrist_weight": WRIST_WEIGHT, **options})
+                        "wrist_weight": WRIST_WEIGHT, "lm_iter": LM_ITER, "pose_tol": POSE_TOL,
+                        **options})
 
 
 def initial_pose_from_depth(hand: HandModel, image: VoxelImage, segmentation: HandSegmentation | None = None, *,

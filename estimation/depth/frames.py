@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
+import threading
 import time
 from collections.abc import Iterable, Iterator
 
 import numpy as np
+
+from handkin.io import VoxelImage
 
 from ..tracker import Observation
 from .exceptions import DepthError, DepthFrameError
@@ -24,14 +28,24 @@ from .segmentation import segment_hand
 from .view import POINT_WEIGHT, DepthView
 from .voxels import DEFAULT_FILL_BACK, DEFAULT_VOXEL_SIZE, depth_to_voxels
 
-__all__ = ["depth_observation", "depth_observations", "folder_observations"]
+__all__ = ["AHEAD", "MAX_FIT_VOXELS", "depth_observation", "depth_observations", "folder_observations"]
 
 log = logging.getLogger(__name__)
+
+#: The observation's voxels, the fit's, are an even stride through the frame's, at most this many of them. The
+#: E-step's cost grows with the voxels, and a hand at half a metre fills about 7,000 voxels of 4 mm, more than the
+#: pose needs once the view's free-space and silhouette terms hold the outline: on rendered depth video (wave and
+#: fold, every frame) every second voxel tracks as well as all of them, every third a little worse
+#: (``docs/benchmarks.md``).
+MAX_FIT_VOXELS = 4000
+#: :func:`depth_observations`: how many frames its thread may make ahead of the tracker (0: no thread).
+AHEAD = 2
 
 
 def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: float = DEFAULT_VOXEL_SIZE,
                       box=None, fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", free_space: bool = True,
-                      point_weight: float = POINT_WEIGHT, name: str | None = None) -> Observation:
+                      point_weight: float = POINT_WEIGHT, max_fit_voxels: int | None = MAX_FIT_VOXELS,
+                      name: str | None = None) -> Observation:
     """One depth image as an observation.
 
     Parameters
@@ -46,6 +60,9 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
         voxels alone.
     point_weight : float
         The view's data-to-model term in every fit (0: off).
+    max_fit_voxels : int or None
+        The observation's voxels (the fit's): an even stride through the frame's, at most this many
+        (:data:`MAX_FIT_VOXELS`); None: all of them.
     name : str, optional
         The frame's file, for messages.
 
@@ -55,6 +72,8 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
         The image does not match the intrinsics (named by ``name``). A frame without a usable hand does not
         raise: its observation has no image.
     """
+    if max_fit_voxels is not None and not int(max_fit_voxels) >= 16:
+        raise ValueError(f"max_fit_voxels must be at least 16 (or None), got {max_fit_voxels!r}")
     t0 = time.perf_counter()
     timings = {}
     try:
@@ -62,6 +81,9 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
         t1 = time.perf_counter()
         timings["segmentation"] = t1 - t0
         image = depth_to_voxels(depth, intrinsics, voxel_size, fill_back=fill_back, segmentation=seg, fill=fill)
+        if max_fit_voxels is not None and image.n_points > max_fit_voxels:
+            stride = -(-image.n_points // int(max_fit_voxels))
+            image = VoxelImage(points=image.points[::stride], voxel_size=image.voxel_size)
         timings["voxels"] = time.perf_counter() - t1
     except DepthFrameError as exc:
         log.warning("%s: frame skipped (%s): %s", name or "depth frame", exc.reason, exc)
@@ -76,14 +98,68 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
 
 
 def depth_observations(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | str | os.PathLike, *,
-                       names: Iterable[str] | None = None, **options) -> Iterator[Observation]:
+                       names: Iterable[str] | None = None, ahead: int = AHEAD, **options) -> Iterator[Observation]:
     """Observations of depth images as they come (a live camera's, one at a time): :func:`depth_observation` of
-    each, with ``options``. ``names`` labels them in messages."""
+    each, with ``options``. ``names`` labels them in messages.
+
+    With ``ahead`` > 0, the images are read and made into observations in a thread of their own, at most
+    ``ahead`` frames ahead of the consumer: one frame's segmentation and voxels (OpenCV and the compiled kernels,
+    which release the interpreter's lock) run while the tracker fits the one before. An error there is raised
+    here, at the frame it came with. 0: all in the caller's thread."""
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
+    if isinstance(ahead, bool) or not isinstance(ahead, int) or ahead < 0:
+        raise ValueError(f"ahead must be a whole number of frames >= 0, got {ahead!r}")
     names = iter(names) if names is not None else None
-    for depth in depth_images:
-        yield depth_observation(depth, intrinsics, name=next(names, None) if names else None, **options)
+    made = (depth_observation(depth, intrinsics, name=next(names, None) if names else None, **options)
+            for depth in depth_images)
+    if ahead == 0:
+        yield from made
+        return
+    yield from _in_thread(made, ahead)
+
+_END = object()
+
+
+def _in_thread(items: Iterator, size: int) -> Iterator:
+    """The items of an iterator, produced in a thread of their own at most ``size`` ahead (a bounded queue); an
+    error there is raised here; closing this generator stops the thread. The standard library's threads and queue,
+    joined by hand: no library runs one generator ahead of another."""
+    stop = threading.Event()
+    box: queue.Queue = queue.Queue(maxsize=size)
+
+    def put(value) -> bool:
+        while not stop.is_set():
+            try:
+                box.put(value, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work():
+        try:
+            for item in items:
+                if not put(item):
+                    return
+        except BaseException as exc:  # handed to the consumer, raised there
+            put(exc)
+            return
+        put(_END)
+
+    worker = threading.Thread(target=work, name="depth-observations", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = box.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        worker.join(timeout=5.0)
 
 
 def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,

@@ -73,6 +73,8 @@ def _checked_depth(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
 
 def _metres(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     """Raw depth units (any part of a checked image) as float metres, 0 where there is no data."""
+    if depth.dtype.kind == "u" and intrinsics.depth_scale > 0:  # a sensor's image: every value finite, >= 0
+        return np.multiply(depth, intrinsics.depth_scale, dtype=np.float64)
     z = depth.astype(np.float64) * intrinsics.depth_scale
     z[~np.isfinite(z) | (z <= 0)] = 0.0
     return z

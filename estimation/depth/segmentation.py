@@ -254,7 +254,10 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     if forearm is None and fingers is not None and cut_forearm:
         # No forearm wide enough to see (it leaves the view or recedes along the ray): cut what lies beyond the
         # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
-        hand = _component_at(hand & ~((xyz - centre) @ -fingers > 1.25 * palm_radius), pv - r0, pu - c0)
+        vv, uu = np.nonzero(hand)
+        far = np.zeros(hand.shape, dtype=bool)
+        far[vv, uu] = (xyz[vv, uu] - centre) @ -fingers > 1.25 * palm_radius
+        hand = _component_at(hand & ~far, pv - r0, pu - c0)
     mask = np.zeros(z.shape, dtype=bool)
     mask[win] = hand
     return HandSegmentation(mask, blob, centre, palm_radius, forearm, z, fingers)
@@ -366,8 +369,14 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: 
     import cv2
 
     dist = cv2.distanceTransform(_closed(hand), cv2.DIST_L2, 5) * (z / f)
-    offset = xyz - centre
-    r = np.linalg.norm(offset, axis=-1)
+    # the offsets from the palm centre and their lengths only where they are looked at, the hand's and the blob's
+    # wide pixels (over the whole window they cost more than the rest of the cut)
+    wide = blob_dist > finger_halfwidth
+    vv, uu = np.nonzero(hand | wide)
+    offset = np.zeros(xyz.shape)
+    offset[vv, uu] = xyz[vv, uu] - centre
+    r = np.zeros(hand.shape)
+    r[vv, uu] = np.linalg.norm(offset[vv, uu], axis=-1)
     thick = hand & (dist > finger_halfwidth) & (r > 1.4 * palm_radius)
     if not thick.any():
         return hand, None
@@ -376,7 +385,6 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: 
     arm = labels == i
     if np.sum((z[arm] / f) ** 2) < 5e-4:  # under 5 cm^2: a thick thumb or noise, not a forearm
         return hand, None
-    wide = blob_dist > finger_halfwidth
     _, wide_labels = cv2.connectedComponents(wide.astype(np.uint8), connectivity=8)
     part = np.isin(wide_labels, np.unique(wide_labels[arm & wide]))
     part &= wide_labels > 0
@@ -386,7 +394,16 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: 
         return hand, None  # the digits side by side, not an arm
     direction = offset[arm].mean(axis=0)
     direction /= np.linalg.norm(direction)
-    return hand & (offset @ direction < palm_radius), direction
+    return hand & ~_beyond(hand, offset, direction, palm_radius), direction
+
+
+def _beyond(hand: np.ndarray, offset: np.ndarray, direction: np.ndarray, distance: float) -> np.ndarray:
+    """The hand's pixels whose offset (H, W, 3) reaches further than ``distance`` along ``direction``, found at the
+    hand's pixels only."""
+    vv, uu = np.nonzero(hand)
+    out = np.zeros(hand.shape, dtype=bool)
+    out[vv, uu] = offset[vv, uu] @ direction >= distance
+    return out
 
 
 def visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,

@@ -175,9 +175,13 @@ def segment_support(hand: HandModel, q, points, *, tolerance: float = SUPPORT_TO
         raise ValueError(f"points must be (N, 3) float metres, got shape {points.shape}")
     if not (math.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be positive finite metres, got {tolerance!r}")
+    from ._kernels import support_counts
+
     mu, R = hand.segment_frames(hand.validate(q))
-    segment, _, (*_, signed) = _match(points, *hand.placed_solids(mu, R))
-    return np.bincount(segment[signed < tolerance], minlength=len(hand.segment_names)).astype(int)
+    seg, radius, half, centre, axis = hand.placed_solids(mu, R)
+    # the match of :func:`nearest_surface` and its signed distance, counted in one compiled pass (:mod:`._kernels`)
+    return support_counts(np.ascontiguousarray(points), np.asarray(seg, dtype=np.int64), radius, half, centre, axis,
+                          float(tolerance), len(hand.segment_names)).astype(int)
 
 
 def unseen_segments(hand: HandModel, support) -> list[list[str]]:

@@ -16,7 +16,7 @@ from handkin.model import HandModel
 
 from .exceptions import DepthError
 from .intrinsics import Intrinsics
-from .segmentation import VIEW_POINTS, HandSegmentation, _closed, _segmentation_depth, visible_points
+from .segmentation import VIEW_POINTS, HandSegmentation, _bounds, _closed, _segmentation_depth, visible_points
 from .surface import nearest_surface
 
 __all__ = [
@@ -30,6 +30,10 @@ __all__ = [
 #: facing the camera and hurts a back facing it (where curled fingers are hidden), and a frame takes 1.6-1.9 times
 #: as long; :data:`SURFACE_REFINE` takes most of the gain.
 POINT_WEIGHT = 0.0
+#: Pixels around the hand's bounding box over which :class:`DepthView` keeps its maps (the distance transform
+#: of the hand's pixels, the observed depth): 4 cm at half a metre, more than a fit between frames moves a
+#: segment past the hand's edge.
+_VIEW_MARGIN = 48
 
 
 class DepthView:
@@ -103,6 +107,18 @@ class DepthView:
         self.intrinsics, self.sigma, self.margin, self.robust = intrinsics, float(sigma), float(margin), float(robust)
         self._set_points(points, point_weight)
         hand = _closed(mask).astype(bool)
+        # The maps are kept over the hand's window (its pixels' bounding box and :data:`_VIEW_MARGIN` around it),
+        # not the whole image: the distance transform and its derivatives over a 640 x 480 image cost about 10 ms
+        # a frame, over the hand's window 1-2. A point projecting outside the window is at least the margin from
+        # every hand pixel; its distance is the window's edge pixel's plus the way to it (the whole image's edge
+        # is treated the same way).
+        self._origin = (0, 0)
+        if hand.any():
+            top, left, bottom, right = _bounds(hand)
+            rows = slice(max(top - _VIEW_MARGIN, 0), min(bottom + 1 + _VIEW_MARGIN, hand.shape[0]))
+            cols = slice(max(left - _VIEW_MARGIN, 0), min(right + 1 + _VIEW_MARGIN, hand.shape[1]))
+            hand, depth = hand[rows, cols], depth[rows, cols]
+            self._origin = (rows.start, cols.start)
         self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
         self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
         # the central differences (Sobel / 8); the scale applied inside the filter, exact as a power of 2
@@ -176,6 +192,7 @@ class DepthView:
         uv = uv.reshape(-1, 2)
         duv_dP = jac[:, 3:6].reshape(-1, 2, 3)  # d pixel / d tvec = d pixel / d point (rvec = 0)
         h, w = self._dt.shape
+        uv = uv - np.array([self._origin[1], self._origin[0]], dtype=float)  # in the window's pixels
         iu = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(int)
         iv = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(int)
         outside = np.hypot(uv[:, 0] - iu, uv[:, 1] - iv) * ((uv[:, 0] < 0) | (uv[:, 0] > w - 1) |

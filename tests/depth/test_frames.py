@@ -183,3 +183,52 @@ def test_realsense_without_pyrealsense2_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails as if not installed
     with pytest.raises(ImportError, match=r"handkin\[realsense\]"):
         RealSenseSource().open()
+
+
+def test_observations_made_ahead_in_a_thread_are_those_made_in_line(rendered):
+    """The thread that makes observations ahead of the tracker gives the same ones, in order; an error there is
+    raised at the consumer, at its frame; closing the stream early stops the thread."""
+    import threading
+
+    from estimation.depth import depth_observations
+
+    folder, _ = rendered
+    depths = [read_depth_image(p) for p in list_depth_images(folder)]
+    inline = list(depth_observations(depths, INTR, ahead=0))
+    ahead = list(depth_observations(depths, INTR, ahead=2))
+    assert len(ahead) == len(inline) == len(depths)
+    for a, b in zip(ahead, inline, strict=True):
+        np.testing.assert_array_equal(a.image.points, b.image.points)
+        np.testing.assert_array_equal(a.data.mask, b.data.mask)
+
+    def broken():
+        yield depths[0]
+        yield np.zeros((10, 10), np.uint16)  # not the intrinsics' size
+
+    made = depth_observations(broken(), INTR, ahead=2)
+    assert next(made).image is not None
+    with pytest.raises(DepthError, match="intrinsics"):
+        next(made)
+    stream = depth_observations(iter(depths * 5), INTR, ahead=1)
+    next(stream)
+    stream.close()
+    assert not any(t.name == "depth-observations" and t.is_alive() for t in threading.enumerate())
+    with pytest.raises(ValueError, match="ahead"):
+        list(depth_observations(depths, INTR, ahead=-1))
+
+
+def test_the_fit_takes_an_even_stride_through_the_voxels(rendered):
+    """At most ``max_fit_voxels`` of the frame's voxels, every k-th of them; None keeps them all."""
+    from estimation.depth import depth_observation
+
+    folder, _ = rendered
+    depth = read_depth_image(list_depth_images(folder)[0])
+    whole = depth_observation(depth, INTR, max_fit_voxels=None).image
+    assert whole.n_points > 2000
+    cap = whole.n_points // 3
+    strided = depth_observation(depth, INTR, max_fit_voxels=cap).image
+    stride = -(-whole.n_points // cap)
+    np.testing.assert_array_equal(strided.points, whole.points[::stride])
+    assert strided.n_points <= cap and strided.voxel_size == whole.voxel_size
+    with pytest.raises(ValueError, match="max_fit_voxels"):
+        depth_observation(depth, INTR, max_fit_voxels=3)

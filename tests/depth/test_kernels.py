@@ -73,3 +73,24 @@ def test_disc_filter_is_opencvs_dilation_and_erosion_by_the_ellipse(radius):
     for image in (values, mask):
         np.testing.assert_array_equal(_disc_filter(image, radius, dilate=True), cv2.dilate(image, disc))
         np.testing.assert_array_equal(_disc_filter(image, radius, dilate=False), cv2.erode(image, disc))
+
+
+def test_support_counts_are_the_matched_points_near_their_surface(hand):
+    """Per segment, the points within the tolerance of the surface of the solid they match
+    (:func:`estimation.depth.surface._match`, the general match), the same counts, on points about a random pose
+    in pixel-like order (runs of neighbours) and shuffled."""
+    from estimation.depth import segment_support
+    from estimation.depth.surface import _match
+
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        q = hand.random_configuration(rng)
+        q[:3] = [0.0, 0.0, 0.5]
+        mu, R = hand.segment_frames(q)
+        points = mu[rng.integers(0, 16, 6000)] + rng.normal(scale=(0.01, 0.03)[trial % 2], size=(6000, 3))
+        if trial < 3:
+            points = points[np.lexsort((points[:, 0], np.round(points[:, 1], 2)))]
+        segment, _, (*_, signed) = _match(points, *hand.placed_solids(mu, R))
+        expected = np.bincount(segment[signed < 0.006], minlength=16)
+        assert expected.sum() > 500
+        np.testing.assert_array_equal(segment_support(hand, q, points, tolerance=0.006), expected)

@@ -197,3 +197,22 @@ def test_point_term_brings_a_rendered_fit_nearer_the_truth(hand):
         off[weight] = 1e3 * np.sqrt(np.mean(np.sum((fit.means - mu_true) ** 2, axis=1)))
     print(f"\nRMS segment distance to the truth: {off[0.0]:.2f} mm without the point term, {off[1.0]:.2f} with it")
     assert off[1.0] < off[0.0]
+
+
+def test_depth_view_keeps_its_maps_over_the_hands_window():
+    """The distance transform is kept over the hand's window only: points projecting into it have the whole
+    image's silhouette residual, points beyond it the window edge's distance plus the way there (an upper bound,
+    within a few percent of the true distance), and the whole image's edge behaves as before."""
+    import cv2
+
+    view, disc = _disc_view(robust=1e9)
+    full = cv2.distanceTransform((~disc).astype(np.uint8), cv2.DIST_L2, 5)
+    assert view._dt.shape[0] < INTR.height and view._dt.shape[1] < INTR.width
+    for u, v in ((320 + 80 + 20, 240), (320, 240 - 80 - 30), (320 + 60, 240 + 60)):  # inside the window
+        r, _ = view.residuals(_at_pixel(u, v, 0.5)[None], np.array([0.005]))
+        assert r[0, 1] == pytest.approx(full[v, u] * 0.5 / view._f / view.sigma, rel=1e-6)
+    for u, v in ((600, 240), (320, 20), (620, 460)):  # beyond the window, inside the image
+        r, G = view.residuals(_at_pixel(u, v, 0.5)[None], np.array([0.005]))
+        true = full[v, u] * 0.5 / view._f / view.sigma
+        assert true <= r[0, 1] * (1 + 1e-6) and r[0, 1] < 1.06 * true
+        assert np.all(np.isfinite(G))
