@@ -40,7 +40,7 @@ FINGERS = ("index", "middle", "ring", "little")
 
 def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_camera: bool, free_space: bool,
         noise: float, redetect: str = "always", model: HandModel | None = None,
-        point_weight: float | None = None, surface_refine: float | None = None) -> dict:
+        point_weight: float | None = None, surface_refine: float | None = None, ahead: int | None = None) -> dict:
     """One row: ``hand`` is rendered, ``model`` (default the same hand) tracks it."""
     model = model or hand
     qs = make_sequence(name, hand)[::step]
@@ -59,6 +59,8 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
         extra = {} if point_weight is None else {"point_weight": point_weight}
         if surface_refine is not None:
             extra["surface_refine"] = surface_refine
+        if ahead is not None:
+            extra["ahead"] = ahead
         t0 = time.perf_counter()
         frames, done = [], []  # done: when each frame was yielded
         with warnings.catch_warnings():
@@ -117,6 +119,9 @@ def main() -> None:
     parser.add_argument("--surface-refine", type=float,
                         help="weight of that term in the last fit of palm-facing frames "
                              "(default: track_depth_sequence's)")
+    parser.add_argument("--ahead", type=int,
+                        help="frames made into observations ahead of the fit in a thread (0: none; default: "
+                             "depth_observations')")
     args = parser.parse_args()
     hand = HandModel.adult(scale=args.hand_scale)
     model = hand if args.model_scale is None else HandModel.adult(scale=args.model_scale)
@@ -129,7 +134,7 @@ def main() -> None:
             for free_space, redetect, weight in ((v == "on", policy, w) for v in args.views for policy in args.redetect
                                                  for w in (args.point_weight if v == "on" else [None])):
                 r = run(hand, name, args.step, args.roll_step, palm, free_space, args.noise, redetect, model, weight,
-                        args.surface_refine)
+                        args.surface_refine, args.ahead)
                 shown = "-" if not free_space else ("dflt" if weight is None else f"{weight:g}")
                 print(f"{name:10s} {'palm' if palm else 'back':6s} {'on' if free_space else 'off':5s} {redetect:10s} "
                       f"{shown:>6s} "
