@@ -464,7 +464,7 @@ class ECM:
                     break
         n_iter = max(len(trace) - 1, 0) if not (converged and pose_tol) else len(trace)
         if self.method == "paper" and "projection-failed" not in flags and "nan-likelihood" not in flags:
-            q = self.hand.from_maximal(x)
+            q = self.hand.clip_to_limits(self.hand.from_maximal(x))  # a pose of the hand it is given
         if not converged:
             flags.add("not-converged")
             if not flags & {"projection-failed", "nan-likelihood"}:
@@ -530,7 +530,10 @@ class ECM:
         timings["projection"] += time.perf_counter() - t2
         if not result.success or not np.all(np.isfinite(result.x)):
             return x, False
-        return self.hand.to_maximal(result.q), True
+        # The iterate is the projected pose as the constraints give it, limits aside (as in the paper): clipping
+        # every iterate into the joint limits holds a finger that passes a limit on its way to the data there, and
+        # loses frames (2.5 mm fold-turn: 0 lost unclipped, 17 clipped). The fit's result is clipped, below.
+        return self.hand.to_maximal(self.hand.from_maximal(result.x)), True
 
     # ------------------------------------------------------------------ the joint-space M-step
 
