@@ -358,7 +358,7 @@ class Tracker:
         Parameters
         ----------
         frames : iterable of VoxelImage or Observation
-        q0 : (nq,) pose for the first frame with a hand, or "auto"
+        q0 : (nq,) pose for the first frame with a hand (clipped into the hand's joint limits), or "auto"
         progress : callable, optional, called with the frame index after each frame is fitted
 
         Returns
@@ -399,7 +399,9 @@ class Tracker:
                 record = self._no_hand(k, history[-1] if history else None, scale)
                 record["flags"] |= set(obs.flags)
             elif not history:  # the first frame with a hand
-                start = None if isinstance(q0, str) and q0 == "auto" else self.hand.validate(q0)
+                # A start pose outside the hand's limits (the adult's pose given to a hand of narrowed limits) is
+                # clipped into them: every pose the tracker returns, a kept one included, is one of its hand.
+                start = None if isinstance(q0, str) and q0 == "auto" else self.hand.clip_to_limits(q0)
                 record = self._frame(k, obs, start, None, scale, estimate=estimating, detect=True)
                 for r, _ in held:  # frames before it without a hand take its pose
                     r.update(q=record["q"], scale=record["scale"])

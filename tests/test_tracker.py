@@ -85,6 +85,27 @@ def test_failed_frame_keeps_the_previous_pose(hand, wave, monkeypatch):
     assert np.all(np.isfinite(track.q))
 
 
+def test_a_start_outside_the_hands_limits_is_clipped_into_them(hand, wave, monkeypatch):
+    """A hand of narrowed limits given a start pose beyond them (the adult's first true pose) whose first fit
+    fails keeps a pose of its own hand, not the start as given."""
+    qs, images = wave
+    narrow = hand.with_limits({"index_mcp_flexion": (-0.05, 0.05)})
+    q0 = qs[0].copy()
+    q0[narrow.joint_index("index_mcp_flexion")] = 0.6
+    tracker = Tracker(narrow, size="fixed")
+    real_fit = tracker.ecm.fit
+
+    def failing(image, q_start, **kw):
+        res = real_fit(image, q_start, **kw)
+        return FitResult(res.q * np.nan, res.means, res.covariances, res.weights, np.array([np.nan]), 0, False,
+                         np.nan, {"nan-likelihood"}, res.timings)
+
+    monkeypatch.setattr(tracker.ecm, "fit", failing)
+    track = tracker.track(images[:2], q0)
+    assert all(narrow.within_limits(q) for q in track.q)
+    assert track.q[0][narrow.joint_index("index_mcp_flexion")] == pytest.approx(0.05)
+
+
 def test_constant_velocity_prediction_tracks(hand, wave):
     qs, images = wave
     track = Tracker(hand, predict="constant-velocity").track(images, qs[0])
