@@ -53,9 +53,9 @@ UNCONSTRAINED_RATIO = 0.5
 #: Standard deviation (radians) of the weak prior holding each joint angle near its start.
 JOINT_PRIOR = 0.5
 #: Spread (radians) of the anatomical coupling prior ``DIP = DIP_RATIO * PIP`` on the four fingers (Rijpkema and
-#: Girard 1991, as :class:`estimation.ecm.ECM` ``dip_coupling``): loose, a quarter of a radian, so that it does not
-#: hold a bent DIP, but enough that a distal segment the data show poorly (a few voxels) does not fold into its
-#: middle one while that one grows over the whole finger, a solution whose cost is as low as the true one's.
+#: Girard 1991, as :class:`estimation.ecm.ECM` ``dip_coupling``): a tenth of a radian, so that a distal segment the
+#: data show poorly (a few voxels) does not fold into its middle one while that one grows over the whole finger (at
+#: a quarter of a radian it still did, on rendered hands at 6 and 2.5 mm).
 DIP_COUPLING = 0.1
 DIP_RATIO = 2.0 / 3.0
 #: The Huber loss is quadratic up to this many noise units.
