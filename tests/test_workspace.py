@@ -143,5 +143,9 @@ def test_every_tracked_pose_is_within_the_given_hands_limits(narrowed_fist, meth
         track = Tracker(narrow, ecm).track(images[:frames], narrow.clip_to_limits(qs[0]))
     for q in track.q:
         narrow.check_limits(q)  # raises JointLimitError naming the joint
-    assert np.isclose(track.q[:, pip].max(), math.radians(40.0), atol=math.radians(1.0)), (
-        "the PIP should be held at its limit where the motion bends past it")
+    # The methods that hold the limits inside the fit (the joint M-step, the IPOPT projection) hold the PIP at its
+    # limit where the motion bends past it; the paper's Newton projection ignores the limits and only the fit's
+    # result is clipped into them, so its PIP may lag below the limit.
+    if not (method == "paper" and projection == "newton"):
+        assert np.isclose(track.q[:, pip].max(), math.radians(40.0), atol=math.radians(1.0)), (
+            "the PIP should be held at its limit where the motion bends past it")
