@@ -427,14 +427,8 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     offsets = [np.broadcast_to(np.asarray(o, float), (len(p),)) for o, p in zip(offsets, points, strict=True)]
     surface = _surface_model(params.base.side)
     theta = np.array(params.prior if theta0 is None else theta0, dtype=float)
-    hand0 = HandModel.from_dimensions(params.dimensions(theta))
-    X = np.empty((F, 27))
-    R0s = np.empty((F, 3, 3))
-    for f in range(F):
-        X[f], R0s[f] = surface.pose_of(hand0, q0[f])
-    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy())
-    lo = np.array([hand0.joint_lower[hand0.joint_names.index(n)] for n in surface.joint_names])
-    hi = np.array([hand0.joint_upper[hand0.joint_names.index(n)] for n in surface.joint_names])
+    problem, X, R0s, lo, hi = _problem(surface, HandModel.from_dimensions(params.dimensions(theta)), q0, points,
+                                       noise, offsets, params)
 
     free = np.ones(len(params), dtype=bool)
     for name in hold:
@@ -473,6 +467,21 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     log.info("calibrated %d parameters on %d frames in %d iterations, %.2f s: RMS %.2f -> %.2f mm",
              int(free.sum()), F, iterations, seconds, start_rms * 1e3, rms * 1e3)
     return CalibrationResult(dims, estimates, q, rms, iterations, seconds, start_rms)
+
+
+def _problem(surface, hand: HandModel, q0, points, noise, offsets, params: Parameters):
+    """The least-squares problem of the frames' points about ``hand`` posed at ``q0`` (F, nq): the problem, each
+    frame's surface pose X (F, 27) and palm rotation (F, 3, 3), and the joints' lower and upper limits in the
+    surface model's joint order."""
+    F = len(points)
+    X = np.empty((F, 27))
+    R0s = np.empty((F, 3, 3))
+    for f in range(F):
+        X[f], R0s[f] = surface.pose_of(hand, q0[f])
+    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy())
+    lo = np.array([hand.joint_lower[hand.joint_names.index(n)] for n in surface.joint_names])
+    hi = np.array([hand.joint_upper[hand.joint_names.index(n)] for n in surface.joint_names])
+    return problem, X, R0s, lo, hi
 
 
 def _coarse_basis(params: Parameters, theta: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -574,14 +583,7 @@ def fit_size(points: list[np.ndarray], q0: np.ndarray, dims: HandDimensions, *, 
     params = Parameters.about(dims, length_prior=10.0, radius_prior=10.0)
     params = Parameters(params.names, params.prior, params.sigma, 0.5 * params.prior, 2.0 * params.prior, dims)
     surface = _surface_model(dims.side)
-    hand = HandModel.from_dimensions(dims)
-    X = np.empty((F, 27))
-    R0s = np.empty((F, 3, 3))
-    for f in range(F):
-        X[f], R0s[f] = surface.pose_of(hand, q0[f])
-    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy())
-    lo = np.array([hand.joint_lower[hand.joint_names.index(n)] for n in surface.joint_names])
-    hi = np.array([hand.joint_upper[hand.joint_names.index(n)] for n in surface.joint_names])
+    problem, X, R0s, lo, hi = _problem(surface, HandModel.from_dimensions(dims), q0, points, noise, offsets, params)
     theta = np.array(params.prior)
     with single_thread_blas():
         cost, _ = problem.cost(theta, X, R0s)
