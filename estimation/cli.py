@@ -537,7 +537,6 @@ def _unseen_by_segment(hand, track) -> dict[str, list[int]]:
 
 
 def cmd_track(args) -> int:
-    from handkin.io import open_sequence
 
     from .metrics import evaluate_tracks, format_table1
 
@@ -567,13 +566,7 @@ def cmd_track(args) -> int:
     if not (Path(args.dir) / "meta.json").is_file() and is_rig_folder(args.dir):
         raise UsageError(f"{args.dir} is a recorded rig folder: give --calibration CALIBRATION (a folder of "
                          "<camera>/config.xml, or a rig JSON file) to track it")
-    if not (Path(args.dir) / "meta.json").is_file() and any(Path(args.dir).glob("*.png")):
-        raise UsageError(f"{args.dir} holds PNG images, not a voxel sequence: give --intrinsics FILE to track "
-                         "depth images")
-    try:
-        sequence = open_sequence(args.dir)
-    except (ValueError, OSError) as exc:
-        raise UsageError(str(exc)) from exc
+    sequence = _voxel_sequence(args.dir, "track")
     outputs = {"--out": args.out, "--csv": args.csv}
     if args.csv is not None:  # the URDF of the tracked hand goes beside the CSV
         outputs["--csv's URDF"] = args.csv.with_suffix(".urdf")
@@ -836,6 +829,20 @@ def cmd_demo(args) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- parser
+
+
+def _voxel_sequence(folder: Path, verb: str):
+    """The voxel sequence folder ``folder`` opened (:func:`handkin.io.open_sequence`); a folder of PNG images, or
+    one that is not a sequence, is a usage error that says so (``verb``: what the command does with it)."""
+    from handkin.io import open_sequence
+
+    if not (Path(folder) / "meta.json").is_file() and any(Path(folder).glob("*.png")):
+        raise UsageError(f"{folder} holds PNG images, not a voxel sequence: give --intrinsics FILE to {verb} "
+                         "depth images")
+    try:
+        return open_sequence(folder)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -46,7 +46,7 @@ def cmd_calibrate(args) -> int:
     from handkin.urdf import build_description, write_urdf
 
     from ..calibration import calibrate_depth, calibrate_voxels
-    from ..cli import UsageError, _box, _check_outputs, _depth_inputs, _file_inputs, _sequence_inputs
+    from ..cli import UsageError, _box, _check_outputs, _depth_inputs, _file_inputs, _sequence_inputs, _voxel_sequence
 
     if not args.dir.is_dir():
         raise UsageError(f"{args.dir}: no such folder")
@@ -66,16 +66,8 @@ def cmd_calibrate(args) -> int:
         result = calibrate_depth(observations, intrinsics, side=args.side)
         what = f"{len(observations)} depth frames"
     else:
-        from handkin.io import open_sequence
-
         _box(args)  # --box without --intrinsics is a usage error
-        if not (args.dir / "meta.json").is_file() and any(args.dir.glob("*.png")):
-            raise UsageError(f"{args.dir} holds PNG images, not a voxel sequence: give --intrinsics FILE to "
-                             "calibrate from depth images")
-        try:
-            sequence = open_sequence(args.dir)
-        except (ValueError, OSError) as exc:
-            raise UsageError(str(exc)) from exc
+        sequence = _voxel_sequence(args.dir, "calibrate from")
         _check_outputs({"--out": args.out}, {**_file_inputs(args), **_sequence_inputs(sequence)})
         keep = _pick(len(sequence), args.frames)
         images = [sequence[k] for k in keep]
