@@ -24,6 +24,22 @@ import numpy as np
 __all__ = ["gain_window", "horprasert_foreground", "horprasert_foreground_at"]
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness):  # pragma: no cover - compiled
+    """Horprasert's foreground test of pixel (y, x) (see :func:`horprasert_foreground`)."""
+    t = table[y, x]
+    i0 = np.float32(frame[y, x, 0])
+    i1 = np.float32(frame[y, x, 1])
+    i2 = np.float32(frame[y, x, 2])
+    alpha = (i0 * t[0] + i1 * t[1] + i2 * t[2]) * t[9]
+    r0 = (i0 - alpha * t[3]) * t[6]
+    r1 = (i1 - alpha * t[4]) * t[7]
+    r2 = (i2 - alpha * t[5]) * t[8]
+    cd_hat = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) * t[11]
+    alpha_hat = (alpha - np.float32(1.0)) * t[10]
+    return cd_hat > tau_cd32 or alpha_hat < tau_lo or alpha < min_brightness
+
+
 @numba.njit(cache=True, nogil=True)
 def horprasert_foreground(frame, table, tau_cd, tau_lo, min_brightness, out):  # pragma: no cover - compiled
     """Horprasert's foreground test of every pixel.
@@ -42,17 +58,7 @@ def horprasert_foreground(frame, table, tau_cd, tau_lo, min_brightness, out):  #
     tau_cd32 = np.float32(tau_cd)
     for y in range(h):
         for x in range(w):
-            t = table[y, x]
-            i0 = np.float32(frame[y, x, 0])
-            i1 = np.float32(frame[y, x, 1])
-            i2 = np.float32(frame[y, x, 2])
-            alpha = (i0 * t[0] + i1 * t[1] + i2 * t[2]) * t[9]
-            r0 = (i0 - alpha * t[3]) * t[6]
-            r1 = (i1 - alpha * t[4]) * t[7]
-            r2 = (i2 - alpha * t[5]) * t[8]
-            cd_hat = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) * t[11]
-            alpha_hat = (alpha - np.float32(1.0)) * t[10]
-            out[y, x] = cd_hat > tau_cd32 or alpha_hat < tau_lo or alpha < min_brightness
+            out[y, x] = _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -65,17 +71,7 @@ def horprasert_foreground_at(frame, table, tau_cd, tau_lo, min_brightness, where
             if not where[y, x]:
                 out[y, x] = False
                 continue
-            t = table[y, x]
-            i0 = np.float32(frame[y, x, 0])
-            i1 = np.float32(frame[y, x, 1])
-            i2 = np.float32(frame[y, x, 2])
-            alpha = (i0 * t[0] + i1 * t[1] + i2 * t[2]) * t[9]
-            r0 = (i0 - alpha * t[3]) * t[6]
-            r1 = (i1 - alpha * t[4]) * t[7]
-            r2 = (i2 - alpha * t[5]) * t[8]
-            cd_hat = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) * t[11]
-            alpha_hat = (alpha - np.float32(1.0)) * t[10]
-            out[y, x] = cd_hat > tau_cd32 or alpha_hat < tau_lo or alpha < min_brightness
+            out[y, x] = _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness)
 
 
 @numba.njit(cache=True, nogil=True)
