@@ -97,6 +97,21 @@ def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - c
     return keys
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _solid_key(d0, d1, d2, axis, radius, half, s):  # pragma: no cover - compiled
+    """The key of :func:`nearest_solid` of the difference ``d`` from cylinder ``s``'s centre, with its ``dr`` and
+    ``dt``."""
+    t = d0 * axis[s, 0] + d1 * axis[s, 1] + d2 * axis[s, 2]
+    r0 = d0 - t * axis[s, 0]
+    r1 = d1 - t * axis[s, 1]
+    r2 = d2 - t * axis[s, 2]
+    dr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - radius[s]
+    dt = abs(t) - half[s]
+    if dr <= 0.0 and dt <= 0.0:
+        return max(dr, dt), dr, dt
+    return max(dr, 0.0) ** 2 + max(dt, 0.0) ** 2, dr, dt
+
+
 @numba.njit(cache=True, nogil=True)
 def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - compiled
     """Per point, the cylinder it is deepest in, or else the nearest one (the first of equals).
@@ -122,19 +137,8 @@ def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - com
         best = np.inf
         j = 0
         for s in range(len(radius)):
-            d0 = points[n, 0] - centre[s, 0]
-            d1 = points[n, 1] - centre[s, 1]
-            d2 = points[n, 2] - centre[s, 2]
-            t = d0 * axis[s, 0] + d1 * axis[s, 1] + d2 * axis[s, 2]
-            r0 = d0 - t * axis[s, 0]
-            r1 = d1 - t * axis[s, 1]
-            r2 = d2 - t * axis[s, 2]
-            dr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - radius[s]
-            dt = abs(t) - half[s]
-            if dr <= 0.0 and dt <= 0.0:
-                key = max(dr, dt)
-            else:
-                key = max(dr, 0.0) ** 2 + max(dt, 0.0) ** 2
+            key, _, _ = _solid_key(points[n, 0] - centre[s, 0], points[n, 1] - centre[s, 1],
+                                   points[n, 2] - centre[s, 2], axis, radius, half, s)
             if key < best:
                 best = key
                 j = s
@@ -185,16 +189,7 @@ def support_counts(points, segment, radius, half, centre, axis, tolerance, n_seg
                 gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - reach[s]
                 if gap > 0.0 and gap * gap > best * (1.0 + 1e-9) + 1e-30:
                     continue
-            t = d0 * axis[s, 0] + d1 * axis[s, 1] + d2 * axis[s, 2]
-            r0 = d0 - t * axis[s, 0]
-            r1 = d1 - t * axis[s, 1]
-            r2 = d2 - t * axis[s, 2]
-            dr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - radius[s]
-            dt = abs(t) - half[s]
-            if dr <= 0.0 and dt <= 0.0:
-                key = max(dr, dt)
-            else:
-                key = max(dr, 0.0) ** 2 + max(dt, 0.0) ** 2
+            key, dr, dt = _solid_key(d0, d1, d2, axis, radius, half, s)
             if key < best or (key == best and s < j):
                 best = key
                 j = s
