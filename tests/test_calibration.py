@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from depth._sr305 import OPEN, needs_sr305
 
 from estimation.calibration import (
     PARAMETER_NAMES,
@@ -137,14 +138,12 @@ def test_an_unseen_finger_is_unconstrained():
     assert result.estimate("middle_proximal").constrained
 
 
-@pytest.mark.skipif(not __import__("pathlib").Path(__file__).parents[1].parent.joinpath(
-    "shared", "data", "sr305_hand_depth").is_dir(), reason="SR305 depth frames not found at ../shared/data")
+@needs_sr305
 def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
     """handpose calibrate on the real open palm writes a URDF whose tracks cover the hand's pixels better (median
     IoU) than the adult hand's, and whose four fingertips reach less far past the hand's pixels (the mean distance,
     pixels, from each fingertip's image to the nearest hand pixel)."""
     import cv2
-    from depth._sr305 import OPEN  # noqa: PLC0415
 
     from estimation.cli import main
     from estimation.depth import (
