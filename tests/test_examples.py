@@ -30,10 +30,11 @@ def _env() -> dict:
 
 
 @pytest.mark.parametrize("script", EXAMPLES, ids=[p.name for p in EXAMPLES])
-def test_example_runs(script: Path):
+def test_example_runs(script: Path, tmp_path):
+    # In a folder of its own: what an example writes by default (a figure under results/) stays out of the tree.
     try:
-        result = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=_env(), capture_output=True, text=True,
-                                timeout=TIMEOUT, check=False)
+        result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=_env(), capture_output=True,
+                                text=True, timeout=TIMEOUT, check=False)
     except subprocess.TimeoutExpired:
         pytest.fail(f"{script.name} did not finish within {TIMEOUT:.0f} s")
     assert result.returncode == 0, (
