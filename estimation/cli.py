@@ -374,12 +374,31 @@ def _urdf_hand(args):
     problems as one line."""
     from handkin import HandModel, URDFError
 
-    if args.side is not None or args.scale is not None:
+    if getattr(args, "side", None) is not None or getattr(args, "scale", None) is not None:
         raise UsageError("--urdf gives the hand: leave out --side and --scale")
     try:
         return HandModel(args.urdf)
     except URDFError as exc:
         raise UsageError(f"--urdf: {exc}") from None
+
+
+def _track_hand(args, track):
+    """The hand the poses of ``track`` (read from ``args.poses``) were made with: the ``--urdf`` one, checked against
+    the file, or the one read back from the file (checked against ``--side`` / ``--scale`` where the command has
+    them); a mismatch is one line naming the pose file."""
+    from handkin import ConfigurationError, HandMismatchError, HandModel
+
+    try:
+        if args.urdf is not None:
+            hand = _urdf_hand(args)
+            hand.check_track(track)
+            return hand
+        return HandModel.for_track(track, side=getattr(args, "side", None), scale=getattr(args, "scale", None))
+    except HandMismatchError as exc:
+        hint = "" if args.urdf is not None else " (a hand of your own: give its --urdf)"
+        raise UsageError(f"{args.poses}: {exc}{hint}") from None
+    except ConfigurationError as exc:
+        raise UsageError(f"{args.poses}: not a pose file of this hand: {exc}") from None
 
 
 def _hand(args):
@@ -737,7 +756,6 @@ def _bench_own_limits(args, own, published, options: dict, t0: float) -> int:
 
 
 def cmd_plot(args) -> int:
-    from handkin import ConfigurationError, HandMismatchError, HandModel
     from handkin.io import load_poses, open_sequence
 
     from .figures import CAMERA_VIEW, make_report_figures
@@ -750,18 +768,7 @@ def cmd_plot(args) -> int:
                if p is not None}
     _check_output_folder("--out", args.out, folders)
     track = load_poses(args.poses)
-    try:  # the hand the poses were made with: read back from the file (checked against --side / --scale if
-        # given), or the --urdf one, checked against the file
-        if args.urdf is not None:
-            hand = _urdf_hand(args)
-            hand.check_track(track)
-        else:
-            hand = HandModel.for_track(track, side=args.side, scale=args.scale)
-    except HandMismatchError as exc:
-        hint = "" if args.urdf is not None else " (a hand of your own: give its --urdf)"
-        raise UsageError(f"{args.poses}: {exc}{hint}") from None
-    except ConfigurationError as exc:
-        raise UsageError(f"{args.poses}: not a pose file of this hand: {exc}") from None
+    hand = _track_hand(args, track)
     truth = load_poses(args.truth) if args.truth else None
     if truth is not None and truth.frames != track.frames:
         raise UsageError(f"{args.truth} has {truth.frames} frames but {args.poses} has {track.frames}")

@@ -60,9 +60,8 @@ def cmd_calibrate(args) -> int:
         box = _box(args)
         _check_outputs({"--out": args.out}, {**_depth_inputs(args.dir), **_file_inputs(args)})
         intrinsics = load_intrinsics(args.intrinsics)
-        names = list_depth_images(args.dir)
-        observations = list(folder_observations(args.dir, intrinsics, box=box))
-        observations = [observations[k] for k in _pick(len(names), args.frames)]
+        keep = _pick(len(list_depth_images(args.dir)), args.frames)
+        observations = list(folder_observations(args.dir, intrinsics, indices=keep, box=box))
         result = calibrate_depth(observations, intrinsics, side=args.side)
         what = f"{len(observations)} depth frames"
     else:

@@ -36,9 +36,8 @@ def register(sub, common) -> None:
 
 
 def cmd_retarget(args) -> int:
-    from estimation.cli import UsageError, _check_outputs, _resolved
+    from estimation.cli import UsageError, _check_outputs, _resolved, _track_hand
     from estimation.retarget import Retargeter, figures, human_keypoints, load_robot, save_robot_csv
-    from handkin import HandMismatchError, HandModel, URDFError
     from handkin.io import load_poses
 
     inputs = {_resolved(p): f"the {label} file" for p, label in ((args.poses, "pose"), (args.mapping, "--mapping"),
@@ -49,14 +48,7 @@ def cmd_retarget(args) -> int:
     if args.smoothness is not None and not args.smoothness >= 0:
         raise UsageError(f"--smoothness must be a number >= 0, got {args.smoothness}")
     track = load_poses(args.poses)
-    try:
-        if args.urdf is not None:
-            hand = HandModel(args.urdf)
-            hand.check_track(track)
-        else:
-            hand = HandModel.for_track(track)
-    except (URDFError, HandMismatchError) as exc:
-        raise UsageError(f"{args.poses}: {exc}") from None
+    hand = _track_hand(args, track)
     robot = load_robot(args.robot, args.mapping)
     options = {} if args.smoothness is None else {"smoothness": args.smoothness}
     retargeter = Retargeter(robot, jit=args.jit, **options)

@@ -162,10 +162,11 @@ def _in_thread(items: Iterator, size: int) -> Iterator:
         worker.join(timeout=5.0)
 
 
-def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,
-                        **options) -> Iterator[Observation]:
+def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
+                        indices: Iterable[int] | None = None, **options) -> Iterator[Observation]:
     """Observations of a folder of depth images (:func:`~estimation.depth.list_depth_images`, numeric order),
-    each file read when it is reached.
+    each file read when it is reached; with ``indices``, only the images at those places of that order (the
+    others are not read).
 
     Raises
     ------
@@ -174,5 +175,7 @@ def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str 
         intrinsics (when it is reached).
     """
     paths = list_depth_images(folder)
+    if indices is not None:
+        paths = [paths[k] for k in indices]
     return depth_observations((read_depth_image(p) for p in paths), intrinsics, names=(str(p) for p in paths),
                               **options)

@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from .exceptions import MappingError, MissingExtraError, RobotModelError, UnknownRobotError
+from .kinematics import joint_axes
 from .mapping import DIGITS, HandMapping, load_mapping
 
 __all__ = ["ROBOTS", "RobotHand", "builtin_mapping", "gymnasium_assets", "load_robot", "robot_path"]
@@ -97,8 +98,10 @@ def builtin_mapping(name: str) -> HandMapping:
 def _mjcf_subtree(path: Path, palm: str, root: str | None) -> tuple[str, str]:
     """The robot's body subtree of an MJCF scene as a stand-alone MJCF document without geoms, and the name of
     its root body."""
-    import mujoco
-
+    try:
+        import mujoco
+    except ImportError:
+        raise MissingExtraError("reading an MJCF robot needs mujoco: pip install handkin[robots]") from None
     try:
         compiled = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as exc:  # MuJoCo's compiler reports a bad file as ValueError
@@ -267,10 +270,10 @@ def load_robot(robot: str | os.PathLike, mapping: str | os.PathLike | HandMappin
     else:
         raise MappingError(f"robot {path}: give its mapping file (which link is the palm and which each fingertip)")
     model = _read_model(path, chosen)
-    for i in range(1, model.njoints):
-        if model.joints[i].nq != 1:
-            raise RobotModelError(f"{path}: joint {model.names[i]!r} has {model.joints[i].nq} coordinates; only "
-                                  "revolute and prismatic joints are supported")
+    try:
+        joint_axes(model)  # every joint revolute or prismatic, of one coordinate
+    except RobotModelError as exc:
+        raise RobotModelError(f"{path}: {exc}") from None
     names = set(model.names[1:])
     for joint in [*chosen.fixed, *chosen.coupled, *(d for d, _ in chosen.coupled.values())]:
         if joint not in names:
