@@ -607,9 +607,7 @@ class HandModel:
     def _tip_offsets(self) -> list[tuple[int, np.ndarray]]:
         """(segment index, tip point in the component frame) of each fingertip."""
         out = []
-        for seg in _FINGERTIP_SEGMENTS:
-            c = self.description.link(seg).collisions[0]
-            tip_link = c.origin.xyz + c.origin.rotation[:, 2] * c.length / 2
+        for seg, tip_link in self.fingertip_links:
             p, R = self._component_offsets[self.segment_index(seg)]
             out.append((self.segment_index(seg), R.T @ (tip_link - p)))
         return out

@@ -96,6 +96,16 @@ def _occupied_volume(points: np.ndarray, voxel_size: float) -> float:
     return float(len(np.unique(codes))) * voxel_size**3
 
 
+def _same_kinematics(a, b) -> bool:
+    """Whether hands ``a`` and ``b`` place their fingertips alike: the same joints at the same placements and the
+    same fingertip points (their limits aside)."""
+    return (a.model.names.tolist() == b.model.names.tolist()
+            and all(np.allclose(x.homogeneous, y.homogeneous, rtol=0, atol=1e-12)
+                    for x, y in zip(a.model.jointPlacements, b.model.jointPlacements, strict=True))
+            and all(np.allclose(s, t, rtol=0, atol=1e-12)
+                    for (_, s), (_, t) in zip(a.fingertip_links, b.fingertip_links, strict=True)))
+
+
 def reachable_workspace(hand: HandModel, digit: str, *, samples: int = 100_000, voxel_size: float = 0.004,
                         repeats: int = 5, seed: int = 0, limits=None, degrees: bool = False,
                         kinematics: BatchKinematics | None = None) -> Workspace:
@@ -116,7 +126,7 @@ def reachable_workspace(hand: HandModel, digit: str, *, samples: int = 100_000, 
     limits : JointLimits or mapping, optional
         Limits to apply first (:meth:`HandModel.with_limits`, ``degrees`` as there).
     kinematics : BatchKinematics, optional
-        Reuse one built for ``hand`` (it is rebuilt for other ``limits``; limits do not change it).
+        Reuse one built for ``hand`` (also with other ``limits``: limits do not change the kinematics).
 
     Returns
     -------
@@ -132,7 +142,10 @@ def reachable_workspace(hand: HandModel, digit: str, *, samples: int = 100_000, 
     samples, repeats = int(samples), int(repeats)
     if limits is not None:
         hand = hand.with_limits(limits, degrees=degrees)
-    fk = kinematics if kinematics is not None and kinematics.hand.model.nq == hand.nq else BatchKinematics(hand)
+    if kinematics is not None and not _same_kinematics(kinematics.hand, hand):
+        raise ValueError("kinematics must be a BatchKinematics of this hand (its joints and fingertips; the limits "
+                         "may differ): leave it out to build one")
+    fk = kinematics if kinematics is not None else BatchKinematics(hand)
     idx = np.array([hand.joint_index(j) for j in joints])
     k = np.array([hand.joint_names.index(j) for j in joints])
     lo, hi = hand.joint_lower[k], hand.joint_upper[k]

@@ -122,6 +122,18 @@ def test_narrower_limits_shrink_the_workspace_beyond_its_sampling_error(hand):
         reachable_workspace(hand, "index", samples=2)
 
 
+def test_a_kinematics_of_another_hand_is_refused(hand):
+    """The kinematics of a hand of other limits serves (limits do not move the fingertips); that of a hand of another
+    size would place them wrong, and is refused."""
+    kinematics = BatchKinematics(hand)
+    stiff = hand.with_limits({"index_pip_flexion": (-10, 30)}, degrees=True)
+    reused = reachable_workspace(stiff, "index", samples=2000, repeats=1, kinematics=kinematics)
+    built = reachable_workspace(stiff, "index", samples=2000, repeats=1)
+    np.testing.assert_array_equal(reused.points, built.points)
+    with pytest.raises(ValueError, match="BatchKinematics of this hand"):
+        reachable_workspace(handkin.HandModel.adult(scale=0.9), "index", samples=2000, kinematics=kinematics)
+
+
 @pytest.fixture(scope="module")
 def narrowed_fist():
     """The fist-pinch motion of the default hand (PIP to 100 deg) against a hand whose PIPs stop at 40 deg."""
