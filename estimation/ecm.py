@@ -530,10 +530,11 @@ class ECM:
         timings["projection"] += time.perf_counter() - t2
         if not result.success or not np.all(np.isfinite(result.x)):
             return x, False
-        # The iterate is the projected pose as the constraints give it, limits aside (as in the paper): clipping
-        # every iterate into the joint limits holds a finger that passes a limit on its way to the data there, and
-        # loses frames (2.5 mm fold-turn: 0 lost unclipped, 17 clipped). The fit's result is clipped, below.
-        return self.hand.to_maximal(self.hand.from_maximal(result.x)), True
+        # Newton's iterate is the projected pose as the constraints give it, limits aside (as in the paper):
+        # clipping every iterate into the joint limits holds a finger that passes a limit on its way to the data
+        # there, and loses frames (2.5 mm fold-turn: 0 lost unclipped, 17 clipped). The fit's result is clipped,
+        # below; IPOPT's iterates are within the limits already.
+        return self.hand.to_maximal(result.q), True
 
     # ------------------------------------------------------------------ the joint-space M-step
 

@@ -8,9 +8,8 @@ Two projections of maximal coordinates ``x`` (16 x (mu, theta), see :meth:`HandM
   below 1e-3 of the largest: the Euler chart of eq. 1 is singular at theta_y = +-90 degrees, which the bent
   fingers of the paper's sequences pass through, and a plain inverse there sends Newton far away. Units:
   positions in millimetres and angles in radians, so the paper's stopping rule "step norm < 1" means a step
-  below about a millimetre; at most 10 iterations. The paper does not enforce the joint limits; here the
-  projected pose's joint angles are clipped into the URDF's limits, so that the pose is one of the hand it is
-  given (a hand of narrowed limits included).
+  below about a millimetre; at most 10 iterations. The joint limits are not enforced (the paper does not);
+  :class:`estimation.ecm.ECM` clips its fit's result into them.
 * :class:`IpoptProjection`: the feasible pose closest to the M-step estimate, each segment weighted by its
   voxel count, subject to ``C(x) = 0`` and the URDF joint limits on the relative joint angles, solved by IPOPT
   (CasADi ``nlpsol``, built once, estimate and weights as parameters).
@@ -108,7 +107,7 @@ class NewtonProjection:
             if np.linalg.norm(step) < self.step_tol:
                 break
         residual = float(np.abs(C(x)).max())
-        q = self.hand.clip_to_limits(self.hand.from_maximal(x))
+        q = self.hand.from_maximal(x)
         return ProjectionResult(q, x.reshape(16, 6), residual, it, bool(np.isfinite(residual)))
 
 
