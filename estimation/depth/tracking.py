@@ -21,6 +21,7 @@ A hand given (one's own, or the adult at a ``--scale``) is held at its size unle
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import logging
 import math
@@ -140,7 +141,7 @@ class DepthHooks(FrameHooks):
         return {"support": np.zeros(len(hand.segment_names), int)}
 
 
-def _tracker(hand, intrinsics, ecm, redetect, digit_search, surface_refine, redetect_distance) -> Tracker:
+def _tracker(hand, *, intrinsics, ecm, redetect, digit_search, surface_refine, redetect_distance) -> Tracker:
     if redetect not in ("always", "on-failure"):
         raise ValueError(f"redetect must be 'always' or 'on-failure', got {redetect!r}")
     hooks = DepthHooks(intrinsics, digit_search=digit_search, surface_refine=surface_refine,
@@ -153,11 +154,14 @@ def _check_start(q0) -> None:
         raise ValueError(f"q0 must be 'auto' or a pose (nq,), got {q0!r}")
 
 
-def _size_mode(size: str, hand, dimensions):
-    """The hand to track with before its size is known, its dimensions, and whether to estimate the size."""
+def _size_mode(size: str, hand, dimensions, ecm=None):
+    """The hand to track with before its size is known, its dimensions, and whether to estimate the size. An
+    ``ecm`` given is of one hand, so "auto" then keeps the size and "estimate" is an error."""
     if size not in ("auto", "estimate", "fixed"):
         raise ValueError(f"size must be 'auto', 'estimate' or 'fixed', got {size!r}")
-    estimate = size == "estimate" or (size == "auto" and hand is None)
+    if size == "estimate" and ecm is not None:
+        raise ValueError("size='estimate' tracks with an ECM of the sized hand: leave out ecm, or give size='fixed'")
+    estimate = size == "estimate" or (size == "auto" and hand is None and ecm is None)
     if hand is None:
         dimensions = dimensions or HandDimensions.adult()
         hand = HandModel.from_dimensions(dimensions) if dimensions != HandDimensions.adult() else HandModel()
@@ -230,11 +234,10 @@ def stream_depth(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | st
     _check_start(q0)
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
-    hand, dimensions, estimate = _size_mode(size, hand, dimensions)
-
-    def make_tracker(h):
-        return _tracker(h, intrinsics, None if h is not hand else ecm, redetect, digit_search, surface_refine,
-                        redetect_distance)
+    hand, dimensions, estimate = _size_mode(size, hand, dimensions, ecm)
+    make_tracker = functools.partial(_tracker, intrinsics=intrinsics, ecm=ecm, redetect=redetect,
+                                     digit_search=digit_search, surface_refine=surface_refine,
+                                     redetect_distance=redetect_distance)
 
     yield from _sized_stream(depth_observations(depth_images, intrinsics, names=names, **options), intrinsics,
                              hand, dimensions, estimate, q0, make_tracker, progress)
@@ -293,8 +296,9 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
         ``point_weight`` were theirs).
     size : {"auto", "estimate", "fixed"}
         The hand's overall size (module docstring): ``"estimate"`` fits it to the first :data:`SIZE_FRAMES` frames
-        with a hand, ``"fixed"`` keeps ``hand``'s; ``"auto"``, the default, estimates it when ``hand`` is not
-        given (the adult hand is not the user's) and keeps a given hand's.
+        with a hand, ``"fixed"`` keeps ``hand``'s; ``"auto"``, the default, estimates it when neither ``hand``
+        nor ``ecm`` is given (the adult hand is not the user's) and keeps a given hand's (an ``ecm`` is of one
+        hand, so "estimate" with an ``ecm`` is an error).
     dimensions : HandDimensions, optional
         The hand's dimensions, which the size scales (default the adult right hand's; needed to estimate the size
         of a given ``hand``).
@@ -321,11 +325,10 @@ def track_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str
     _check_start(q0)
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
-    hand, dimensions, estimate = _size_mode(size, hand, dimensions)
-
-    def make_tracker(h):
-        return _tracker(h, intrinsics, None if h is not hand else ecm, redetect, digit_search, surface_refine,
-                        redetect_distance)
+    hand, dimensions, estimate = _size_mode(size, hand, dimensions, ecm)
+    make_tracker = functools.partial(_tracker, intrinsics=intrinsics, ecm=ecm, redetect=redetect,
+                                     digit_search=digit_search, surface_refine=surface_refine,
+                                     redetect_distance=redetect_distance)
 
     if observations is None:
         observations = folder_observations(folder, intrinsics, voxel_size=voxel_size, box=box, fill_back=fill_back,

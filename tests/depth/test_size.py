@@ -7,13 +7,18 @@ import numpy as np
 import pytest
 
 from estimation.calibration.hands import depth_frames
-from estimation.depth import SIZE_FRAMES, SR305_INTRINSICS, depth_observation, stream_depth, track_depth_sequence
+from estimation.depth import (
+    SIZE_FRAMES,
+    SR305_INTRINSICS,
+    depth_ecm,
+    depth_observation,
+    stream_depth,
+    track_depth_sequence,
+)
 from handkin import HandDimensions, HandModel
 from handkin.sequences import make_sequence
 
 INTR = SR305_INTRINSICS
-
-
 
 
 @pytest.fixture(scope="module")
@@ -56,3 +61,14 @@ def test_a_given_hand_keeps_its_size(small_hand_frames):
     est, _, _ = track_depth_sequence(None, INTR, hand=HandModel(), observations=observations, size="estimate",
                                      dimensions=HandDimensions.adult(), redetect="on-failure")
     assert "scale" in est.extras
+
+
+def test_an_ecm_given_is_of_one_hand(small_hand_frames):
+    """An ECM is built for one hand: with one given, the size is not estimated ("auto" keeps it, and "estimate" is
+    refused before any frame is read)."""
+    _, images, _ = small_hand_frames
+    ecm = depth_ecm(HandModel())
+    with pytest.raises(ValueError, match="leave out ecm"):
+        next(stream_depth(images, INTR, ecm=ecm, size="estimate"))
+    first = next(stream_depth(images, INTR, ecm=ecm))
+    assert first.scale == 1.0
