@@ -22,8 +22,6 @@ it); a frame no camera delivered, or whose hull is empty, is a frame without a h
 from __future__ import annotations
 
 import logging
-import queue
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -33,6 +31,7 @@ import numpy as np
 from handkin.io import PoseTrack, VoxelImage
 from handkin.model import HandModel
 
+from ._threads import ahead
 from .cameras import CameraRig
 from .carving import EmptyHullError, VoxelCarver
 from .ecm import ECM
@@ -158,8 +157,6 @@ class _Item:
     masks: list | None = None
 
 
-_END = object()
-
 
 class RigPipeline:
     """Silhouettes, carving and tracking of a calibrated multi-camera rig, frame after frame.
@@ -265,77 +262,15 @@ class RigPipeline:
                     keep_masks.append(item.masks)
                 yield self._observation(item)
             return
-        stop = threading.Event()
-        q_read: queue.Queue = queue.Queue(maxsize=queue_size)
-        q_sil: queue.Queue = queue.Queue(maxsize=queue_size)
-        q_obs: queue.Queue = queue.Queue(maxsize=queue_size)
-
-        def put(q, value) -> bool:
-            while not stop.is_set():
-                try:
-                    q.put(value, timeout=0.05)
-                    return True
-                except queue.Full:
-                    continue
-            return False
-
-        def get(q):
-            while not stop.is_set():
-                try:
-                    return q.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-            return _END
-
-        def reader():
-            try:
-                for frame in frames:
-                    if not put(q_read, _Item(frame)):
-                        return
-            except BaseException as exc:  # handed to the consumer, raised there
-                put(q_read, exc)
-                return
-            put(q_read, _END)
-
-        def stage(inbox, outbox, work: Callable):
-            while True:
-                item = get(inbox)
-                if item is _END or isinstance(item, BaseException):
-                    put(outbox, item)
-                    return
-                try:
-                    out = work(item)
-                except BaseException as exc:
-                    put(outbox, exc)
-                    return
-                if not put(outbox, out):
-                    return
-
-        def silhouettes(item):
-            item = self._silhouettes(item)
+        def silhouettes(frame: MultiFrame) -> _Item:
+            item = self._silhouettes(_Item(frame))
             if keep_masks is not None:
                 keep_masks.append(item.masks)
             return item
 
-        workers = [threading.Thread(target=reader, name="rig-reader", daemon=True),
-                   threading.Thread(target=stage, args=(q_read, q_sil, silhouettes), name="rig-silhouettes",
-                                    daemon=True),
-                   threading.Thread(target=stage, args=(q_sil, q_obs, self._observation), name="rig-carving",
-                                    daemon=True)]
-        for w in workers:
-            w.start()
-        try:
-            while True:
-                out = get(q_obs)
-                if out is _END:
-                    return
-                if isinstance(out, BaseException):
-                    raise out
-                yield out
-        finally:
-            stop.set()
-            for w in workers:
-                w.join(timeout=5.0)
+        read = ahead(frames, queue_size, name="rig-reader")
+        masks = ahead(read, queue_size, name="rig-silhouettes", work=silhouettes)
+        yield from ahead(masks, queue_size, name="rig-carving", work=self._observation)
 
     # ------------------------------------------------------------------ tracking
     def tracker(self, hand: HandModel, ecm: ECM | None = None, **options) -> Tracker:

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
-import threading
 import time
 from collections.abc import Iterable, Iterator
 
@@ -20,6 +18,7 @@ import numpy as np
 
 from handkin.io import VoxelImage
 
+from .._threads import ahead as run_ahead
 from ..tracker import Observation
 from .exceptions import DepthError, DepthFrameError
 from .images import list_depth_images, read_depth_image
@@ -116,50 +115,7 @@ def depth_observations(depth_images: Iterable[np.ndarray], intrinsics: Intrinsic
     if ahead == 0:
         yield from made
         return
-    yield from _in_thread(made, ahead)
-
-_END = object()
-
-
-def _in_thread(items: Iterator, size: int) -> Iterator:
-    """The items of an iterator, produced in a thread of their own at most ``size`` ahead (a bounded queue); an
-    error there is raised here; closing this generator stops the thread. The standard library's threads and queue,
-    joined by hand: no library runs one generator ahead of another."""
-    stop = threading.Event()
-    box: queue.Queue = queue.Queue(maxsize=size)
-
-    def put(value) -> bool:
-        while not stop.is_set():
-            try:
-                box.put(value, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def work():
-        try:
-            for item in items:
-                if not put(item):
-                    return
-        except BaseException as exc:  # handed to the consumer, raised there
-            put(exc)
-            return
-        put(_END)
-
-    worker = threading.Thread(target=work, name="depth-observations", daemon=True)
-    worker.start()
-    try:
-        while True:
-            item = box.get()
-            if item is _END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        worker.join(timeout=5.0)
+    yield from run_ahead(made, ahead, name="depth-observations")
 
 
 def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,
