@@ -230,15 +230,15 @@ class RigPipeline:
                                                                                          strict=True)])
             except EmptyHullError as exc:
                 log.warning("%s: no hand (%s)", name, exc)
+        if image is not None and image.n_points < 16:
+            log.warning("%s: %d voxels, too few for a hand", name, image.n_points)
+            image = None
         t1 = time.perf_counter()
         item.timings["carving"] = t1 - t0
         view = None
         if image is not None and self.view:
             view = SilhouetteView(self.cameras, masks, **self.view_options)
         item.timings["view"] = time.perf_counter() - t1
-        if image is not None and image.n_points < 16:
-            log.warning("%s: %d voxels, too few for a hand", name, image.n_points)
-            image, view = None, None
         hull = image
         if image is not None and self.max_fit_voxels is not None and image.n_points > self.max_fit_voxels:
             stride = -(-image.n_points // self.max_fit_voxels)
