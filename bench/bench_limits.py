@@ -29,7 +29,7 @@ import pinocchio as pin
 
 from estimation.ecm import ECM, ConvergenceWarning
 from estimation.metrics import evaluate, format_comparison
-from estimation.tracker import Tracker
+from estimation.tracker import FLAG_BITS, Tracker
 from handkin import FINGERS, HandModel
 from handkin.kinematics import BatchKinematics
 from handkin.sequences import make_sequence
@@ -128,7 +128,7 @@ def tracking_figures(frames: int, paper_frames: int, pip_upper: float) -> None:
                 acc = evaluate(t.positions, t.rotations, tp, tr, frames_per_second=n / t.seconds.sum())
                 rows.setdefault(f"{label}, {which}", {})[name] = acc
                 bad = sum(not hand.within_limits(q) for q in t.q)
-                kept = int(np.count_nonzero(t.flags & 16))
+                kept = int(np.count_nonzero(t.flags & FLAG_BITS["kept-previous"]))
                 outside.append(f"{label}, {which}, {name}: {bad} of {n} poses outside the limits, {kept} kept the "
                                "previous pose")
     print(format_comparison(rows))

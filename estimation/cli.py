@@ -352,7 +352,14 @@ def _save_track(args, hand, track) -> int:
             size = track_size(track)
             print(f"joint trajectory in {args.csv}, for the hand in {urdf}"
                   + (f" (the tracked size, {size:.4f} times the model's)" if size != 1.0 else ""))
-    return int(np.count_nonzero(track.flags & 16))
+    return _kept_previous(track)
+
+
+def _kept_previous(track) -> int:
+    """How many of the track's frames kept the previous pose (no usable fit)."""
+    from .tracker import FLAG_BITS
+
+    return int(np.count_nonzero(np.asarray(track.flags) & FLAG_BITS["kept-previous"]))
 
 
 def _digit_factors(items) -> dict[str, float]:
@@ -614,12 +621,12 @@ def cmd_track(args) -> int:
 
 def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: str = "first-truth",
                   quiet: bool = True, stress: bool = False, projection: str = "newton", hand=None,
-                  data_hand=None, variants=None) -> dict:
+                  data_hand=None) -> dict:
     """Track the paper's sequences (and optionally the stress variants) in memory; returns the JSON dict.
 
     ``hand`` tracks (default the adult hand); ``data_hand`` makes the voxels and the truth (default ``hand``):
     a hand of other limits (``handpose bench --urdf``) is given the same motions as the published limits allow,
-    from the first true pose clipped into its limits. ``variants`` picks stress variants (default all).
+    from the first true pose clipped into its limits.
     """
     from handkin import HandModel
     from handkin.sequences import make_sequence
@@ -631,16 +638,13 @@ def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: s
     data_hand = data_hand if data_hand is not None else hand
     out: dict = {"sequences": {}, "paper": {}, "stress": {}, "accuracy": {}, "kept_previous": {}}
 
-    def start(q):
-        return hand.clip_to_limits(q)
-
     for name in sequences:
         qs = make_sequence(name, data_hand, frames)
         images = [voxelize(data_hand, q, voxel_size) for q in qs]
         truth = [data_hand.segment_frames(q) for q in qs]
         tp, tr = np.array([t[0] for t in truth]), np.array([t[1] for t in truth])
         for method in methods:
-            q0 = start(qs[0]) if init == "first-truth" else "auto"
+            q0 = hand.clip_to_limits(qs[0]) if init == "first-truth" else "auto"
             track = _track_frames(hand, images, q0, method, projection=projection, quiet=quiet,
                                   desc=f"{name} ({method})")
             acc = evaluate(track.positions, track.rotations, tp, tr,
@@ -648,20 +652,20 @@ def run_benchmark(sequences, *, frames: int, voxel_size: float, methods, init: s
             key = "sequences" if method == "joint" else "paper"
             out[key][name] = acc.as_dict()
             out["accuracy"][(method, name)] = acc
-            out["kept_previous"][f"{method}/{name}"] = int(np.count_nonzero(np.asarray(track.flags) & 16))
+            out["kept_previous"][f"{method}/{name}"] = _kept_previous(track)
     if stress:
         from handkin.stress import STRESS_VARIANTS, make_stress_sequence
 
-        for variant in (STRESS_VARIANTS if variants is None else variants):
+        for variant in STRESS_VARIANTS:
             qs, images, info = make_stress_sequence(variant, data_hand, frames=frames, voxel_size=voxel_size)
             tp, tr = info["positions"], info["rotations"]
-            q0 = "auto" if info.get("init") == "auto" else start(qs[0])
+            q0 = "auto" if info.get("init") == "auto" else hand.clip_to_limits(qs[0])
             track = _track_frames(hand, images, q0, "joint", quiet=quiet, desc=f"stress {variant}")
             acc = evaluate(track.positions, track.rotations, tp, tr,
                            frames_per_second=len(images) / track.seconds.sum())
             out["stress"][variant] = acc.as_dict()
             out["accuracy"][("stress", variant)] = acc
-            out["kept_previous"][f"stress/{variant}"] = int(np.count_nonzero(np.asarray(track.flags) & 16))
+            out["kept_previous"][f"stress/{variant}"] = _kept_previous(track)
     out["settings"] = {"frames": frames, "voxel_size": voxel_size, "init": init, "methods": list(methods),
                        "default_method": "joint", "paper_projection": projection}
     return out
@@ -727,7 +731,7 @@ def _bench_own_limits(args, own, published, options: dict, t0: float) -> int:
 
     from .metrics import format_comparison
 
-    runs = {"published limits": run_benchmark(args.sequences, hand=published, data_hand=published, **options),
+    runs = {"published limits": run_benchmark(args.sequences, hand=published, **options),
             f"{args.urdf.name}": run_benchmark(args.sequences, hand=own, data_hand=published, **options)}
     default = JointLimits.published()
     changed = {n: [round(v, 3) for v in own.limits.degrees()[n]] for n in own.limits
