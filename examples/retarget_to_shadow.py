@@ -14,8 +14,8 @@ under 1.5 cm on the human, is expected under 1 cm on the robot), the summary fig
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -82,14 +82,17 @@ def draw(path: Path, frames, hand, human_q, robot, robot_q, rotation) -> None:
             ax.view_init(elev=20, azim=-60)
             ax.tick_params(labelsize=5)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=90, format="png")  # written whole, then renamed
     plt.close(fig)
+    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=24)
-    parser.add_argument("--out", type=Path, help="the PNG to write (default: in a temporary folder)")
+    parser.add_argument("--out", type=Path, default=Path("results/retarget_to_shadow.png"),
+                        help="the PNG to write (default results/retarget_to_shadow.png)")
     args = parser.parse_args(argv)
     try:
         robot = load_robot("shadow")
@@ -119,10 +122,9 @@ def main(argv=None) -> int:
     print(f"fingertip directions {f.direction_error_deg:.2f} deg off on average; pinch kept in {f.pinch_kept:.0%} of "
           f"{f.pinch_frames} frames (expected 100%); limit violations {f.limit_violations} (expected 0); jitter "
           f"{f.jitter:.1e} rad/frame^2")
-    with tempfile.TemporaryDirectory(prefix="handkin-retarget-") as tmp:
-        out = args.out or Path(tmp) / "retarget_to_shadow.png"
-        draw(out, drawn, hand, track.q, robot, result.q, robot.mapping.palm_rotation)
-        print(f"drew frames {', '.join(map(str, drawn))} side by side: {out}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    draw(args.out, drawn, hand, track.q, robot, result.q, robot.mapping.palm_rotation)
+    print(f"drew frames {', '.join(map(str, drawn))} side by side: {args.out}")
     ok = f.limit_violations == 0 and (f.pinch_frames == 0 or f.pinch_kept == 1.0)
     print("OK" if ok else "NOT OK")
     return 0 if ok else 1
