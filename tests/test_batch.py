@@ -64,11 +64,16 @@ def first(client, sequences, tmp_path_factory):
 
 
 def assert_same_as_track(path, reference):
-    """Every array of the pose file equal to handpose track's, but the per-frame timing."""
+    """Every array of the pose file the same as handpose track's, but the per-frame timing: flags, counts and
+    names equal, floats to 1e-9 (a worker runs BLAS on one thread, which may sum in another order)."""
     with np.load(path) as got, np.load(reference) as want:
         assert sorted(got.files) == sorted(want.files)
         for key in want.files:
-            if key != "seconds":
+            if key == "seconds":
+                continue
+            if np.issubdtype(want[key].dtype, np.floating):
+                np.testing.assert_allclose(got[key], want[key], rtol=1e-7, atol=1e-9, err_msg=f"{path}: {key}")
+            else:
                 np.testing.assert_array_equal(got[key], want[key], err_msg=f"{path}: {key}")
 
 

@@ -4,6 +4,7 @@ limits, pinch, the IPOPT reference, the CSV and its MuJoCo replay, and the error
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pinocchio as pin
@@ -14,6 +15,7 @@ from estimation.retarget import (
     MappingError,
     MissingExtraError,
     Retargeter,
+    RetargetError,
     UnknownRobotError,
     figures,
     human_keypoints,
@@ -299,11 +301,20 @@ def test_a_robot_without_some_digits(two_fingers, hand):
     assert np.all(result.q >= two_fingers.lower - 1e-12) and np.all(result.q <= two_fingers.upper + 1e-12)
 
 
+def test_jit_without_a_compiler_is_refused(two_fingers, monkeypatch):
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(RetargetError, match="gcc"):
+        Retargeter(two_fingers, jit=True)
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="jit=True needs gcc on PATH")
 def test_the_compiled_solver_gives_the_same_angles(two_fingers, hand):
+    """Compiled and interpreted evaluate the same expressions; the compiler may contract or reorder float
+    operations, so the angles agree to far below a joint's resolution, not to the last bit."""
     track = truth_track(hand, make_sequence("fold", hand, 12))
     plain = Retargeter(two_fingers).retarget(track, hand)
     compiled = Retargeter(two_fingers, jit=True).retarget(track, hand)
-    np.testing.assert_allclose(compiled.q, plain.q, atol=1e-9)
+    np.testing.assert_allclose(compiled.q, plain.q, atol=1e-7)
 
 
 def test_a_track_with_a_refined_size_has_its_tips_scaled(hand):

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass
 from functools import cached_property
@@ -173,6 +174,9 @@ class Retargeter:
         self.pinch_distance, self.release_distance = float(pinch_distance), float(release_distance)
         self.pinch_weight, self.palm_weight = float(pinch_weight), float(palm_weight)
         self.jit = bool(jit)
+        if self.jit and shutil.which("gcc") is None:  # CasADi's shell compiler calls gcc
+            raise RetargetError("jit=True compiles with gcc, which is not on PATH; install a C compiler or use "
+                                "jit=False")
 
         mapping, model = robot.mapping, robot.model
         names = robot.joint_names
