@@ -467,7 +467,8 @@ class Camera:
         return cls.from_dict(_read_json(path, "camera"))
 
     def save_opencv(self, path, *, scale: float = 1.0) -> None:
-        """Write an OpenCV FileStorage file (``.xml``, ``.yml``, ``.json``) in the ``config.xml`` layout.
+        """Write an OpenCV FileStorage file (``.xml``, ``.yml``, ``.json``) in the ``config.xml`` layout, whole or
+        not at all (a temporary file renamed into place).
 
         Parameters
         ----------
@@ -478,19 +479,21 @@ class Camera:
         """
         if not scale > 0:
             raise CameraError(f"scale must be positive metres per file unit, got {scale}")
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-        if not fs.isOpened():
-            raise CameraError(f"cannot open {path} for writing")
-        try:
-            fs.write("CameraMatrix", self.K)
-            if self.dist.size:  # no distortion: no entry (OpenCV cannot store an empty matrix), read back as none
-                fs.write("DistortionCoeffs", self.dist.reshape(1, -1))
-            fs.write("Rotation", self.rvec.reshape(3, 1))
-            fs.write("Translation", (self.t / scale).reshape(3, 1))
-            fs.write("image_width", self.width)
-            fs.write("image_height", self.height)
-        finally:
-            fs.release()
+        from handkin.io import atomic_write
+
+        path = Path(path)
+        # Composed in memory (the suffix tells OpenCV the format), then written whole and renamed into place.
+        if path.suffix.lower() not in (".xml", ".yml", ".yaml", ".json"):
+            raise CameraError(f"cannot write {path}: OpenCV FileStorage writes .xml, .yml, .yaml or .json")
+        fs = cv2.FileStorage(f"config{path.suffix.lower()}", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
+        fs.write("CameraMatrix", self.K)
+        if self.dist.size:  # no distortion: no entry (OpenCV cannot store an empty matrix), read back as none
+            fs.write("DistortionCoeffs", self.dist.reshape(1, -1))
+        fs.write("Rotation", self.rvec.reshape(3, 1))
+        fs.write("Translation", (self.t / scale).reshape(3, 1))
+        fs.write("image_width", self.width)
+        fs.write("image_height", self.height)
+        atomic_write(path, fs.releaseAndGetString(), missing_folder=CameraError)
 
     @classmethod
     def load_opencv(

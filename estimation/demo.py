@@ -117,7 +117,8 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     from tqdm import tqdm
 
     from handkin import HandModel
-    from handkin.io import PoseTrack, SequenceWriter, VoxelImage, save_poses
+    from handkin.io import SequenceWriter, VoxelImage, save_poses
+    from handkin.synth import truth_track
 
     from .export import write_trajectory
     from .figures import make_report_figures
@@ -135,9 +136,7 @@ def run_demo(out: str | Path, *, frames: int = 40, voxel_size: float = 0.0025, q
     rig = SyntheticRig(seed=seed)
     surface = rig.surface(hand)
     qs = demo_poses(hand, rig, sequence, frames)
-    positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
-    truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
-                      positions=np.array(positions), rotations=np.array(rotations))
+    truth = truth_track(hand, qs)
 
     bar_kw = {"disable": quiet, "leave": False, "file": sys.stderr, "unit": "frame"}
     rng = np.random.default_rng(seed + 1)

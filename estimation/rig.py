@@ -481,16 +481,14 @@ class SyntheticRig:
         -------
         pathlib.Path, the folder
         """
-        from handkin.io import PoseTrack
+        from handkin.synth import truth_track
 
         from .rigfolder import write_rig_folder
 
         qs = np.atleast_2d(np.asarray(qs, dtype=np.float64))
         color_bg, thermal_bg = self.backgrounds(rng, n_backgrounds)
         color_bg = [np.ascontiguousarray(c[..., ::-1]) for c in color_bg]
-        positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
-        truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
-                          positions=np.array(positions), rotations=np.array(rotations))
+        truth = truth_track(hand, qs)
         meta = {"voxel_size": float(voxel_size), "thermal_window": [26.0, 28.0], "thermal_scale": _THERMAL_STEP,
                 "thermal_offset": 0.0, "source": "estimation.rig.SyntheticRig (rendered)", "seed": self.seed}
 

@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -370,20 +368,6 @@ def _write_image(path: Path, img: np.ndarray) -> None:
     atomic_write(path, data.tobytes())
 
 
-def _write_calibration(folder: Path, cameras: CameraRig) -> None:
-    for cam in cameras:
-        sub = folder / cam.name
-        sub.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".config-", suffix=".xml", dir=sub)
-        os.close(fd)
-        try:
-            cam.save_opencv(tmp)
-            os.replace(tmp, sub / "config.xml")
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-
-
 def write_rig_folder(folder, cameras: CameraRig, frames: Iterable[MultiFrame], backgrounds: tuple[Sequence, Sequence],
                      *, workspace, calibration=None, meta: dict | None = None, truth=None) -> Path:
     """Write a recorded rig folder (see the module notes), each file atomically.
@@ -412,7 +396,7 @@ def write_rig_folder(folder, cameras: CameraRig, frames: Iterable[MultiFrame], b
     if len(set(names)) != len(names) or not all(names):
         raise RigFolderError(f"the cameras need unique names (their folders), got {list(names)}")
     root.mkdir(parents=True, exist_ok=True)
-    _write_calibration(Path(calibration) if calibration is not None else root / "calibration", cameras)
+    cameras.save_folder(Path(calibration) if calibration is not None else root / "calibration")
     color_bg, thermal_bg = backgrounds
     for name, cb, tb in zip(names, color_bg, thermal_bg, strict=True):
         for modality, stack in (("color", cb), ("thermal", tb)):

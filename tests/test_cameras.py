@@ -81,7 +81,7 @@ def test_in_view_rejects_points_folded_back_by_strong_barrel_distortion():
 def test_opencv_filestorage_round_trip_in_millimetres(tmp_path):
     rng = np.random.default_rng(4)
     cam = _random_camera(rng, 5)
-    for name in ("config.xml", "config.yml"):
+    for name in ("config.xml", "config.yml", "config.json"):
         path = tmp_path / name
         cam.save_opencv(path, scale=1e-3)
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
@@ -90,6 +90,17 @@ def test_opencv_filestorage_round_trip_in_millimetres(tmp_path):
         back = Camera.load_opencv(path, scale=1e-3, name=cam.name)
         assert back.isclose(cam, rtol=1e-12, atol=1e-12)
         assert (back.width, back.height) == (640, 480)
+
+
+def test_save_opencv_writes_whole_files_or_none(tmp_path):
+    """A missing folder or a format OpenCV does not write is a CameraError, and no file is left behind."""
+    cam = _random_camera(np.random.default_rng(1), 0)
+    with pytest.raises(CameraError, match="does not exist"):
+        cam.save_opencv(tmp_path / "absent" / "config.xml")
+    with pytest.raises(CameraError, match="FileStorage"):
+        cam.save_opencv(tmp_path / "config.txt")
+    cam.save_opencv(tmp_path / "config.xml")
+    assert [p.name for p in tmp_path.iterdir()] == ["config.xml"]
 
 
 def test_load_opencv_reads_the_config_xml_layout(tmp_path):
