@@ -135,7 +135,7 @@ def main(argv=None) -> int:
                     t0 = time.perf_counter()
                     result = retargeter.retarget(track, hand)
                     best = min(best, time.perf_counter() - t0)
-                f = figures(retargeter, result, human_keypoints(track, hand))
+                f = figures(retargeter, result)
                 print(_row(f"{label}, {robot_name}", name, track.frames / best, f, robot, result.q))
             if jit:
                 print(f"| (jit compile, {robot_name}: {built:.1f} s) | | | | | | |")

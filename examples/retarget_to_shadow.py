@@ -24,7 +24,7 @@ import pinocchio as pin
 
 import handkin
 from estimation.ecm import ECM, ConvergenceWarning
-from estimation.retarget import MissingExtraError, Retargeter, figures, human_keypoints, load_robot
+from estimation.retarget import MissingExtraError, Retargeter, figures, load_robot
 from estimation.tracker import Tracker
 from handkin.stress import fist_pinch_sequence
 from handkin.voxelize import voxelize
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         track = Tracker(hand, ECM(hand), size="fixed").track(images, truth[0])
     retargeter = Retargeter(robot)
     result = retargeter.retarget(track, hand)
-    points = human_keypoints(track, hand)
+    points = result.keypoints
     tips = np.array([robot.keypoints(q)[1:] for q in result.q])  # (T, 5, 3), thumb first
     human_gap = np.linalg.norm(points[:, 1] - points[:, 2], axis=1)
     robot_gap = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     for t in drawn:
         expected = "robot < 10 mm (pinch)" if human_gap[t] < 0.015 else "-"
         print(f"{t:>5}  {1000 * human_gap[t]:22.1f}  {1000 * robot_gap[t]:22.1f}  {expected}")
-    f = figures(retargeter, result, points)
+    f = figures(retargeter, result)
     print(f"fingertip directions {f.direction_error_deg:.2f} deg off on average; pinch kept in {f.pinch_kept:.0%} of "
           f"{f.pinch_frames} frames (expected 100%); limit violations {f.limit_violations} (expected 0); jitter "
           f"{f.jitter:.1e} rad/frame^2")

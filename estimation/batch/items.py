@@ -220,9 +220,10 @@ def input_files(item: BatchItem) -> list[Path]:
     return files + [p for p in named if p is not None]
 
 
-def content_hash(item: BatchItem) -> str:
+def content_hash(item: BatchItem, files: list[Path] | None = None) -> str:
     """SHA-256 (hex) of what a track of ``item`` depends on: every byte of :func:`input_files` (each with its name
     relative to the folder and its size), the options other than file paths, and the package's version.
+    ``files`` is :func:`input_files` of ``item`` when the caller has listed them already.
 
     The bytes are hashed rather than sizes and times: a sequence of 200 frames at 6 mm is 5 MB, hashed in about
     10 ms, and a copied or touched folder keeps its hash. The folder's own path is not hashed: a dataset moved
@@ -239,7 +240,7 @@ def content_hash(item: BatchItem) -> str:
     digest = hashlib.sha256()
     digest.update(json.dumps({"version": _HASH_VERSION, "handkin": release, "options": options},
                              sort_keys=True).encode())
-    for k, path in enumerate(input_files(item)):
+    for k, path in enumerate(input_files(item) if files is None else files):
         label = path.relative_to(item.path).as_posix() if path.is_relative_to(item.path) else f"option file {k}"
         with open(path, "rb") as stream:
             data = stream.read()

@@ -145,11 +145,13 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
     if inside:
         raise BatchInputError(f"the output folder {out} is inside the input {inside[0]}: give another folder")
     records: list[BatchRecord] = []
-    tasks: list[tuple[int, _Task]] = []
+    tasks: list[tuple[int, _Task, int]] = []  # record index, task, bytes of input
     for item in items:
         poses = out / f"{item.name}.npz"
         try:
-            digest = content_hash(item)
+            files = input_files(item)
+            digest = content_hash(item, files)
+            size = sum(p.stat().st_size for p in files)
         except (OSError, HandkinError, ValueError) as exc:  # an unreadable input: its failure, not the batch's
             records.append(_record(item, "", "failed", error=_error_text(exc)))
             continue
@@ -158,7 +160,7 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
             records.append(_record(item, digest, "skipped", done))
         else:
             records.append(_record(item, digest, "pending", {"poses": None}))
-            tasks.append((len(records) - 1, _Task(item, poses, digest)))
+            tasks.append((len(records) - 1, _Task(item, poses, digest), size))
     own: list = []  # what this call made, closed at the end
     try:
         if tasks and client is None:  # connected before anything is written: a wrong address is bad usage
@@ -174,9 +176,8 @@ def batch_track(inputs: Iterable[str | os.PathLike | BatchItem] | str | os.PathL
                     progress(record, finished, total)
         token = secrets.token_hex(4)
         futures = {}
-        for index, task in tasks:
+        for index, task, size in tasks:
             # The largest inputs first (priority), so that the last tasks to run are short ones.
-            size = sum(p.stat().st_size for p in input_files(task.item))
             future = client.submit(_run_task, task, key=f"handpose-track-{task.item.name}-{token}", pure=False,
                                    priority=size)
             futures[future] = index, task.item

@@ -37,7 +37,7 @@ def register(sub, common) -> None:
 
 def cmd_retarget(args) -> int:
     from estimation.cli import UsageError, _check_outputs, _resolved, _track_hand
-    from estimation.retarget import Retargeter, figures, human_keypoints, load_robot, save_robot_csv
+    from estimation.retarget import Retargeter, figures, load_robot, save_robot_csv
     from handkin.io import load_poses
 
     inputs = {_resolved(p): f"the {label} file" for p, label in ((args.poses, "pose"), (args.mapping, "--mapping"),
@@ -58,7 +58,7 @@ def cmd_retarget(args) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_robot_csv(args.out, result.joint_names, result.q)
     if not args.quiet:
-        f = figures(retargeter, result, human_keypoints(track, hand))
+        f = figures(retargeter, result)
         pinch = (f"thumb-index pinch kept in {f.pinch_kept:.0%} of {f.pinch_frames} frames"
                  if f.pinch_frames else "no thumb-index pinch")
         print(f"wrote {result.frames} frames of {len(result.joint_names)} {robot.name} joints to {args.out} "

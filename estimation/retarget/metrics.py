@@ -40,7 +40,7 @@ def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def figures(retargeter: Retargeter, result: RetargetResult, human_keypoints: np.ndarray, *,
+def figures(retargeter: Retargeter, result: RetargetResult, human_keypoints: np.ndarray | None = None, *,
             pinch_human: float = 0.015, pinch_robot: float = 0.01) -> RetargetFigures:
     """The figures of ``result`` against the human keypoints it was made from.
 
@@ -49,10 +49,13 @@ def figures(retargeter: Retargeter, result: RetargetResult, human_keypoints: np.
     retargeter : Retargeter
     result : RetargetResult
         Or any trajectory of the robot's joints in ``result.q`` (another retargeting method's).
-    human_keypoints : (T, 6, 3) float, metres
-        :func:`~.retargeter.human_keypoints` of the poses.
+    human_keypoints : (T, 6, 3) float, metres, optional
+        :func:`~.retargeter.human_keypoints` of the poses; default ``result.keypoints`` (needed when ``result``
+        is another method's trajectory).
     pinch_human, pinch_robot : float, metres
     """
+    if human_keypoints is None:
+        human_keypoints = result.keypoints
     robot = retargeter.robot
     q = np.asarray(result.q, dtype=float)
     points = np.array([robot.keypoints(row) for row in q])  # by Pinocchio, not the solver's expressions

@@ -106,6 +106,8 @@ class RetargetResult:
         Per thumb-finger pair (``Retargeter.pinch_pairs``), whether DexPilot's pinch mode held.
     scale : float
         Robot size over human size applied to the human vectors.
+    keypoints : (T, 6, 3) float, metres
+        The human keypoints the targets were made from (:func:`human_keypoints`), for :func:`.metrics.figures`.
     """
 
     joint_names: tuple[str, ...]
@@ -114,6 +116,7 @@ class RetargetResult:
     weights: np.ndarray
     pinch: np.ndarray
     scale: float
+    keypoints: np.ndarray
 
     @property
     def frames(self) -> int:
@@ -460,7 +463,8 @@ class Retargeter:
 
             hand = HandModel.for_track(track)
         scale = self.scale_for(hand)
-        targets, weights, pinch = self.targets_from_keypoints(human_keypoints(track, hand), scale)
+        keypoints = human_keypoints(track, hand)
+        targets, weights, pinch = self.targets_from_keypoints(keypoints, scale)
         x = self.solve(targets, weights)
         return RetargetResult(joint_names=self.robot.joint_names, q=self.robot_configuration(x), targets=targets,
-                              weights=weights, pinch=pinch, scale=scale)
+                              weights=weights, pinch=pinch, scale=scale, keypoints=keypoints)
