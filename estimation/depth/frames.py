@@ -23,7 +23,7 @@ from ..tracker import Observation
 from .exceptions import DepthError, DepthFrameError
 from .images import list_depth_images, read_depth_image
 from .intrinsics import Intrinsics, load_intrinsics
-from .segmentation import segment_hand
+from .segmentation import HandSegmentation, segment_hand
 from .view import POINT_WEIGHT, DepthView
 from .voxels import DEFAULT_FILL_BACK, DEFAULT_VOXEL_SIZE, depth_to_voxels
 
@@ -44,7 +44,7 @@ AHEAD = 2
 def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: float = DEFAULT_VOXEL_SIZE,
                       box=None, fill_back: float = DEFAULT_FILL_BACK, fill: str = "chord", free_space: bool = True,
                       point_weight: float = POINT_WEIGHT, max_fit_voxels: int | None = MAX_FIT_VOXELS,
-                      name: str | None = None) -> Observation:
+                      name: str | None = None, near: HandSegmentation | None = None) -> Observation:
     """One depth image as an observation.
 
     Parameters
@@ -64,6 +64,8 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
         (:data:`MAX_FIT_VOXELS`); None: all of them.
     name : str, optional
         The frame's file, for messages.
+    near : HandSegmentation, optional
+        The previous frame's segmentation: the hand is looked for around it first (:func:`segment_hand`).
 
     Raises
     ------
@@ -76,7 +78,7 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
     t0 = time.perf_counter()
     timings = {}
     try:
-        seg = segment_hand(depth, intrinsics, box=box)
+        seg = segment_hand(depth, intrinsics, box=box, near=near)
         t1 = time.perf_counter()
         timings["segmentation"] = t1 - t0
         image = depth_to_voxels(depth, intrinsics, voxel_size, fill_back=fill_back, segmentation=seg, fill=fill)
@@ -97,9 +99,14 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
 
 
 def depth_observations(depth_images: Iterable[np.ndarray], intrinsics: Intrinsics | str | os.PathLike, *,
-                       names: Iterable[str] | None = None, ahead: int = AHEAD, **options) -> Iterator[Observation]:
+                       names: Iterable[str] | None = None, ahead: int = AHEAD, near_previous: bool = True,
+                       **options) -> Iterator[Observation]:
     """Observations of depth images as they come (a live camera's, one at a time): :func:`depth_observation` of
     each, with ``options``. ``names`` labels them in messages.
+
+    With ``near_previous`` (video), each frame's hand is looked for first in a window around the previous frame's
+    (:func:`segment_hand` ``near``): the whole image's pixels when the hand is found whole there, at a fraction of
+    the cost; the first frame, and the one after a frame without a hand, are searched whole.
 
     With ``ahead`` > 0, the images are read and made into observations in a thread of their own, at most
     ``ahead`` frames ahead of the consumer: one frame's segmentation and voxels (OpenCV and the compiled kernels,
@@ -110,12 +117,19 @@ def depth_observations(depth_images: Iterable[np.ndarray], intrinsics: Intrinsic
     if isinstance(ahead, bool) or not isinstance(ahead, int) or ahead < 0:
         raise ValueError(f"ahead must be a whole number of frames >= 0, got {ahead!r}")
     names = iter(names) if names is not None else None
-    made = (depth_observation(depth, intrinsics, name=next(names, None) if names else None, **options)
-            for depth in depth_images)
+
+    def made():
+        previous = None  # the last frame's segmentation (None: none, or no hand in it)
+        for depth in depth_images:
+            obs = depth_observation(depth, intrinsics, name=next(names, None) if names else None,
+                                    near=previous if near_previous else None, **options)
+            previous = obs.data
+            yield obs
+
     if ahead == 0:
-        yield from made
+        yield from made()
         return
-    yield from run_ahead(made, ahead, name="depth-observations")
+    yield from run_ahead(made(), ahead, name="depth-observations")
 
 
 def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,

@@ -8,6 +8,7 @@ discontinuities), or a box in metres the user gives; then the palm is found as t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,7 +96,7 @@ def _bounds(mask: np.ndarray) -> tuple[int, int, int, int]:
 def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: float = 0.03,
                  min_area: float = 0.004, palm_band: tuple[float, float] = (0.12, 0.09), reach: float = 0.17,
                  palm_radius_range: tuple[float, float] = (0.025, 0.06), min_finger_area: float = 0.001,
-                 cut_forearm: bool = True) -> HandSegmentation:
+                 cut_forearm: bool = True, near: HandSegmentation | None = None) -> HandSegmentation:
     """Find the hand in a depth image: the nearest blob (or what lies in a box), the forearm cut at the wrist.
 
     1. Candidate pixels: the valid ones, or with ``box`` those whose 3D point lies in the box.
@@ -113,8 +114,14 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     4. Wrist cut (``cut_forearm``): parts wider than a finger outside 1.4 palm radii from the palm centre are
        the forearm; everything beyond one palm radius from the centre in the forearm's direction is removed.
 
-    Only the blob labelling sees the whole image; each blob's palm search, and the hand's extraction and wrist
-    cut, work on the bounding box of what they look at (:data:`_MARGIN`), which gives the same pixels.
+    Each blob's palm search, and the hand's extraction and wrist cut, work on the bounding box of what they look
+    at (:data:`_MARGIN`), which gives the same pixels. With ``near`` (the previous frame's segmentation, video),
+    the blobs are first looked for in a window around its hand and blob (:data:`SEARCH_MARGIN` metres at its
+    palm's depth) instead of the whole image: the hand found there, whole (neither its blob nor its pixels reach
+    within :data:`_MARGIN` of the window's inner sides), is the whole image's to the pixel, when no blob outside
+    the window would have been preferred to it. Something new elsewhere in the image is not taken for the hand
+    while the hand stays in its window. Otherwise (no hand there, or one cut by the window's side) the whole
+    image is searched.
 
     Parameters
     ----------
@@ -128,6 +135,8 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     palm_band : (float, float), metres
     reach : float, metres
     cut_forearm : bool
+    near : HandSegmentation, optional
+        The previous frame's, to look around first.
 
     Returns
     -------
@@ -141,20 +150,71 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     DepthError
         The image does not match the intrinsics, or ``box`` is malformed.
     """
+    z = _depth_metres(depth, intrinsics)
+    if box is not None:
+        box = np.asarray(box, dtype=float)
+        if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
+            raise DepthError(f"box must be (2, 3) float metres, rows (min, max) with min < max, got {box.tolist()}")
+    options = dict(box=box, jump=jump, min_area=min_area, palm_band=palm_band, reach=reach,
+                   palm_radius_range=palm_radius_range, min_finger_area=min_finger_area, cut_forearm=cut_forearm)
+    if near is not None:
+        region = _search_window(near, intrinsics, z.shape)
+        if region is not None:
+            try:
+                found = _segment(z, intrinsics, region, **options)
+            except DepthFrameError:
+                found = None
+            if found is not None:
+                return found
+    return _segment(z, intrinsics, (slice(0, z.shape[0]), slice(0, z.shape[1])), **options)
+
+
+#: :func:`segment_hand` ``near``: how far around the previous frame's hand (metres at its palm's depth) the hand is
+#: looked for first: more than a hand moves between video frames (1 m/s at 30 frames/s is 3.3 cm).
+SEARCH_MARGIN = 0.04
+
+
+def _search_window(near: HandSegmentation, intrinsics: Intrinsics, shape) -> tuple[slice, slice] | None:
+    """The window of the image around a previous segmentation's hand and blob, :data:`SEARCH_MARGIN` at its palm's
+    depth, the columns at multiples of :data:`_ALIGN` (as :func:`_window`'s, so the windows inside it are the whole
+    image's); None when it is the whole image, or ``near`` holds no hand of this image's size."""
+    seen = np.asarray(near.mask, dtype=bool)
+    if seen.shape != tuple(shape) or not seen.any() or not near.palm_centre[2] > 0:
+        return None
+    top, left, bottom, right = _bounds(seen | np.asarray(near.blob, dtype=bool))
+    pad = int(math.ceil(SEARCH_MARGIN * 0.5 * (intrinsics.fx + intrinsics.fy) / float(near.palm_centre[2])))
+    rows = slice(max(top - pad, 0), min(bottom + 1 + pad, shape[0]))
+    cols = slice(max(left - pad, 0) // _ALIGN * _ALIGN, min(-(-(right + 1 + pad) // _ALIGN) * _ALIGN, shape[1]))
+    if rows.stop - rows.start == shape[0] and cols.stop - cols.start == shape[1]:
+        return None
+    return rows, cols
+
+
+def _cut_by(region: tuple[slice, slice], shape, top: int, left: int, bottom: int, right: int) -> bool:
+    """Whether pixels (top..bottom, left..right of the region, inclusive) come within :data:`_MARGIN` of one of the
+    region's sides inside the image (there the region's pixels are not the whole image's)."""
+    rows, cols = region
+    h, w = rows.stop - rows.start, cols.stop - cols.start
+    return ((rows.start > 0 and top < _MARGIN) or (rows.stop < shape[0] and bottom > h - 1 - _MARGIN)
+            or (cols.start > 0 and left < _MARGIN) or (cols.stop < shape[1] and right > w - 1 - _MARGIN))
+
+
+def _segment(z: np.ndarray, intrinsics: Intrinsics, region: tuple[slice, slice], *, box, jump, min_area, palm_band,
+             reach, palm_radius_range, min_finger_area, cut_forearm) -> HandSegmentation | None:
+    """:func:`segment_hand` of the metric depth ``z`` over a region of it (the whole image or a window of
+    :func:`_search_window`); None when the hand found in a window is cut by its side."""
     import cv2
 
-    z = _depth_metres(depth, intrinsics)
-    valid = z > 0
+    r0, c0 = region[0].start, region[1].start
+    zr = z[region]
+    valid = zr > 0
     if not valid.any():
         raise DepthFrameError("the depth image has no valid pixels (all zero)", reason="no-valid-pixels")
     f = 0.5 * (intrinsics.fx + intrinsics.fy)
     candidates = valid
     if box is not None:
-        box = np.asarray(box, dtype=float)
-        if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
-            raise DepthError(f"box must be (2, 3) float metres, rows (min, max) with min < max, got {box.tolist()}")
         vv, uu = np.nonzero(valid)
-        points = _lift(uu, vv, z[vv, uu], intrinsics)
+        points = _lift(uu + c0, vv + r0, zr[vv, uu], intrinsics)
         inside = np.all((points >= box[0]) & (points <= box[1]), axis=1)
         candidates = valid.copy()
         candidates[vv[~inside], uu[~inside]] = False
@@ -164,29 +224,32 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
                 f"no valid point lies in the box {np.round(box, 3).tolist()} m (the depth data spans "
                 f"{np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()} m): the hand is outside the box",
                 reason="outside-box")
-    grid = (candidates & ~_far_side_of_jumps(z, jump)).astype(np.uint8)
+    grid = (candidates & ~_far_side_of_jumps(zr, jump)).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=4)
     # A blob's metric area is the sum of its pixels' footprints; one whose pixel count times the largest footprint
-    # in the image is under min_area cannot reach it, and the others' areas are summed in their own windows (each
+    # in the region is under min_area cannot reach it, and the others' areas are summed in their own windows (each
     # window's bincount adds the blob's footprints in the whole image's order, so the sums are the same).
-    most = (float(z.max()) / f) ** 2
-    blobs = []  # (has fingers, nearest depth, label, (window, palm))
+    most = (float(zr.max()) / f) ** 2
+    blobs = []  # (has fingers, nearest depth, label, (window, palm, cut))
     widest = []  # of the hand-sized blobs without a palm
     for i in np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] * most >= min_area) + 1:
         left, top, width, height = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                                cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-        win = _window(top, left, top + height - 1, left + width - 1, z.shape)
+        win = _window(top, left, top + height - 1, left + width - 1, zr.shape)
         own = labels[win] == i
-        footprint = (z[win] / f) ** 2
+        footprint = (zr[win] / f) ** 2
         if np.bincount(own.ravel(), weights=footprint.ravel(), minlength=2)[1] < min_area:
             continue
-        zs = z[win][own]
+        zs = zr[win][own]
         nearest = float(np.partition(zs, min(len(zs) - 1, 100))[min(len(zs) - 1, 100)])
-        palm = _find_palm(own, z[win], f, footprint, palm_radius_range)
-        if palm[5] > palm_radius_range[1] + _WIDER_THAN_A_PALM:
+        palm = _find_palm(own, zr[win], f, footprint, palm_radius_range)
+        # A blob the window cuts stays a candidate, however wide it looks here: if it is preferred, the whole
+        # image is searched (None below).
+        cut = _cut_by(region, z.shape, top, left, top + height - 1, left + width - 1)
+        if not cut and palm[5] > palm_radius_range[1] + _WIDER_THAN_A_PALM:
             widest.append(palm[5])  # its palm-wide places are a band along the edge of something wider
             continue
-        blobs.append((palm[3] < min_finger_area, nearest, i, (win, own, palm)))
+        blobs.append((palm[3] < min_finger_area, nearest, i, (win, own, palm, cut)))
     where = " in the box" if box is not None else ""
     if not blobs and widest:
         raise DepthFrameError(
@@ -195,39 +258,44 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
             f"{(palm_radius_range[1] + _WIDER_THAN_A_PALM) * 100:g} cm in radius (the least "
             f"{min(widest) * 100:.3g} cm): a wall or the body, not a hand", reason="no-hand")
     if not blobs:
-        areas = np.bincount(labels.ravel(), weights=((z / f) ** 2).ravel(), minlength=n)
+        areas = np.bincount(labels.ravel(), weights=((zr / f) ** 2).ravel(), minlength=n)
         raise DepthFrameError(
             f"no blob of a hand's size (>= {min_area * 1e4:.0f} cm^2; the largest is "
             f"{areas[1:].max(initial=0) * 1e4:.1f} cm^2)" + where, reason="no-hand")
     # The nearest blob with fingers (thin parts around a palm-sized place); the nearest one if none has.
-    _, _, best, (bwin, own, (pv, pu, palm_radius, _, thin, _, blob_dist)) = min(blobs, key=lambda b: b[:3])
+    _, _, best, (bwin, own, (pv, pu, palm_radius, _, thin, _, blob_dist), cut) = min(blobs, key=lambda b: b[:3])
+    if cut:  # the window holds part of it: the whole image has the rest
+        return None
     pv, pu = pv + bwin[0].start, pu + bwin[1].start
-    blob = np.zeros(z.shape, dtype=bool)
+    blob = np.zeros(zr.shape, dtype=bool)
     blob[bwin] = own
     window = (slice(max(pv - 4, 0), pv + 5), slice(max(pu - 4, 0), pu + 5))
-    palm_z = float(np.median(z[window][blob[window]]))
-    centre = _lift(np.array([pu]), np.array([pv]), z[pv:pv + 1, pu], intrinsics)[0] * (palm_z / z[pv, pu])
+    palm_z = float(np.median(zr[window][blob[window]]))
+    centre = _lift(np.array([pu + c0]), np.array([pv + r0]), zr[pv:pv + 1, pu], intrinsics)[0] * (palm_z / zr[pv, pu])
     # Digits curled toward the camera are cut off from the blob by their own depth jump; the valid pixels in front
     # of the palm (or barely behind it, like the palm's far-side ring around such a digit) join them back.
-    joinable = ((z > palm_z - palm_band[0]) & (z < palm_z + palm_band[1])
-                & (blob | (candidates & (z < palm_z + 0.03))))
+    joinable = ((zr > palm_z - palm_band[0]) & (zr < palm_z + palm_band[1])
+                & (blob | (candidates & (zr < palm_z + 0.03))))
     # From here on, all in the window around the blob and the pixels that may join it.
     top, left, bottom, right = _bounds(blob)
     if joinable.any():
         jt, jl, jb, jr = _bounds(joinable)
         top, left, bottom, right = min(top, jt), min(left, jl), max(bottom, jb), max(right, jr)
-    win = _window(top, left, bottom, right, z.shape)
-    r0, c0 = win[0].start, win[1].start
-    zw, joinable, blob_w = z[win], joinable[win], blob[win]
+    win = _window(top, left, bottom, right, zr.shape)
+    w0, x0 = win[0].start, win[1].start  # the window's place in the region
+    zw, joinable, blob_w = zr[win], joinable[win], blob[win]
     xyz = np.zeros(zw.shape + (3,))  # the camera-frame points of the blob's and the joinable pixels, 0 elsewhere
     vv, uu = np.nonzero(blob_w | joinable)
-    points = _lift(uu + c0, vv + r0, zw[vv, uu], intrinsics)
+    points = _lift(uu + x0 + c0, vv + w0 + r0, zw[vv, uu], intrinsics)
     xyz[vv, uu] = points
     band = np.zeros_like(joinable)
     band[vv, uu] = np.linalg.norm(points - centre, axis=-1) < reach
     band &= joinable
-    hand = _component_at(band, pv - r0, pu - c0)
-    sub = (slice(bwin[0].start - r0, bwin[0].stop - r0), slice(bwin[1].start - c0, bwin[1].stop - c0))
+    hand = _component_at(band, pv - w0, pu - x0)
+    ht, hl, hb, hr = _bounds(hand)
+    if _cut_by(region, z.shape, ht + w0, hl + x0, hb + w0, hr + x0):
+        return None  # the hand's pixels may go on beyond the window
+    sub = (slice(bwin[0].start - w0, bwin[0].stop - w0), slice(bwin[1].start - x0, bwin[1].stop - x0))
     thin_w = np.zeros_like(blob_w)
     thin_w[sub] = thin
 
@@ -235,7 +303,8 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
     if cut_forearm:
         dist_w = np.zeros(zw.shape, dtype=blob_dist.dtype)
         dist_w[sub] = blob_dist
-        edges = (win[0].start == 0, win[0].stop == z.shape[0], win[1].start == 0, win[1].stop == z.shape[1])
+        edges = (win[0].start + r0 == 0, win[0].stop + r0 == z.shape[0], win[1].start + c0 == 0,
+                 win[1].stop + c0 == z.shape[1])
         hand, forearm = _cut_forearm(hand, xyz, zw, f, centre, palm_radius, dist_w, edges, reach)
     footprint = (zw / f) ** 2
     if np.sum(footprint[hand]) < 0.5 * min_area:
@@ -257,10 +326,12 @@ def segment_hand(depth: np.ndarray, intrinsics: Intrinsics, *, box=None, jump: f
         vv, uu = np.nonzero(hand)
         far = np.zeros(hand.shape, dtype=bool)
         far[vv, uu] = (xyz[vv, uu] - centre) @ -fingers > 1.25 * palm_radius
-        hand = _component_at(hand & ~far, pv - r0, pu - c0)
+        hand = _component_at(hand & ~far, pv - w0, pu - x0)
     mask = np.zeros(z.shape, dtype=bool)
-    mask[win] = hand
-    return HandSegmentation(mask, blob, centre, palm_radius, forearm, z, fingers)
+    mask[r0 + win[0].start:r0 + win[0].stop, c0 + win[1].start:c0 + win[1].stop] = hand
+    blob_full = np.zeros(z.shape, dtype=bool)
+    blob_full[r0 + bwin[0].start:r0 + bwin[0].stop, c0 + bwin[1].start:c0 + bwin[1].stop] = own
+    return HandSegmentation(mask, blob_full, centre, palm_radius, forearm, z, fingers)
 
 
 #: :func:`segment_hand`: a blob with a place this much wider than the largest palm (metres of inscribed radius)

@@ -113,3 +113,81 @@ def test_real_segmentation_finds_a_hand_in_every_frame():
             assert 0.035 < seg.palm_radius < 0.06
             extent = np.ptp(image.points, axis=0)
             assert extent[:2].max() < 0.25
+
+
+@pytest.fixture(scope="module")
+def video(hand):
+    """Six consecutive rendered frames of the wave (1 mm noise, turning 1 deg a frame), raw depth."""
+    from estimation.rig import place_before_camera, render_depth
+    from handkin.sequences import make_sequence
+
+    rng = np.random.default_rng(3)
+    truth = place_before_camera(hand, make_sequence("wave", hand)[60:66], roll_step=1.0)
+    return [render_depth(hand, q, INTR, noise=0.001, rng=rng) for q in truth]
+
+
+def _same(a, b) -> bool:
+    return (np.array_equal(a.mask, b.mask) and np.array_equal(a.blob, b.blob)
+            and np.array_equal(a.palm_centre, b.palm_centre) and a.palm_radius == b.palm_radius
+            and np.array_equal(a.finger_direction, b.finger_direction) and a.forearm_direction == b.forearm_direction)
+
+
+def test_the_window_around_the_previous_hand_gives_the_whole_images_segmentation(video, monkeypatch):
+    """Video: each frame segmented in a window around the previous frame's hand gives the pixels, palm and digits'
+    direction of the whole image's segmentation, to the bit; the window is a part of the image."""
+    from estimation.depth import segmentation
+
+    regions = []
+    whole = segmentation._segment
+
+    def recorded(z, intrinsics, region, **options):
+        regions.append(region)
+        return whole(z, intrinsics, region, **options)
+
+    monkeypatch.setattr(segmentation, "_segment", recorded)
+    previous = None
+    for depth in video:
+        regions.clear()
+        seg = segment_hand(depth, INTR, near=previous)
+        searched = list(regions)
+        assert _same(seg, segment_hand(depth, INTR))
+        if previous is not None:  # found in the window: one search, of a quarter of the image or less
+            (rows, cols), = searched
+            assert (rows.stop - rows.start) * (cols.stop - cols.start) < INTR.width * INTR.height / 4
+        previous = seg
+
+
+@pytest.mark.parametrize("shift", [8, 40, 120])
+def test_a_hand_that_left_the_window_is_found_in_the_whole_image(video, shift, monkeypatch):
+    """The hand moved partly or wholly out of the previous frame's window (it touches the window's side, or is
+    beyond it): the whole image is searched, and gives the whole image's segmentation."""
+    from estimation.depth import segmentation
+
+    previous = segment_hand(video[0], INTR)
+    moved = np.zeros_like(video[1])
+    moved[:, shift:] = video[1][:, :-shift]
+    searched = []
+    whole = segmentation._segment
+    monkeypatch.setattr(segmentation, "_segment",
+                        lambda z, intrinsics, region, **o: searched.append(region) or whole(z, intrinsics, region, **o))
+    seg = segment_hand(moved, INTR, near=previous)
+    sizes = [(rows.stop - rows.start, cols.stop - cols.start) for rows, cols in searched]
+    assert _same(seg, segment_hand(moved, INTR))
+    if shift == 8:  # still well inside the window
+        assert len(sizes) == 1 and sizes[0] != (INTR.height, INTR.width)
+    else:
+        assert len(sizes) == 2 and sizes[1] == (INTR.height, INTR.width)
+
+
+def test_a_window_keeps_the_hand_when_something_nearer_appears_elsewhere():
+    """Tracking semantics: a nearer blob outside the previous hand's window is not taken for the hand (the whole
+    image's search would take it); one that enters the window is."""
+    v, u = np.mgrid[:INTR.height, :INTR.width]
+    hand = (u - 160) ** 2 + (v - 240) ** 2 < 45**2
+    other = (u - 500) ** 2 + (v - 240) ** 2 < 60**2
+    depth = np.zeros((INTR.height, INTR.width), np.uint16)
+    depth[hand] = round(0.6 / INTR.depth_scale)
+    previous = segment_hand(depth, INTR, cut_forearm=False)
+    depth[other] = round(0.45 / INTR.depth_scale)
+    assert (segment_hand(depth, INTR, cut_forearm=False).mask == other).all()
+    assert (segment_hand(depth, INTR, cut_forearm=False, near=previous).mask == hand).all()
