@@ -45,13 +45,21 @@ SOURCES: dict[str, str] = {
                 "(hyperextension; the thumb's MCP and IP)",
     "cobos2008": "Cobos, Ferre, Sanchez Uran, Ortego and Pena (2008), Efficient human hand kinematics for "
                  "manipulation tasks, IROS, table 1 (thumb CMC)",
+    "chang2008": "Chang and Pollard (2008), Method for determining kinematic parameters of the in vivo thumb "
+                 "carpometacarpal joint, IEEE Transactions on Biomedical Engineering 55(7), 1897-1906 (the thumb "
+                 "CMC's active ranges in 24 subjects: flexion-extension 76 deg, abduction-adduction 43, "
+                 "pronation-supination 23)",
 }
 
-# (lower, upper) degrees and source keys; the finger rows apply to each of the four fingers.
+# (lower, upper) degrees and source keys; the finger rows apply to each of the four fingers. The thumb CMC's
+# abduction and rotation ranges are about as wide as Chang and Pollard's active ranges (43 and 23 deg): the
+# abduction keeps Cobos's adducted end, at which a flat open hand's thumb lies (the SR305 open palm's fits, free to
+# -30 deg, settle at -15 to -25 and cover the hand's pixels no better), and reaches 45 deg from it; the rotation
+# about the bone, which round segments do not show, is centred on the rest pose.
 _THUMB = {
     "thumb_cmc_flexion": ((-20.0, 50.0), ("cobos2008",)),
-    "thumb_cmc_abduction": ((-20.0, 60.0), ("cobos2008",)),
-    "thumb_cmc_rotation": ((-40.0, 40.0), ("cobos2008",)),
+    "thumb_cmc_abduction": ((-20.0, 25.0), ("cobos2008", "chang2008")),
+    "thumb_cmc_rotation": ((-12.0, 12.0), ("chang2008",)),
     "thumb_mcp_flexion": ((-20.0, 65.0), ("aaos1965",)),
     "thumb_ip_flexion": ((-20.0, 85.0), ("aaos1965",)),
 }
@@ -64,7 +72,8 @@ _FINGER = {
 _TABLE = {**_THUMB, **{f"{f}_{j}": row for f in FINGERS for j, row in _FINGER.items()}}
 
 #: The published limits, (lower, upper) degrees by URDF joint name: flexion from Lin et al. (2000),
-#: hyperextension from the AAOS (1965), the thumb CMC from Cobos et al. (2008); see :data:`SOURCES`.
+#: hyperextension from the AAOS (1965), the thumb CMC from Cobos et al. (2008) with the abduction's and rotation's
+#: ranges of Chang and Pollard (2008); see :data:`SOURCES`.
 PUBLISHED_LIMITS_DEG: dict[str, tuple[float, float]] = {n: _TABLE[n][0] for n in JOINT_NAMES}
 
 #: Radians: the narrowest range a joint may have. A URDF file keeps limits to 1e-9 rad, so that two limits this

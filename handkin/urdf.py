@@ -25,7 +25,11 @@ constraints of human hand motion", IEEE Workshop on Human Motion, pp. 121-126 (M
 DIP 0..90, MCP abduction +-15..20), with the hyperextension of the American Academy of Orthopaedic Surgeons
 (1965), "Joint motion: method of measuring and recording" (MCP up to 30-45 deg, PIP about 10, DIP 10-20, thumb IP
 about 20); thumb CMC ranges from Cobos et al. (2008), "Efficient human hand kinematics for manipulation tasks",
-IROS, table 1. :func:`build_description` takes other ``limits``; :func:`with_limits` sets them on any description.
+IROS, table 1, the abduction's and rotation's narrowed to the active ranges of Chang and Pollard (2008), "Method for
+determining kinematic parameters of the in vivo thumb carpometacarpal joint", IEEE TBME. The CMC stays the paper's
+ball (three axes through one point): Chang and Pollard's two axes 4.6 mm apart and 87 deg skew are followed by the
+ball's thumb to 0.3 mm (median; ``docs/benchmarks.md``). :func:`build_description` takes other ``limits``;
+:func:`with_limits` sets them on any description.
 
 A written URDF carries numbers a person can read and every machine prints alike: lengths and positions to
 :data:`LENGTH_PRECISION` (1e-9 m), angles, axes and colours to :data:`ANGLE_PRECISION` (1e-9 rad), masses and

@@ -470,14 +470,14 @@
     <parent link="thumb_cmc_virtual1" />
     <child link="thumb_cmc_virtual2" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.34906585" upper="1.047197551" effort="1" velocity="10" />
+    <limit lower="-0.34906585" upper="0.436332313" effort="1" velocity="10" />
   </joint>
   <joint name="thumb_cmc_rotation" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="thumb_cmc_virtual2" />
     <child link="thumb_metacarpal" />
     <axis xyz="1 0 0" />
-    <limit lower="-0.698131701" upper="0.698131701" effort="1" velocity="10" />
+    <limit lower="-0.20943951" upper="0.20943951" effort="1" velocity="10" />
   </joint>
   <joint name="thumb_mcp_flexion" type="revolute">
     <origin xyz="0.047439 0 0" rpy="0 0 0" />
