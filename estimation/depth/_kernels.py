@@ -12,6 +12,10 @@ most.
   keeps: the solid each of the hand's 15,000 seen points lies nearest to and its distance to that solid's surface,
   counted per segment, in one pass, without the (N,) and (N, 3) arrays of the matched geometry that the general
   match (:func:`~estimation.depth.nearest_surface`) builds: about 3 ms against 9.
+* :func:`surface_distances`, for the depth tracker's loss test (:func:`~estimation.depth.surface._surface_error`,
+  every fit of every frame): the seen points' distances to the model's surface by the match of
+  :func:`support_counts`, in one pass: the whole-array match (:func:`~estimation.depth.surface_distance`) builds a
+  dozen (N,) and (N, 3) arrays for its 1,500 points, about 1 ms against 0.2 here, on the tracker's thread.
 * :func:`far_side`, for :func:`~estimation.depth.segmentation.segment_hand`'s blobs: the pixels behind a depth
   jump, one pass over the whole image instead of eight whole-image array operations: 0.5 ms against 4.
 * :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
@@ -32,7 +36,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["extruded_keys", "far_side", "nearest_solid", "ring_sums", "support_counts"]
+__all__ = ["extruded_keys", "far_side", "nearest_solid", "ring_sums", "support_counts", "surface_distances"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -228,3 +232,52 @@ def far_side(z, jump):  # pragma: no cover - compiled
                     far[y, x] = True
                     break
     return far
+
+
+@numba.njit(cache=True, nogil=True)
+def surface_distances(points, radius, half, centre, axis):  # pragma: no cover - compiled
+    """Per point, the absolute distance to the surface of the solid it is matched to: the match and the signed
+    distance of :func:`support_counts` (the solid :func:`nearest_solid` picks).
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres
+    radius, half, centre, axis :
+        As :func:`nearest_solid`.
+
+    Returns
+    -------
+    (N,) float, metres
+    """
+    out = np.empty(len(points))
+    reach = np.sqrt(radius * radius + half * half)
+    j_prev = 0
+    for n in range(len(points)):
+        p0, p1, p2 = points[n, 0], points[n, 1], points[n, 2]
+        best = np.inf
+        j = j_prev
+        best_dr = 0.0
+        best_dt = 0.0
+        for k in range(-1, len(radius)):
+            s = j_prev if k < 0 else k
+            if k == j_prev:
+                continue
+            d0 = p0 - centre[s, 0]
+            d1 = p1 - centre[s, 1]
+            d2 = p2 - centre[s, 2]
+            if k >= 0:
+                gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - reach[s]
+                if gap > 0.0 and gap * gap > best * (1.0 + 1e-9) + 1e-30:
+                    continue
+            key, dr, dt = _solid_key(d0, d1, d2, axis, radius, half, s)
+            if key < best or (key == best and s < j):
+                best = key
+                j = s
+                best_dr = dr
+                best_dt = dt
+        j_prev = j
+        if best_dr <= 0.0 and best_dt <= 0.0:
+            out[n] = abs(max(best_dr, best_dt))
+        else:
+            out[n] = math.hypot(max(best_dr, 0.0), max(best_dt, 0.0))
+    return out

@@ -23,7 +23,7 @@ from ..tracker import Observation
 from .exceptions import DepthError, DepthFrameError
 from .images import list_depth_images, read_depth_image
 from .intrinsics import Intrinsics, load_intrinsics
-from .segmentation import HandSegmentation, segment_hand
+from .segmentation import HandSegmentation, segment_hand, visible_points
 from .view import POINT_WEIGHT, DepthView
 from .voxels import DEFAULT_FILL_BACK, DEFAULT_VOXEL_SIZE, depth_to_voxels
 
@@ -93,6 +93,7 @@ def depth_observation(depth: np.ndarray, intrinsics: Intrinsics, *, voxel_size: 
         raise DepthError(f"{name}: {exc}" if name else str(exc)) from None
     t2 = time.perf_counter()
     view = DepthView.from_segmentation(seg, intrinsics, point_weight=point_weight) if free_space else None
+    visible_points(seg, intrinsics)  # made here, kept with the segmentation for the tracker's loss test
     timings["view"] = time.perf_counter() - t2
     log.debug("%s: %d voxels", name or "depth frame", image.n_points)
     return Observation(image, view=view, data=seg, name=name, timings=timings)
@@ -108,28 +109,34 @@ def depth_observations(depth_images: Iterable[np.ndarray], intrinsics: Intrinsic
     (:func:`segment_hand` ``near``): the whole image's pixels when the hand is found whole there, at a fraction of
     the cost; the first frame, and the one after a frame without a hand, are searched whole.
 
-    With ``ahead`` > 0, the images are read and made into observations in a thread of their own, at most
-    ``ahead`` frames ahead of the consumer: one frame's segmentation and voxels (OpenCV and the compiled kernels,
-    which release the interpreter's lock) run while the tracker fits the one before. An error there is raised
-    here, at the frame it came with. 0: all in the caller's thread."""
+    With ``ahead`` > 0, the images are made into observations in a thread of their own, at most ``ahead`` frames
+    ahead of the consumer: one frame's segmentation and voxels (OpenCV and the compiled kernels, which release the
+    interpreter's lock) run while the tracker fits the one before; and the images are taken from
+    ``depth_images`` (a file's decoding, a camera's wait) in another, as many ahead of that. An error there is
+    raised here, at the frame it came with. 0: all in the caller's thread."""
     if not isinstance(intrinsics, Intrinsics):
         intrinsics = load_intrinsics(intrinsics)
     if isinstance(ahead, bool) or not isinstance(ahead, int) or ahead < 0:
         raise ValueError(f"ahead must be a whole number of frames >= 0, got {ahead!r}")
     names = iter(names) if names is not None else None
 
-    def made():
+    def made(images, own: bool):
         previous = None  # the last frame's segmentation (None: none, or no hand in it)
-        for depth in depth_images:
-            obs = depth_observation(depth, intrinsics, name=next(names, None) if names else None,
-                                    near=previous if near_previous else None, **options)
-            previous = obs.data
-            yield obs
+        try:
+            for depth in images:
+                obs = depth_observation(depth, intrinsics, name=next(names, None) if names else None,
+                                        near=previous if near_previous else None, **options)
+                previous = obs.data
+                yield obs
+        finally:
+            if own:  # the images' thread, stopped by the one thread that takes from it
+                images.close()
 
     if ahead == 0:
-        yield from made()
+        yield from made(depth_images, False)
         return
-    yield from run_ahead(made(), ahead, name="depth-observations")
+    yield from run_ahead(made(run_ahead(depth_images, ahead, name="depth-images"), True), ahead,
+                         name="depth-observations")
 
 
 def folder_observations(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike, *,

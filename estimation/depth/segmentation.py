@@ -284,12 +284,16 @@ def _segment(z: np.ndarray, intrinsics: Intrinsics, region: tuple[slice, slice],
     win = _window(top, left, bottom, right, zr.shape)
     w0, x0 = win[0].start, win[1].start  # the window's place in the region
     zw, joinable, blob_w = zr[win], joinable[win], blob[win]
-    xyz = np.zeros(zw.shape + (3,))  # the camera-frame points of the blob's and the joinable pixels, 0 elsewhere
-    vv, uu = np.nonzero(blob_w | joinable)
-    points = _lift(uu + x0 + c0, vv + w0 + r0, zw[vv, uu], intrinsics)
-    xyz[vv, uu] = points
+    # The camera-frame points of the blob's and the joinable pixels, 0 elsewhere. Here and below, the pixels
+    # looked at are indexed by their flat place in the window (np.flatnonzero, the order of np.nonzero), through
+    # flat views of the arrays: a third of the time of indexing them by row and column.
+    xyz = np.zeros(zw.shape + (3,))
+    idx = np.flatnonzero(blob_w | joinable)
+    vv, uu = np.divmod(idx, zw.shape[1])
+    points = _lift(uu + x0 + c0, vv + w0 + r0, zw.reshape(-1)[idx], intrinsics)
+    xyz.reshape(-1, 3)[idx] = points
     band = np.zeros_like(joinable)
-    band[vv, uu] = np.linalg.norm(points - centre, axis=-1) < reach
+    band.reshape(-1)[idx] = np.linalg.norm(points - centre, axis=-1) < reach
     band &= joinable
     hand = _component_at(band, pv - w0, pu - x0)
     ht, hl, hb, hr = _bounds(hand)
@@ -313,19 +317,20 @@ def _segment(z: np.ndarray, intrinsics: Intrinsics, region: tuple[slice, slice],
     # Where the digits point: the mean direction, from the palm centre, of the hand's thin (finger-wide) pixels
     # beyond the palm, each digit counted by its area. The thumb pulls it by about 15 deg toward its side.
     fingers = None
-    digits = hand & thin_w
-    offset = xyz[digits] - centre
-    if np.sum(footprint[digits]) >= min_finger_area and len(offset):
+    digits = np.flatnonzero(hand & thin_w)
+    offset = xyz.reshape(-1, 3)[digits] - centre
+    area = footprint.reshape(-1)[digits]
+    if np.sum(area) >= min_finger_area and len(offset):
         unit = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)
-        mean = (footprint[digits][:, None] * unit).sum(axis=0)
+        mean = (area[:, None] * unit).sum(axis=0)
         if np.linalg.norm(mean) > 1e-9:
             fingers = mean / np.linalg.norm(mean)
     if forearm is None and fingers is not None and cut_forearm:
         # No forearm wide enough to see (it leaves the view or recedes along the ray): cut what lies beyond the
         # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
-        vv, uu = np.nonzero(hand)
+        idx = np.flatnonzero(hand)
         far = np.zeros(hand.shape, dtype=bool)
-        far[vv, uu] = (xyz[vv, uu] - centre) @ -fingers > 1.25 * palm_radius
+        far.reshape(-1)[idx] = (xyz.reshape(-1, 3)[idx] - centre) @ -fingers > 1.25 * palm_radius
         hand = _component_at(hand & ~far, pv - w0, pu - x0)
     mask = np.zeros(z.shape, dtype=bool)
     mask[r0 + win[0].start:r0 + win[0].stop, c0 + win[1].start:c0 + win[1].stop] = hand
@@ -443,11 +448,12 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: 
     # the offsets from the palm centre and their lengths only where they are looked at, the hand's and the blob's
     # wide pixels (over the whole window they cost more than the rest of the cut)
     wide = blob_dist > finger_halfwidth
-    vv, uu = np.nonzero(hand | wide)
+    idx = np.flatnonzero(hand | wide)  # flat places, as in segment_hand
     offset = np.zeros(xyz.shape)
-    offset[vv, uu] = xyz[vv, uu] - centre
+    rel = xyz.reshape(-1, 3)[idx] - centre
+    offset.reshape(-1, 3)[idx] = rel
     r = np.zeros(hand.shape)
-    r[vv, uu] = np.linalg.norm(offset[vv, uu], axis=-1)
+    r.reshape(-1)[idx] = np.linalg.norm(rel, axis=-1)
     thick = hand & (dist > finger_halfwidth) & (r > 1.4 * palm_radius)
     if not thick.any():
         return hand, None
@@ -471,9 +477,9 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: 
 def _beyond(hand: np.ndarray, offset: np.ndarray, direction: np.ndarray, distance: float) -> np.ndarray:
     """The hand's pixels whose offset (H, W, 3) reaches further than ``distance`` along ``direction``, found at the
     hand's pixels only."""
-    vv, uu = np.nonzero(hand)
+    idx = np.flatnonzero(hand)
     out = np.zeros(hand.shape, dtype=bool)
-    out[vv, uu] = offset[vv, uu] @ direction >= distance
+    out.reshape(-1)[idx] = offset.reshape(-1, 3)[idx] @ direction >= distance
     return out
 
 
@@ -482,17 +488,28 @@ def visible_points(segmentation: HandSegmentation, intrinsics: Intrinsics,
     """The hand's seen surface points (its pixels with depth, without the forearm), camera frame, metres: all of
     them, or at most ``max_points`` evenly taken in pixel order (:class:`DepthView`'s data-to-model term keeps
     :data:`VIEW_POINTS`). What :func:`surface_bends` and :func:`surface_distance` take for a segmented frame."""
-    z = _segmentation_depth(segmentation)
-    mask = np.asarray(segmentation.mask, dtype=bool)
-    if not mask.any():
-        return np.zeros((0, 3))
-    window = _window(*_bounds(mask), mask.shape)  # the same pixels in the same order, found in the hand's window
-    v, u = np.nonzero(mask[window] & (z[window] > 0))
-    v, u = v + window[0].start, u + window[1].start
+    # All the points are lifted once per segmentation and intrinsics and kept with it (read-only): a tracked frame
+    # takes them for its loss test, its diagnostics and its refinement, and the frames' observations, made in a
+    # thread of their own, make them there (:func:`~estimation.depth.depth_observation`). Every ``step``-th of
+    # them are those of every ``step``-th pixel: each point is its own pixel's.
+    kept = segmentation.__dict__.get("_seen_points")
+    if kept is not None and (kept[0] is intrinsics or kept[0] == intrinsics):
+        points = kept[1]
+    else:
+        z = _segmentation_depth(segmentation)
+        mask = np.asarray(segmentation.mask, dtype=bool)
+        if not mask.any():
+            return np.zeros((0, 3))
+        window = _window(*_bounds(mask), mask.shape)  # the same pixels in the same order, found in the hand's window
+        v, u = np.nonzero(mask[window] & (z[window] > 0))
+        points = _lift(u + window[1].start, v + window[0].start, z[v + window[0].start, u + window[1].start],
+                       intrinsics)
+        points.flags.writeable = False
+        object.__setattr__(segmentation, "_seen_points", (intrinsics, points))  # frozen: not one of its fields
     if max_points is not None:
-        step = max(1, -(-len(u) // max(int(max_points), 1)))
-        u, v = u[::step], v[::step]
-    return _lift(u, v, z[v, u], intrinsics)
+        step = max(1, -(-len(points) // max(int(max_points), 1)))
+        return points[::step]
+    return points
 
 
 def _segmentation_depth(segmentation: HandSegmentation) -> np.ndarray:

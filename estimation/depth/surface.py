@@ -193,5 +193,11 @@ def unseen_segments(hand: HandModel, support) -> list[list[str]]:
 
 def _surface_error(hand: HandModel, q, segmentation: HandSegmentation, intrinsics: Intrinsics,
                    max_points: int = VIEW_POINTS) -> float:
-    """Mean :func:`surface_distance` of the visible hand points (:func:`visible_points`), metres."""
-    return float(surface_distance(hand, q, visible_points(segmentation, intrinsics, max_points)).mean())
+    """Mean :func:`surface_distance` of the visible hand points (:func:`visible_points`), metres: the same match
+    and distances in one compiled pass (:mod:`._kernels` says why)."""
+    from ._kernels import surface_distances
+
+    points = np.ascontiguousarray(visible_points(segmentation, intrinsics, max_points), dtype=float)
+    mu, R = hand.segment_frames(q)
+    _, radius, half, centre, axis = hand.placed_solids(mu, R)
+    return float(surface_distances(points, radius, half, centre, axis).mean())

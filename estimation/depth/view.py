@@ -95,52 +95,88 @@ class DepthView:
     def __init__(self, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics, *, sigma: float = 0.003,
                  margin: float = 0.004, robust: float = 3.0, points: np.ndarray | None = None,
                  point_weight: float = POINT_WEIGHT):
-        import cv2
-
         depth = np.asarray(depth, dtype=float)
         mask = np.asarray(mask, dtype=bool)
         if depth.shape != (intrinsics.height, intrinsics.width) or mask.shape != depth.shape:
             raise DepthError(f"depth {depth.shape} and mask {mask.shape} must both be the intrinsics' "
                              f"{(intrinsics.height, intrinsics.width)}")
+        self._configure(intrinsics, sigma, margin, robust, points, point_weight)
+        self._set_maps(depth, _closed(mask).astype(bool), (0, 0))
+
+    def _configure(self, intrinsics, sigma, margin, robust, points, point_weight) -> None:
         if not (sigma > 0 and margin >= 0 and robust > 0):
             raise ValueError(f"sigma and robust must be > 0 and margin >= 0, got {sigma!r}, {robust!r}, {margin!r}")
         self.intrinsics, self.sigma, self.margin, self.robust = intrinsics, float(sigma), float(margin), float(robust)
         self._set_points(points, point_weight)
-        hand = _closed(mask).astype(bool)
-        # The maps are kept over the hand's window (its pixels' bounding box and :data:`_VIEW_MARGIN` around it),
-        # not the whole image: the distance transform and its derivatives over a 640 x 480 image cost about 10 ms
-        # a frame, over the hand's window 1-2. A point projecting outside the window is at least the margin from
-        # every hand pixel; its distance is the window's edge pixel's plus the way to it (the whole image's edge
-        # is treated the same way).
-        self._origin = (0, 0)
-        if hand.any():
-            top, left, bottom, right = _bounds(hand)
-            rows = slice(max(top - _VIEW_MARGIN, 0), min(bottom + 1 + _VIEW_MARGIN, hand.shape[0]))
-            cols = slice(max(left - _VIEW_MARGIN, 0), min(right + 1 + _VIEW_MARGIN, hand.shape[1]))
-            hand, depth = hand[rows, cols], depth[rows, cols]
-            self._origin = (rows.start, cols.start)
-        self._front = np.where(hand & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
-        self._dt = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
-        # the central differences (Sobel / 8); the scale applied inside the filter, exact as a power of 2
-        self._dt_du = cv2.Sobel(self._dt, cv2.CV_64F, 1, 0, ksize=3, scale=0.125)
-        self._dt_dv = cv2.Sobel(self._dt, cv2.CV_64F, 0, 1, ksize=3, scale=0.125)
         self._K = intrinsics.camera_matrix
         self._dist = np.zeros(5) if intrinsics.distortion is None else np.array(intrinsics.distortion)
         self._f = 0.5 * (intrinsics.fx + intrinsics.fy)
 
+    def _set_maps(self, depth: np.ndarray, hand: np.ndarray, origin: tuple[int, int]) -> None:
+        """The maps of the hand's pixels (closed): ``hand`` is a window of the image, its first pixel at ``origin``
+        (row, column), that holds all of them; ``depth`` is the whole image's (metres).
+
+        The maps are kept over the hand's window (its pixels' bounding box and :data:`_VIEW_MARGIN` around it),
+        not the whole image: the distance transform and its derivatives over a 640 x 480 image cost about 10 ms
+        a frame, over the hand's window 1-2. A point projecting outside the window is at least the margin from
+        every hand pixel; its distance is the window's edge pixel's plus the way to it (the whole image's edge is
+        treated the same way)."""
+        import cv2
+
+        rows, cols = slice(0, depth.shape[0]), slice(0, depth.shape[1])
+        if hand.any():
+            top, left, bottom, right = _bounds(hand)
+            rows = slice(max(origin[0] + top - _VIEW_MARGIN, 0), min(origin[0] + bottom + 1 + _VIEW_MARGIN,
+                                                                     depth.shape[0]))
+            cols = slice(max(origin[1] + left - _VIEW_MARGIN, 0), min(origin[1] + right + 1 + _VIEW_MARGIN,
+                                                                      depth.shape[1]))
+        window = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=bool)
+        # the part of ``hand`` that overlaps the window, copied in (the rest of ``hand`` is empty)
+        r = slice(max(rows.start, origin[0]), min(rows.stop, origin[0] + hand.shape[0]))
+        c = slice(max(cols.start, origin[1]), min(cols.stop, origin[1] + hand.shape[1]))
+        window[r.start - rows.start:r.stop - rows.start, c.start - cols.start:c.stop - cols.start] = \
+            hand[r.start - origin[0]:r.stop - origin[0], c.start - origin[1]:c.stop - origin[1]]
+        depth = depth[rows, cols]
+        self._origin = (rows.start, cols.start)
+        self._front = np.where(window & (depth > 0), depth, np.inf)  # observed depth of the hand's pixels
+        self._dt = cv2.distanceTransform((~window).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
+        # the central differences (Sobel / 8); the scale applied inside the filter, exact as a power of 2
+        self._dt_du = cv2.Sobel(self._dt, cv2.CV_64F, 1, 0, ksize=3, scale=0.125)
+        self._dt_dv = cv2.Sobel(self._dt, cv2.CV_64F, 0, 1, ksize=3, scale=0.125)
+
     @classmethod
     def from_segmentation(cls, segmentation: HandSegmentation, intrinsics: Intrinsics, *, band: float = 0.05,
-                          max_points: int = VIEW_POINTS, **kwargs) -> DepthView:
+                          max_points: int = VIEW_POINTS, sigma: float = 0.003, margin: float = 0.004,
+                          robust: float = 3.0, points: np.ndarray | None = None,
+                          point_weight: float = POINT_WEIGHT) -> DepthView:
         """The view of a segmented frame (:func:`segment_hand` keeps the frame's depth for this): the hand's
         pixels and those of its blob within ``band`` metres of the hand's depth range (the forearm near the
         wrist, not the body the arm leads to); for the data-to-model term, at most ``max_points`` of the hand's
-        own surface points (the forearm's left out: the model has none), evenly taken in pixel order."""
+        own surface points (the forearm's left out: the model has none), evenly taken in pixel order (unless
+        ``points`` are given). The other parameters are the class's."""
         z = _segmentation_depth(segmentation)
-        near, far = np.percentile(z[segmentation.mask], [1, 99]) if segmentation.mask.any() else (0.0, 0.0)
-        mask = segmentation.mask | (segmentation.blob & (z > near - band) & (z < far + band))
-        if "points" not in kwargs and kwargs.get("point_weight", POINT_WEIGHT) > 0:
-            kwargs["points"] = visible_points(segmentation, intrinsics, max_points)
-        return cls(z, mask, intrinsics, **kwargs)
+        seen = np.asarray(segmentation.mask, dtype=bool)
+        if z.shape != (intrinsics.height, intrinsics.width) or seen.shape != z.shape:
+            raise DepthError(f"the segmentation's depth {z.shape} and mask {seen.shape} must both be the "
+                             f"intrinsics' {(intrinsics.height, intrinsics.width)}")
+        if points is None and point_weight > 0:
+            points = visible_points(segmentation, intrinsics, max_points)
+        view = cls.__new__(cls)
+        view._configure(intrinsics, sigma, margin, robust, points, point_weight)
+        if not seen.any():
+            view._set_maps(z, seen, (0, 0))
+            return view
+        # All in a window of the blob and the hand, 6 pixels around them: the 5 x 5 closing then meets the same
+        # zeros there as in the whole image (its dilation reaches 2 pixels, its erosion 2 more), so the maps are
+        # the whole image's, at a fraction of the cost of whole-image masks.
+        top, left, bottom, right = _bounds(seen | segmentation.blob)
+        rows = slice(max(top - 6, 0), min(bottom + 7, z.shape[0]))
+        cols = slice(max(left - 6, 0), min(right + 7, z.shape[1]))
+        zw, seen_w = z[rows, cols], seen[rows, cols]
+        near, far = np.percentile(zw[seen_w], [1, 99])
+        mask = seen_w | (segmentation.blob[rows, cols] & (zw > near - band) & (zw < far + band))
+        view._set_maps(z, _closed(mask).astype(bool), (rows.start, cols.start))
+        return view
 
     def _set_points(self, points, point_weight: float) -> None:
         if not (math.isfinite(point_weight) and point_weight >= 0):

@@ -94,3 +94,30 @@ def test_support_counts_are_the_matched_points_near_their_surface(hand):
         expected = np.bincount(segment[signed < 0.006], minlength=16)
         assert expected.sum() > 500
         np.testing.assert_array_equal(segment_support(hand, q, points, tolerance=0.006), expected)
+
+
+def test_surface_distances_are_those_of_the_general_match(hand):
+    """The loss test's distances (:func:`surface_distances`) are :func:`estimation.depth.surface_distance`'s, to
+    1e-12 m, on points about random poses in pixel-like order and shuffled; the mean is the tracker's score."""
+    from estimation.depth import SR305_INTRINSICS, segment_hand, surface_distance, visible_points
+    from estimation.depth._kernels import surface_distances
+    from estimation.depth.surface import _surface_error
+    from estimation.rig import place_before_camera, render_depth
+
+    rng = np.random.default_rng(6)
+    for trial in range(4):
+        q = hand.random_configuration(rng)
+        q[:3] = [0.0, 0.0, 0.5]
+        mu, R = hand.segment_frames(q)
+        points = mu[rng.integers(0, 16, 3000)] + rng.normal(scale=(0.01, 0.03)[trial % 2], size=(3000, 3))
+        if trial < 2:
+            points = points[np.lexsort((points[:, 0], np.round(points[:, 1], 2)))]
+        _, radius, half, centre, axis = hand.placed_solids(mu, R)
+        np.testing.assert_allclose(surface_distances(points, radius, half, centre, axis),
+                                   surface_distance(hand, q, points), rtol=0, atol=1e-12)
+    q = place_before_camera(hand, [hand.neutral()])[0]
+    seg = segment_hand(render_depth(hand, q, SR305_INTRINSICS), SR305_INTRINSICS)
+    seen = visible_points(seg, SR305_INTRINSICS, 1500)
+    assert 1000 < len(seen) <= 1500
+    assert _surface_error(hand, q, seg, SR305_INTRINSICS) == pytest.approx(surface_distance(hand, q, seen).mean(),
+                                                                            abs=1e-12)

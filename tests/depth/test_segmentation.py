@@ -85,6 +85,12 @@ def test_visible_points_are_the_hands_pixels(hand):
     assert len(points) > 1000
     some = visible_points(seg, INTR, max_points=500)
     assert 250 < len(some) <= 500 and np.isin(some[:, 0], points[:, 0]).all()  # evenly taken of the same points
+    # the points are kept with the segmentation (read-only); taken afresh, the subset is the same pixels'
+    fresh = dataclasses.replace(seg)
+    np.testing.assert_array_equal(visible_points(fresh, INTR, max_points=500), some)
+    assert visible_points(seg, INTR) is points and not points.flags.writeable
+    shifted = dataclasses.replace(INTR, cx=INTR.cx + 1.0)  # other intrinsics: lifted again
+    assert visible_points(seg, shifted)[:, 0].mean() < points[:, 0].mean()
     with pytest.raises(DepthError, match="no depth image"):
         visible_points(dataclasses.replace(seg, depth=None), INTR)
 
