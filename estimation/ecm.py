@@ -35,9 +35,10 @@ import numpy as np
 from handkin.constraints import Constraints
 from handkin.io import VoxelImage
 from handkin.model import HandModel
-from handkin.rotations import euler_to_matrix, geodesic_angle, hat
+from handkin.rotations import euler_to_matrix, geodesic_angle
 
-from .gmm import EStep, box_log_densities, e_step, paper_orientation_step, quadratic_features
+from ._fit_kernels import mixture_residuals, point_rows
+from .gmm import box_e_step, e_step, paper_orientation_step, quadratic_features
 from .projection import IpoptProjection, NewtonProjection
 
 __all__ = ["ECM", "ConvergenceWarning", "FitResult", "VoxelInputError"]
@@ -389,8 +390,8 @@ class ECM:
         q = self.hand.validate(q0).copy()
         q_prior = q if q_prior is None else self.hand.validate(q_prior)
         ref = points.mean(axis=0)
-        features = quadratic_features(points - ref)
-        points32 = (points - ref).astype(np.float32)  # the membership densities' single-precision input
+        features = quadratic_features(points - ref) if self.membership == "gaussian" else None
+        centred = np.ascontiguousarray((points - ref).T) if self.membership == "box" else None
         outlier = None
         if self.outlier_weight > 0:
             box = np.prod(np.ptp(points, axis=0) + 0.02)  # metres^3, 1 cm margin
@@ -402,7 +403,7 @@ class ECM:
         x = self.hand.to_maximal(q) if self.method == "paper" else None
         converged = False
         n_iter = 0
-        mu0, _ = self.hand.segment_frames(q)
+        mu0, _ = self._frames(q)
         if np.linalg.norm(points.mean(axis=0) - mu0.mean(axis=0)) > self.far_threshold:
             flags.add("far-from-initial")
             log.info("the voxels' centroid is %.0f mm from the initial pose's; the fit may not converge",
@@ -412,25 +413,24 @@ class ECM:
             if self.method == "paper":
                 means, R = x[:, :3], euler_to_matrix(x[:, 3:])
             else:
-                means, R = self.hand.segment_frames(q)
+                means, R = self._frames(q)
                 if scale != 1.0:
                     means = q[:3] + scale * (means - q[:3])
             lam = self.lam * scale**2
             cov = np.einsum("sij,sj,skj->sik", R, lam, R)
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
-            log_dens = None
-            if self.membership == "box":
+            if self.membership == "box":  # one compiled pass (estimation._fit_kernels says why)
+                variances = self.lam
                 if self.wrist_weight > 0:  # a 17th, membership-only component for the wrist and forearm
                     means, R, cov, log_w = self._with_wrist(means, R, cov, log_w, scale)
-                    log_dens = box_log_densities(points32, means - ref, R, self._lam_with_wrist, self.box_beta,
-                                                 size=scale)
-                else:
-                    log_dens = box_log_densities(points32, means - ref, R, self.lam, self.box_beta, size=scale)
-            E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
-                       outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref,
-                       log_dens=log_dens)
-            if len(E.counts) > 16:
-                E = EStep(E.resp[:, :16], E.log_likelihood, E.counts[:16], E.means[:16], E.scatter[:16], E.outlier)
+                    variances = self._lam_with_wrist
+                E = box_e_step(points, means, R, variances, log_w, self.box_beta, size=scale,
+                               outlier_log_weight=outlier[0] if outlier else None,
+                               outlier_log_density=outlier[1] if outlier else None, n_stats=16, reference=ref,
+                               centred=centred)
+            else:
+                E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
+                           outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref)
             timings["e_step"] += time.perf_counter() - t0
             if not np.isfinite(E.log_likelihood):
                 flags.add("nan-likelihood")
@@ -474,7 +474,7 @@ class ECM:
         if "nan-likelihood" in flags or "projection-failed" in flags:
             q = self.hand.validate(q0).copy()
         residual = float(np.abs(self.constraints(self.hand.to_maximal(q))).max())
-        means, R = self.hand.segment_frames(q)
+        means, R = self._frames(q)
         if scale != 1.0:
             means = q[:3] + scale * (means - q[:3])
         cov = np.einsum("sij,sj,skj->sik", R, self.lam * scale**2, R)
@@ -485,11 +485,46 @@ class ECM:
         return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings,
                          scale, view_cost)
 
+    # ------------------------------------------------------------------ kinematics, remembered
+    _FRAMES_KEPT = 4
+
+    def _frames(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`HandModel.segment_frames` of q, remembered for the last few poses (read-only arrays).
+
+        A fit asks for the frames of one pose several times: the M-step's accepted trial, the next E-step, the
+        settled-pose test, the scale update; each Pinocchio pass and read-back costs about 0.1 ms."""
+        key = q.tobytes()
+        cache = self.__dict__.setdefault("_frame_cache", {})
+        hit = cache.get(key)
+        if hit is None:
+            mu, R = self.hand.segment_frames(q)
+            hit = self._remember(cache, key, (mu, R, None))
+        return hit[0], hit[1]
+
+    def _frames_and_jacobians(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`HandModel.frames_and_jacobians` of q, remembered as :meth:`_frames` (read-only arrays)."""
+        key = q.tobytes()
+        cache = self.__dict__.setdefault("_frame_cache", {})
+        hit = cache.get(key)
+        if hit is None or hit[2] is None:
+            hit = self._remember(cache, key, self.hand.frames_and_jacobians(q))
+        return hit
+
+    def _remember(self, cache: dict, key: bytes, entry: tuple) -> tuple:
+        for a in entry:
+            if a is not None:
+                a.setflags(write=False)
+        cache.pop(key, None)
+        cache[key] = entry
+        while len(cache) > self._FRAMES_KEPT:
+            cache.pop(next(iter(cache)))
+        return entry
+
     def _moved(self, q0, q1, s0: float, s1: float) -> float:
         """Largest displacement of a component's centroid (metres) from (q0, s0) to (q1, s1), rotation included
         as the arc it moves a point 5 cm from the centroid."""
-        m0, R0 = self.hand.segment_frames(q0)
-        m1, R1 = self.hand.segment_frames(q1)
+        m0, R0 = self._frames(q0)
+        m1, R1 = self._frames(q1)
         m0 = q0[:3] + s0 * (m0 - q0[:3])
         m1 = q1[:3] + s1 * (m1 - q1[:3])
         angle = geodesic_angle(R0, R1)
@@ -568,14 +603,15 @@ class ECM:
             r = np.concatenate([r, r_p])
         if Jf is None:
             return r
-        J = np.einsum("nka,nav->nkv", G, self._point_jacobian(seg, offset, R, Jf, scale)).reshape(-1, self.hand.nv)
+        # G_n @ (Jv - [offset_n]x Jw) of every model point: one compiled call (estimation._fit_kernels)
+        Jv, Jw = np.ascontiguousarray(self._centroid_jacobian(R, Jf, scale)), np.ascontiguousarray(Jf[:, 3:, :])
+        J = np.empty((len(r), self.hand.nv))
+        n_axis = G.shape[0] * G.shape[1]
+        point_rows(np.ascontiguousarray(G, dtype=float), seg, np.ascontiguousarray(offset), Jv, Jw, J[:n_axis])
         if with_points:
-            J = np.vstack([J, np.einsum("na,nav->nv", G_p, self._point_jacobian(p_seg, p_offset, R, Jf, scale))])
+            point_rows(np.ascontiguousarray(G_p[:, None, :], dtype=float), np.asarray(p_seg, dtype=np.int64),
+                       np.ascontiguousarray(p_offset), Jv, Jw, J[n_axis:])
         return r, J
-
-    def _point_jacobian(self, seg, offset, R, Jf, scale: float):
-        """(n, 3, nv): d/dv of model points ``mu[seg] + offset`` fixed in their segments (offset = scale R c)."""
-        return self._centroid_jacobian(R, Jf, scale)[seg] - hat(offset) @ Jf[seg, 3:, :]  # d(mu + R c) = dmu + w x Rc
 
     def _centroid_jacobian(self, R, Jf, scale: float):
         """(16, 3, nv): d/dv of the scaled centroids ``p0 + scale (mu - p0)``; ``dp0 = R_palm dv[0:3]`` (the palm's
@@ -593,19 +629,25 @@ class ECM:
         ``scale`` sizes the hand about its wrist: centroids ``p0 + scale (mu - p0)``, variances ``scale^2 Lambda``.
         """
         if with_jacobian:
-            mu, R, Jf = self.hand.frames_and_jacobians(q)
+            mu, R, Jf = self._frames_and_jacobians(q)
         else:
-            mu, R = self.hand.segment_frames(q)
+            mu, R = self._frames(q)
         if scale != 1.0:
             mu = q[:3] + scale * (mu - q[:3])
         n = np.sqrt(np.maximum(E.counts, 0.0))  # (16,)
         inv_sqrt_lam = 1.0 / (scale * np.sqrt(self.lam))  # (16, 3)
-        d = E.means - mu  # (16, 3)
-        Rt_d = np.einsum("sji,sj->si", R, d)
-        r_pos = (n[:, None] * inv_sqrt_lam) * Rt_d  # (16, 3)
-        U = R * inv_sqrt_lam[:, None, :]  # columns u_k = R e_k / sqrt(lambda_k)
-        r_ori = n[:, None, None] * (C_half @ U)  # (16, 3, 3), column k = C^1/2 u_k
-        parts = [r_pos.reshape(-1), r_ori.reshape(-1)]
+        # position rows n R^T (m - mu) / sqrt(lambda), then orientation rows n C^1/2 u_k with u_k = R e_k /
+        # sqrt(lambda_k), and their Jacobian: one compiled call (estimation._fit_kernels says why)
+        S, nv = len(mu), self.hand.nv
+        r_mix = np.empty(12 * S)
+        J_mix = np.empty((12 * S, nv)) if with_jacobian else np.empty((0, nv))
+        if with_jacobian:
+            Jv, Jw = self._centroid_jacobian(R, Jf, scale), Jf[:, 3:, :]
+        else:
+            Jv = Jw = np.empty((0, 3, nv))
+        mixture_residuals(mu, R, E.means, n, inv_sqrt_lam, C_half, np.ascontiguousarray(Jv),
+                          np.ascontiguousarray(Jw), with_jacobian, r_mix, J_mix)
+        parts = [r_mix]
         if q_prior is not None and self.prior_sigma:
             parts.append(self._prior_gain * (q[self._joint_q] - q_prior[self._joint_q]) / self.prior_sigma)
         if self._coupling is not None:
@@ -621,14 +663,7 @@ class ECM:
         r = np.concatenate(parts)
         if not with_jacobian:
             return r
-        Jv, Jw = self._centroid_jacobian(R, Jf, scale), Jf[:, 3:, :]
-        # d(R^T d) = R^T (-Jv + [d]x Jw) dv
-        J_pos = (n[:, None, None] * inv_sqrt_lam[:, :, None]) * np.einsum(
-            "sji,sjv->siv", R, -Jv + hat(d) @ Jw)
-        # d(C^1/2 u_k) = -C^1/2 [u_k]x Jw dv
-        uk = np.swapaxes(U, 1, 2)  # (16, 3 k, 3)
-        J_ori = -n[:, None, None, None] * np.einsum("sab,skbc,scv->sakv", C_half, hat(uk), Jw)
-        blocks = [J_pos.reshape(-1, self.hand.nv), J_ori.reshape(-1, self.hand.nv)]
+        blocks = [J_mix]
         if q_prior is not None and self.prior_sigma:
             Jp = np.zeros((len(self._joint_v), self.hand.nv))
             Jp[np.arange(len(self._joint_v)), self._joint_v] = self._prior_gain / self.prior_sigma
@@ -653,7 +688,7 @@ class ECM:
         a_i)``, ``B = sum N_i l_i^T P_i a_i``, ``a_i = m_i - p0``, ``P_i = R_i Lambda_i^-1 R_i^T``; its minimum is
         the positive root of ``3 N s^2 + B s - A = 0``. Clipped to [0.7, 1.4].
         """
-        mu, R = self.hand.segment_frames(q)
+        mu, R = self._frames(q)
         p0 = q[:3]
         P = np.einsum("sij,sj,skj->sik", R, 1.0 / self.lam, R)
         a, l = E.means - p0, mu - p0
@@ -677,7 +712,7 @@ class ECM:
         r, J = self._residuals(q, E, C_half, True, prior, scale, view, matches)
         f = 0.5 * r @ r
         lower, upper = self.hand.joint_lower, self.hand.joint_upper
-        for _ in range(self.lm_iter):
+        for it in range(self.lm_iter):
             g = J.T @ r
             H = J.T @ J
             # Joints at a limit whose descent direction points outward are held (bounded LM, active set).
@@ -701,7 +736,7 @@ class ECM:
                     accepted = True
                     break
                 lam *= 4.0
-            if not accepted:
-                break
+            if not accepted or it + 1 == self.lm_iter:
+                break  # (the Jacobian at the last accepted pose would not be used)
             r, J = self._residuals(q, E, C_half, True, prior, scale, view, matches)
         return q

@@ -21,6 +21,7 @@ from handkin.rotations import euler_to_matrix, hat
 
 __all__ = [
     "EStep",
+    "box_e_step",
     "box_log_densities",
     "e_step",
     "log_densities",
@@ -67,8 +68,9 @@ _LAYOUTS: dict = {}
 
 
 def _solid_layout(variances: np.ndarray, beta: float, round_sections: bool):
-    """Per-axis scales (K, 3), the group-sum matrices G (3K, n) and H (n, K), and log-normalisers (K,) of the
-    soft solids of :func:`box_log_densities`; cached, since a fit calls it with the same variances every time."""
+    """Per-axis scales (K, 3), the group-sum matrices G (3K, n) and H (n, K), log-normalisers (K,) and the axis of
+    each cylinder (K,) (:func:`_axial`) of the soft solids of :func:`box_log_densities`; cached, since a fit calls
+    it with the same variances every time."""
     key = (variances.tobytes(), variances.shape, beta, round_sections)
     cached = _LAYOUTS.get(key)
     if cached is not None:
@@ -100,7 +102,7 @@ def _solid_layout(variances: np.ndarray, beta: float, round_sections: bool):
             log_norm[s] -= np.log(np.pi * scale[s, axes[0]] ** 2) + gammaln(1.0 + 2.0 / beta)
     if len(_LAYOUTS) > 64:  # a few hand models at most; keep the cache small all the same
         _LAYOUTS.clear()
-    _LAYOUTS[key] = (scale, G, H, log_norm)
+    _LAYOUTS[key] = (scale, G, H, log_norm, _axial(G, K))
     return _LAYOUTS[key]
 
 
@@ -129,7 +131,7 @@ def box_log_densities(points: np.ndarray, means: np.ndarray, rotations: np.ndarr
         variances and cached, is shared by all sizes.
     """
     K = len(means)
-    scale, G, H, log_norm = _solid_layout(np.asarray(variances, float), float(beta), bool(round_sections))
+    scale, G, H, log_norm, _ = _solid_layout(np.asarray(variances, float), float(beta), bool(round_sections))
     if size != 1.0:
         scale = scale * size
         log_norm = log_norm - 3.0 * np.log(size)
@@ -163,8 +165,9 @@ class EStep:
 
     Attributes
     ----------
-    resp : (N, K) float
-        Membership weights of the K components (rows sum to 1 minus the outlier share).
+    resp : (N, K) float or None
+        Membership weights of the K components (rows sum to 1 minus the outlier share); None when the E-step did
+        not keep them (:func:`box_e_step`).
     log_likelihood : float
         ``sum_n log sum_k alpha_k p_k(x_n)`` (outlier component included when used).
     counts : (K,) float
@@ -241,6 +244,13 @@ def e_step(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, log_w
         outlier = None
     log_likelihood = float(np.sum(np.log(total) + top[:, 0]))
     stats = resp.T @ features  # (K, 10): counts, first and second moments, all from one product
+    counts, m, scatter = _moments(stats)
+    return EStep(resp, log_likelihood, counts, m + reference, scatter, outlier)
+
+
+def _moments(stats: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Counts (K,), means (K, 3) and scatters (K, 3, 3) about those means from (K, 10) weighted sums of the
+    quadratic features."""
     counts = stats[:, 0]
     safe = np.maximum(counts, 1e-12)
     m = stats[:, 1:4] / safe[:, None]
@@ -250,7 +260,74 @@ def e_step(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, log_w
     second[:, 0, 2] = second[:, 2, 0] = stats[:, 8]
     second[:, 1, 2] = second[:, 2, 1] = stats[:, 9]
     scatter = second / safe[:, None, None] - m[:, :, None] * m[:, None, :]
-    return EStep(resp, log_likelihood, counts, m + reference, scatter, outlier)
+    return counts, m, scatter
+
+
+def _axial(G: np.ndarray, K: int) -> np.ndarray:
+    """(K,) int: the axis of each soft cylinder of a layout's group matrix G (3K, groups), -1 for a soft box."""
+    group = G.argmax(axis=1).reshape(K, 3)
+    axial = np.full(K, -1, dtype=np.int64)
+    for s in range(K):
+        alone = [k for k in range(3) if np.count_nonzero(group[s] == group[s, k]) == 1]
+        if len(alone) == 1:  # one axis alone, the other two summed: a cylinder
+            axial[s] = alone[0]
+    return axial
+
+
+def box_e_step(points: np.ndarray, means: np.ndarray, rotations: np.ndarray, variances: np.ndarray,
+               log_weights: np.ndarray, beta: float = 6.0, *, size: float = 1.0, round_sections: bool = True,
+               outlier_log_weight: float | None = None, outlier_log_density: float | None = None,
+               n_stats: int | None = None, reference: np.ndarray | None = None,
+               centred: np.ndarray | None = None) -> EStep:
+    """The E-step with the soft-solid densities of :func:`box_log_densities`, in one compiled pass.
+
+    The same as ``e_step(points, ..., log_dens=box_log_densities(points, means, rotations, variances, beta,
+    size=size))`` but for rounding (float64 here, float32 there) and the weights below 1e-30 of a voxel's
+    largest, which are 0 here (:func:`estimation._fit_kernels.box_e_step` says why it is compiled). The membership
+    weights are not kept: ``resp`` is None.
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres
+    means : (K, 3), rotations : (K, 3, 3), variances : (K, 3) the Lambda diagonals, metres
+    log_weights : (K,) log priors
+    beta, size, round_sections : as :func:`box_log_densities`
+    outlier_log_weight, outlier_log_density : float, optional, as :func:`e_step`
+    n_stats : int, optional
+        Statistics of the first ``n_stats`` components only (the others take part in the weights), default all.
+    reference : (3,), optional
+        The point the quadratic statistics are taken about (default the voxels' centroid).
+    centred : (3, N) float64, optional
+        ``(points - reference).T`` (C-contiguous), when the caller keeps it across iterations.
+
+    Returns
+    -------
+    EStep with ``resp`` None and ``outlier`` None.
+    """
+    from ._fit_kernels import box_e_step as kernel
+
+    if reference is None:
+        reference = points.mean(axis=0)
+    if centred is None:
+        centred = np.ascontiguousarray((np.asarray(points, dtype=float) - reference).T)
+    K = len(means)
+    n_stats = K if n_stats is None else int(n_stats)
+    if not 0 < n_stats <= K:
+        raise ValueError(f"n_stats must be in [1, {K}], got {n_stats}")
+    scale, _, _, log_norm, axial = _solid_layout(np.asarray(variances, float), float(beta), bool(round_sections))
+    if size != 1.0:
+        scale = scale * size
+        log_norm = log_norm - 3.0 * np.log(size)
+    axes = rotations / scale[:, None, :]  # (K, 3, 3): columns R_s e_k / h_sk
+    A = np.ascontiguousarray(axes.transpose(0, 2, 1).reshape(3 * K, 3))
+    offset = np.einsum("sj,sjk->sk", means - reference, axes).reshape(-1)
+    has_outlier = outlier_log_weight is not None
+    lo = float(outlier_log_weight + outlier_log_density) if has_outlier else 0.0
+    stats = np.empty((n_stats, 10))
+    log_likelihood = kernel(centred, A, offset, axial, log_norm, np.asarray(log_weights, dtype=float),
+                            0.5 * float(beta), lo, has_outlier, stats)
+    counts, m, scatter = _moments(stats)
+    return EStep(None, float(log_likelihood), counts, m + reference, scatter)
 
 
 _E = np.eye(3)

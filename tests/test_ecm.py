@@ -27,7 +27,8 @@ def constraints(hand):
 
 
 def _valid_pose(hand, rng):
-    return hand.random_configuration(rng, margin=np.radians(12), position_range=0.05)
+    # 10 degrees inside every limit: the thumb's CMC twist spans 24 degrees
+    return hand.random_configuration(rng, margin=np.radians(10), position_range=0.05)
 
 
 def _displace(x, rng, mm=3.0, deg=3.0):
@@ -240,7 +241,7 @@ def test_per_joint_prior_weights_its_joint(hand):
 def test_dip_coupling_prior_rows_and_jacobian(hand):
     rng = np.random.default_rng(21)
     ecm = ECM(hand, dip_coupling=0.05)
-    q = hand.random_configuration(rng, margin=np.radians(12), position_range=0.05)
+    q = _valid_pose(hand, rng)
     image = voxelize(hand, q, 0.006)
     mu, R = hand.segment_frames(q)
     cov = np.einsum("sij,sj,skj->sik", R, ecm.lam, R)
