@@ -5,6 +5,10 @@ most.
   12 cm of each palm-wide pixel. The sum over a 24 cm disc is wanted only at those pixels (a few thousand), but
   OpenCV's ``filter2D`` computes it at every pixel of the blob's window through a DFT larger than the window (the
   disc is wider than the hand): about 6 of the 25 ms a frame took, 1.5 ms here.
+* :func:`band_sums`, for the same search: bounds of each pixel's disc sum from 16 rectangles (a summed-area table,
+  four reads each), so that only the few pixels that may hold the most are summed row by row (the disc is
+  about 230 rows tall): about 0.4 ms and 0.2 for the survivors against the 1.7 of summing them all. As whole
+  arrays the rectangles' 64 reads a pixel would cost more than the sums they save.
 * :func:`nearest_solid`, for :func:`~estimation.depth.segment_support` and the other matches of seen points to
   the model's 20 cylinders: each of a hand's 15,000 points against each cylinder, where the whole-array form
   made (N, 20, 3) arrays of differences and reduced them with einsums: 20-40 ms, 3 here.
@@ -20,7 +24,9 @@ most.
   jump, one pass over the whole image instead of eight whole-image array operations: 0.5 ms against 4.
 * :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
   back-side fill, written point by point instead of through (10^5, 3) arrays of repeated points, offsets and
-  coordinates: 1.4 ms against 8.
+  coordinates: 1.4 ms against 8. :func:`extruded_bounds` and :func:`extruded_grid` then put the same keys on the
+  occupancy grid of the voxels without writing them down: the (3, 10^5) keys, their bounds and flat places as
+  whole arrays cost 2.5 ms more, in the observations' thread, against about 1 for the two passes.
 
 They release the interpreter's lock (``nogil``), so that one frame's segmentation and voxels, made in a thread of
 their own (:func:`~estimation.depth.depth_observations`), run while the tracker fits the frame before.
@@ -36,7 +42,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["extruded_keys", "far_side", "nearest_solid", "ring_sums", "support_counts", "surface_distances"]
+__all__ = ["band_sums", "extruded_bounds", "extruded_grid", "extruded_keys", "far_side", "nearest_solid", "ring_sums",
+           "support_counts", "surface_distances"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -75,6 +82,39 @@ def ring_sums(cumulative, rows, cols, lo, hi):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def band_sums(table, rows, cols, top, bottom, half):  # pragma: no cover - compiled
+    """Sums of an image over rectangles about given pixels, within the image.
+
+    Parameters
+    ----------
+    table : (H + 1, W + 1) float
+        The image's summed-area table: ``table[y, x]`` is the sum of ``image[:y, :x]``.
+    rows, cols : (K,) int
+        The pixels.
+    top, bottom, half : (B,) int
+        Per rectangle, its first and last row offsets (inclusive) and its half-width in columns.
+
+    Returns
+    -------
+    (K,) float
+        Per pixel, the sum over its B rectangles (rows ``y + top .. y + bottom``, columns ``x - half .. x + half``).
+    """
+    height, width = table.shape[0] - 1, table.shape[1] - 1
+    out = np.zeros(len(rows))
+    for k in range(len(rows)):
+        total = 0.0
+        for j in range(len(top)):
+            y0 = max(rows[k] + top[j], 0)
+            y1 = min(rows[k] + bottom[j] + 1, height)
+            x0 = max(cols[k] - half[j], 0)
+            x1 = min(cols[k] + half[j] + 1, width)
+            if y0 < y1 and x0 < x1:
+                total += table[y1, x1] - table[y0, x1] - table[y1, x0] + table[y0, x0]
+        out[k] = total
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - compiled
     """Lattice keys of the surface points extruded along their rays: point p, sample i < counts[n], at
     ``p (1 + i spacing / z)``, key ``floor(x / voxel_size + 0.5)`` per coordinate, in the order point by point.
@@ -99,6 +139,48 @@ def extruded_keys(surface, counts, spacing, voxel_size):  # pragma: no cover - c
                 keys[c, k] = np.int64(math.floor(surface[n, c] * along / voxel_size + 0.5))
             k += 1
     return keys
+
+
+@numba.njit(cache=True, nogil=True)
+def extruded_bounds(surface, counts, spacing, voxel_size):  # pragma: no cover - compiled
+    """The least and the greatest lattice key, per coordinate, of :func:`extruded_keys` (which must be some).
+
+    Returns
+    -------
+    lo, hi : (3,) int64
+    """
+    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
+    for n in range(len(surface)):
+        z = surface[n, 2]
+        for i in range(counts[n]):
+            along = 1.0 + (i * spacing) / z
+            for c in range(3):
+                key = np.int64(math.floor(surface[n, c] * along / voxel_size + 0.5))
+                lo[c] = min(lo[c], key)
+                hi[c] = max(hi[c], key)
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
+def extruded_grid(surface, counts, spacing, voxel_size, lo, span):  # pragma: no cover - compiled
+    """The keys of :func:`extruded_keys` marked in an occupancy grid: flat, C order over ``span`` (3,) cells from
+    ``lo`` (3,) (:func:`extruded_bounds`).
+
+    Returns
+    -------
+    (prod(span),) bool
+    """
+    grid = np.zeros(span[0] * span[1] * span[2], np.bool_)
+    for n in range(len(surface)):
+        z = surface[n, 2]
+        for i in range(counts[n]):
+            along = 1.0 + (i * spacing) / z
+            k0 = np.int64(math.floor(surface[n, 0] * along / voxel_size + 0.5)) - lo[0]
+            k1 = np.int64(math.floor(surface[n, 1] * along / voxel_size + 0.5)) - lo[1]
+            k2 = np.int64(math.floor(surface[n, 2] * along / voxel_size + 0.5)) - lo[2]
+            grid[(k0 * span[1] + k1) * span[2] + k2] = True
+    return grid
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

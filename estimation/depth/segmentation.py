@@ -376,15 +376,51 @@ def _find_palm(blob, z, f, footprint, palm_radius_range):
     cumulative = np.zeros((blob.shape[0], blob.shape[1] + 1))
     np.cumsum(np.where(thin, footprint, 0.0), axis=1, out=cumulative[:, 1:])
     rows, cols = np.nonzero(palm_like)
-    score = ring_sums(cumulative, rows, cols, *_disc_runs(max(2, int(round(0.12 * px))))) + 1e-6 * dist[rows, cols]
-    best = int(np.argmax(score))  # the first in pixel order of the most; dist breaks ties toward the centre
-    pv, pu, fingers = int(rows[best]), int(cols[best]), float(score[best])
-    rows, cols = np.ogrid[:z.shape[0], :z.shape[1]]
+    lo, hi = _disc_runs(max(2, int(round(0.12 * px))))
+    extra = 1e-6 * dist[rows, cols]
+    # Only the pixels that may have the most are summed over the disc: rectangles inside the disc and around it
+    # bound each pixel's sum from below and above (the area is never negative, :func:`_disc_bounds`); a pixel
+    # whose bound from above is under the best bound from below cannot have the most. The rest are summed as
+    # before: the same sums, the same first pixel of the most (the margin is far above the sums' rounding).
+    lower, upper = _disc_bounds(cumulative, rows, cols, lo, hi)
+    maybe = np.flatnonzero(upper + extra >= np.max(lower + extra) - 1e-12)
+    score = ring_sums(cumulative, rows[maybe], cols[maybe], lo, hi) + extra[maybe]
+    best = int(maybe[np.argmax(score)])  # the first in pixel order of the most; dist breaks ties toward the centre
+    pv, pu, fingers = int(rows[best]), int(cols[best]), float(np.max(score))
+    # the palm's place and the widest place about it: the pixels within 3 and 4 cm of that pixel, in a box of them
+    reach = int(math.ceil(0.04 * px)) + 1
+    box = (slice(max(pv - reach, 0), pv + reach + 1), slice(max(pu - reach, 0), pu + reach + 1))
+    rows, cols = np.ogrid[box[0].start:min(box[0].stop, z.shape[0]), box[1].start:min(box[1].stop, z.shape[1])]
     near = (rows - pv) ** 2 + (cols - pu) ** 2
-    local = np.where(palm_like & (near < (0.03 * px) ** 2), dist, 0.0)
-    widest = float(np.max(np.where(near < (0.04 * px) ** 2, dist, 0.0)))  # a palm is the widest place about it
-    pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)
+    local = np.where(palm_like[box] & (near < (0.03 * px) ** 2), dist[box], 0.0)
+    widest = float(np.max(np.where(near < (0.04 * px) ** 2, dist[box], 0.0)))  # a palm is the widest place about it
+    pv, pu = np.unravel_index(int(np.argmax(local)), local.shape)  # > 0 at that pixel: the first in pixel order
+    pv, pu = pv + box[0].start, pu + box[1].start
     return int(pv), int(pu), float(dist[pv, pu]), fingers, thin, widest, dist
+
+
+#: :func:`_find_palm`'s bounds of a disc's sum: the disc cut into this many bands of rows, each bounded by the
+#: rectangles of its narrowest and its widest row.
+_DISC_BANDS = 16
+
+
+def _disc_bounds(cumulative: np.ndarray, rows: np.ndarray, cols: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Per pixel, bounds from below and above of an image's sum over a disc of runs ``lo``, ``hi``
+    (:func:`_disc_runs`) about it, within the image, for an image without negative values: the disc's rows in
+    :data:`_DISC_BANDS` bands, each summed over the rectangles of its narrowest and its widest run (from a summed
+    area table, compiled: :mod:`._kernels` says why). ``cumulative`` is the image's running sum along its rows (a
+    0 column first), as :func:`._kernels.ring_sums` takes it."""
+    from ._kernels import band_sums
+
+    r = len(lo) // 2
+    half = np.maximum(hi, -lo)  # OpenCV's disc is symmetric: each row runs -half..half
+    edges = np.linspace(0, 2 * r + 1, min(_DISC_BANDS, 2 * r + 1) + 1).astype(np.int64)
+    top, bottom = edges[:-1] - r, edges[1:] - 1 - r  # row offsets of each band, inclusive
+    narrow = np.array([half[t + r:b + r + 1].min() for t, b in zip(top, bottom, strict=True)], dtype=np.int64)
+    wide = np.array([half[t + r:b + r + 1].max() for t, b in zip(top, bottom, strict=True)], dtype=np.int64)
+    table = np.zeros((cumulative.shape[0] + 1, cumulative.shape[1]))
+    np.cumsum(cumulative, axis=0, out=table[1:])  # table[y, x]: the sum of image[:y, :x]
+    return band_sums(table, rows, cols, top, bottom, narrow), band_sums(table, rows, cols, top, bottom, wide)
 
 
 def _disc_runs(radius: int) -> tuple[np.ndarray, np.ndarray]:

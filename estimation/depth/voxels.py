@@ -205,13 +205,21 @@ def depth_to_voxels(depth: np.ndarray, intrinsics: Intrinsics, voxel_size: float
         thickness = _chord(z, mask, intrinsics, fill_back)[v, u]
     else:
         thickness = np.full(len(surface), fill_back)
-    # Each point extruded along its ray, p (z + s) / z, at s = 0, spacing, ... <= its thickness (compiled:
-    # :mod:`._kernels` says why).
-    from ._kernels import extruded_keys
+    # Each point extruded along its ray, p (z + s) / z, at s = 0, spacing, ... <= its thickness, and the voxels
+    # its samples fall in (compiled: :mod:`._kernels` says why).
+    from ._kernels import extruded_bounds, extruded_grid, extruded_keys
 
     spacing = 0.5 * voxel_size
     counts = np.floor(thickness / spacing + 1e-9).astype(np.int64) + 1
-    return VoxelImage(_voxelise(extruded_keys(surface, counts, spacing, voxel_size), voxel_size), voxel_size)
+    surface = np.ascontiguousarray(surface)
+    lo, hi = extruded_bounds(surface, counts, spacing, voxel_size)
+    span = hi - lo + 1
+    if float(np.prod(span.astype(float))) > _MAX_GRID_CELLS:
+        return VoxelImage(_voxelise(extruded_keys(surface, counts, spacing, voxel_size), voxel_size), voxel_size)
+    # the grid's cells in C order: the keys sorted as handkin.voxelize.unique_keys sorts them (:func:`_voxelise`)
+    grid = extruded_grid(surface, counts, spacing, voxel_size, lo, span)
+    centres = (np.column_stack(np.unravel_index(np.flatnonzero(grid), tuple(span))) + lo) * voxel_size
+    return VoxelImage(centres, voxel_size)
 
 
 def load_depth_sequence(folder: str | os.PathLike, intrinsics: Intrinsics | str | os.PathLike,

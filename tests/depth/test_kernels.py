@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.depth._kernels import extruded_keys, far_side, ring_sums
-from estimation.depth.segmentation import _disc_filter, _disc_runs
+from estimation.depth._kernels import band_sums, extruded_bounds, extruded_grid, extruded_keys, far_side, ring_sums
+from estimation.depth.segmentation import _disc_bounds, _disc_filter, _disc_runs
 
 
 @pytest.mark.parametrize("radius", [2, 7, 40, 117])
@@ -29,6 +29,32 @@ def test_ring_sums_are_the_disc_sums_of_opencvs_ellipse(radius):
     np.testing.assert_allclose(ring_sums(cumulative, rows, cols, lo, hi), direct, rtol=0, atol=1e-12)
 
 
+def test_band_sums_are_rectangle_sums_and_bound_the_disc_sums():
+    """Each pixel's rectangles' sums (:func:`band_sums`, from a summed-area table) are the direct sums to 1e-12,
+    within the image; the palm search's bounds (:func:`_disc_bounds`) hold each disc sum between them, and the
+    pixels they keep hold the most."""
+    rng = np.random.default_rng(8)
+    image = np.where(rng.random((120, 150)) < 0.3, rng.random((120, 150)) * 1e-3, 0.0)
+    table = np.zeros((121, 151))
+    table[1:, 1:] = image.cumsum(axis=0).cumsum(axis=1)
+    rows = np.concatenate([rng.integers(0, 120, 300), [0, 119]])
+    cols = np.concatenate([rng.integers(0, 150, 300), [149, 0]])
+    top, bottom, half = np.array([-5, 0, 3]), np.array([-1, 2, 30]), np.array([4, 0, 12])
+    direct = [sum(image[max(r + t, 0):r + b + 1, max(c - h, 0):c + h + 1].sum() for t, b, h in zip(top, bottom, half,
+                                                                                                  strict=True))
+              for r, c in zip(rows, cols, strict=True)]
+    np.testing.assert_allclose(band_sums(table, rows, cols, top, bottom, half), direct, rtol=0, atol=1e-12)
+    cumulative = np.zeros((120, 151))
+    np.cumsum(image, axis=1, out=cumulative[:, 1:])
+    for radius in (3, 20, 60):
+        lo, hi = _disc_runs(radius)
+        exact = ring_sums(cumulative, rows, cols, lo, hi)
+        lower, upper = _disc_bounds(cumulative, rows, cols, lo, hi)
+        assert np.all(lower <= exact + 1e-12) and np.all(exact <= upper + 1e-12)
+        assert np.all(upper[np.argmax(exact)] >= lower)  # the pixel of the most is never left out
+        assert np.mean(upper < lower.max()) > 0.3 or radius == 3  # and most are, for a wide disc
+
+
 def test_extruded_keys_are_the_lattice_keys_of_the_extruded_points():
     """Each surface point p, sample i < its count, at p (1 + i spacing / z): the lattice key of every sample, in
     order, as the whole-array form gives them (where a coordinate is not within 1e-9 of a voxel boundary)."""
@@ -43,6 +69,26 @@ def test_extruded_keys_are_the_lattice_keys_of_the_extruded_points():
     clear = np.all(np.abs(scaled - np.round(scaled)) > 1e-9, axis=1)
     assert keys.shape == (3, counts.sum()) and clear.mean() > 0.99
     np.testing.assert_array_equal(keys.T[clear], np.floor(scaled[clear]).astype(np.int64))
+
+
+def test_extruded_grid_marks_the_extruded_keys():
+    """The occupancy grid of the extruded samples (:func:`extruded_bounds`, :func:`extruded_grid`) holds exactly
+    the distinct keys of :func:`extruded_keys`, in the sorted order of :func:`handkin.voxelize.unique_keys`."""
+    from handkin.voxelize import unique_keys
+
+    rng = np.random.default_rng(7)
+    surface = np.column_stack([rng.uniform(-0.1, 0.1, (800, 2)), rng.uniform(0.3, 0.7, 800)])
+    counts = rng.integers(1, 13, 800)
+    keys = extruded_keys(surface, counts, 0.002, 0.004)
+    lo, hi = extruded_bounds(surface, counts, 0.002, 0.004)
+    np.testing.assert_array_equal(lo, keys.min(axis=1))
+    np.testing.assert_array_equal(hi, keys.max(axis=1))
+    span = hi - lo + 1
+    grid = extruded_grid(surface, counts, 0.002, 0.004, lo, span)
+    marked = np.column_stack(np.unravel_index(np.flatnonzero(grid), tuple(span))) + lo
+    expected = unique_keys(keys.T)
+    assert len(expected) < keys.shape[1]  # samples share voxels
+    np.testing.assert_array_equal(marked, expected)
 
 
 def test_far_side_is_behind_a_valid_neighbour():
