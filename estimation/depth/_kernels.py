@@ -153,7 +153,9 @@ def extruded_bounds(surface, counts, spacing, voxel_size):  # pragma: no cover -
     hi = np.full(3, np.iinfo(np.int64).min, np.int64)
     for n in range(len(surface)):
         z = surface[n, 2]
-        for i in range(counts[n]):
+        # a point's keys run monotonically along its samples (every step of their arithmetic rounds monotonically):
+        # its first and last sample hold its least and greatest
+        for i in (0, counts[n] - 1):
             along = 1.0 + (i * spacing) / z
             for c in range(3):
                 key = np.int64(math.floor(surface[n, c] * along / voxel_size + 0.5))
