@@ -293,7 +293,7 @@ def _segment(z: np.ndarray, intrinsics: Intrinsics, region: tuple[slice, slice],
     points = _lift(uu + x0 + c0, vv + w0 + r0, zw.reshape(-1)[idx], intrinsics)
     xyz.reshape(-1, 3)[idx] = points
     band = np.zeros_like(joinable)
-    band.reshape(-1)[idx] = np.linalg.norm(points - centre, axis=-1) < reach
+    band.reshape(-1)[idx] = _lengths(points - centre) < reach
     band &= joinable
     hand = _component_at(band, pv - w0, pu - x0)
     ht, hl, hb, hr = _bounds(hand)
@@ -318,10 +318,10 @@ def _segment(z: np.ndarray, intrinsics: Intrinsics, region: tuple[slice, slice],
     # beyond the palm, each digit counted by its area. The thumb pulls it by about 15 deg toward its side.
     fingers = None
     digits = np.flatnonzero(hand & thin_w)
-    offset = xyz.reshape(-1, 3)[digits] - centre
+    offset = np.take(xyz.reshape(-1, 3), digits, axis=0) - centre
     area = footprint.reshape(-1)[digits]
     if np.sum(area) >= min_finger_area and len(offset):
-        unit = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)
+        unit = offset / np.maximum(_lengths(offset), 1e-9)[:, None]
         mean = (area[:, None] * unit).sum(axis=0)
         if np.linalg.norm(mean) > 1e-9:
             fingers = mean / np.linalg.norm(mean)
@@ -330,7 +330,7 @@ def _segment(z: np.ndarray, intrinsics: Intrinsics, region: tuple[slice, slice],
         # wrist, opposite the digits, 1.25 palm radii from the palm centre (the thumb's base is within one).
         idx = np.flatnonzero(hand)
         far = np.zeros(hand.shape, dtype=bool)
-        far.reshape(-1)[idx] = (xyz.reshape(-1, 3)[idx] - centre) @ -fingers > 1.25 * palm_radius
+        far.reshape(-1)[idx] = (np.take(xyz.reshape(-1, 3), idx, axis=0) - centre) @ -fingers > 1.25 * palm_radius
         hand = _component_at(hand & ~far, pv - w0, pu - x0)
     mask = np.zeros(z.shape, dtype=bool)
     mask[r0 + win[0].start:r0 + win[0].stop, c0 + win[1].start:c0 + win[1].stop] = hand
@@ -423,6 +423,13 @@ def _disc_bounds(cumulative: np.ndarray, rows: np.ndarray, cols: np.ndarray, lo:
     return band_sums(table, rows, cols, top, bottom, narrow), band_sums(table, rows, cols, top, bottom, wide)
 
 
+def _lengths(rows: np.ndarray) -> np.ndarray:
+    """(N,) lengths of the rows of an (N, 3) array: ``np.linalg.norm(rows, axis=1)`` to the bit (both add the three
+    squares in order), without its (N, 3) array of squares."""
+    x, y, z = rows[:, 0], rows[:, 1], rows[:, 2]
+    return np.sqrt(x * x + y * y + z * z)
+
+
 def _disc_runs(radius: int) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV's elliptic disc of a radius (``cv2.MORPH_ELLIPSE``, 2 radius + 1 pixels wide) as one run of columns
     per row: per row offset -radius..radius, the first and last column offsets (inclusive)."""
@@ -485,14 +492,14 @@ def _cut_forearm(hand, xyz, z, f, centre, palm_radius, blob_dist, edges, reach: 
     # wide pixels (over the whole window they cost more than the rest of the cut)
     wide = blob_dist > finger_halfwidth
     idx = np.flatnonzero(hand | wide)  # flat places, as in segment_hand
-    offset = np.zeros(xyz.shape)
-    rel = xyz.reshape(-1, 3)[idx] - centre
-    offset.reshape(-1, 3)[idx] = rel
+    rel = np.take(xyz.reshape(-1, 3), idx, axis=0) - centre
     r = np.zeros(hand.shape)
-    r.reshape(-1)[idx] = np.linalg.norm(rel, axis=-1)
+    r.reshape(-1)[idx] = _lengths(rel)
     thick = hand & (dist > finger_halfwidth) & (r > 1.4 * palm_radius)
     if not thick.any():
         return hand, None
+    offset = np.zeros(xyz.shape)
+    offset.reshape(-1, 3)[idx] = rel
     n, labels, stats, _ = cv2.connectedComponentsWithStats(thick.astype(np.uint8), connectivity=8)
     i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     arm = labels == i

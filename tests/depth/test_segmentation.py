@@ -197,3 +197,12 @@ def test_a_window_keeps_the_hand_when_something_nearer_appears_elsewhere():
     depth[other] = round(0.45 / INTR.depth_scale)
     assert (segment_hand(depth, INTR, cut_forearm=False).mask == other).all()
     assert (segment_hand(depth, INTR, cut_forearm=False, near=previous).mask == hand).all()
+
+
+def test_row_lengths_are_numpys_norm_to_the_bit():
+    from estimation.depth.segmentation import _lengths
+
+    rng = np.random.default_rng(9)
+    for scale in (1e-3, 1.0, 1e3):
+        rows = rng.normal(size=(20000, 3)) * scale
+        np.testing.assert_array_equal(_lengths(rows), np.linalg.norm(rows, axis=1))
