@@ -141,27 +141,40 @@ def test_an_unseen_finger_is_unconstrained():
 @needs_sr305
 def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
     """handpose calibrate on the real open palm writes a URDF whose tracks cover the hand's pixels better (median
-    IoU) than the adult hand's, and whose four fingertips reach less far past the hand's pixels (the mean distance,
-    pixels, from each fingertip's image to the nearest hand pixel)."""
+    IoU) than the adult hand's and than the hand ``--fit-fingers`` picks (``fit_finger_lengths``: the best of the
+    adult's track and those with the four fingers 0.8 and 0.9 times as long, a 0.1 grid), and whose four fingertips
+    reach less far past the hand's pixels than the adult's (the mean distance, pixels, from each fingertip's image
+    to the nearest hand pixel). Every other frame of the folder on all sides; ``--fit-fingers``'s default 0.05 grid
+    over 0.75-1.15 takes about 100 s on these 4 frames and picks 0.85, below the calibrated hand too
+    (docs/benchmarks.md, "The thumb")."""
+    import shutil
+
     import cv2
 
     from estimation.cli import main
     from estimation.depth import (
         SR305_INTRINSICS,
+        fit_finger_lengths,
         folder_observations,
+        list_depth_images,
         save_intrinsics,
         silhouette_agreement,
         track_depth_sequence,
     )
 
+    folder = tmp_path / "open"
+    folder.mkdir()
+    for path in list_depth_images(OPEN)[::2]:
+        shutil.copy(path, folder / path.name)
     intrinsics = tmp_path / "sr305.json"
     save_intrinsics(intrinsics, SR305_INTRINSICS)
     out = tmp_path / "own.urdf"
-    assert main(["calibrate", str(OPEN), "--intrinsics", str(intrinsics), "--out", str(out), "-q"]) == 0
-    observations = list(folder_observations(OPEN, SR305_INTRINSICS))
+    assert main(["calibrate", str(folder), "--intrinsics", str(intrinsics), "--out", str(out), "-q"]) == 0
+    _, longer = fit_finger_lengths(folder, SR305_INTRINSICS, factors=(0.8, 0.9))
+    observations = list(folder_observations(folder, SR305_INTRINSICS))
     scores = {}
     for name, hand in (("own", HandModel(out)), ("adult", HandModel.adult())):
-        track, _, _ = track_depth_sequence(OPEN, SR305_INTRINSICS, hand=hand, observations=observations)
+        track, _, _ = track_depth_sequence(folder, SR305_INTRINSICS, hand=hand, observations=observations)
         ious, past = [], []
         for q, obs in zip(track.q, observations, strict=True):
             if obs.data is None:
@@ -174,7 +187,8 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
             outside = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
             past += list(outside[np.clip(v, 0, mask.shape[0] - 1), np.clip(u, 0, mask.shape[1] - 1)])
         scores[name] = (float(np.median(ious)), float(np.mean(past)))
-    assert scores["own"][0] > scores["adult"][0], scores
+    fit_fingers = max(scores["adult"][0], *longer.values())  # fit_finger_lengths' score of factor 1.0 is the adult's
+    assert scores["own"][0] > fit_fingers, (scores, longer)
     assert scores["own"][1] < scores["adult"][1], scores
 
 

@@ -32,6 +32,7 @@ def test_published_limits_are_the_shipped_urdfs_and_name_their_sources():
         assert math.isclose(math.degrees(hand.joint_upper[k]), hi, abs_tol=1e-7)
     assert hand.limits == limits
     assert "Cobos" in limits.sources["thumb_cmc_flexion"] and "Lin" in limits.sources["middle_pip_flexion"]
+    assert all("Chang and Pollard" in limits.sources[n] for n in ("thumb_cmc_abduction", "thumb_cmc_rotation"))
     assert all(any(s in limits.sources[n] for s in SOURCES.values()) for n in JOINT_NAMES)
 
 
