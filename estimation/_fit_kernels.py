@@ -29,7 +29,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["SKIP_LOG_WEIGHT", "box_e_step", "mixture_residuals", "point_rows"]
+__all__ = ["SKIP_LOG_WEIGHT", "box_e_step", "explained_count", "mixture_residuals", "place_points", "point_rows",
+           "rotate_rows"]
 
 #: A component whose log-weight at a voxel is this far below the voxel's largest gets weight 0 there
 #: (exp(-69) = 1e-30: below any count or moment the fit can tell from 0).
@@ -123,13 +124,13 @@ def box_e_step(xyz, A, offset, axial, log_norm, log_w, half_beta, outlier_lo, ha
                     row[j] = v
                     top[j] = max(top[j], v)
         for j in range(nb):
-            tj = top[j]
-            shift = 0.0
-            if has_outlier and outlier_lo - tj > 0.0:
-                shift = outlier_lo - tj  # so that neither the components nor the outlier overflow
+            # weights relative to the largest, the outlier's included, so that none overflows
+            ref = top[j]
+            if has_outlier and outlier_lo > ref:
+                ref = outlier_lo
             total = 0.0
             for k in range(K):
-                d = lp[k, j] - tj - shift
+                d = lp[k, j] - ref
                 if d < SKIP_LOG_WEIGHT:
                     lp[k, j] = 0.0
                 else:
@@ -137,8 +138,8 @@ def box_e_step(xyz, A, offset, axial, log_norm, log_w, half_beta, outlier_lo, ha
                     lp[k, j] = e  # from here on: the unnormalised weight
                     total += e
             if has_outlier:
-                total += math.exp(max(outlier_lo - tj - shift, _FLOOR))
-            total_ll += math.log(total) + tj + shift
+                total += math.exp(max(outlier_lo - ref, _FLOOR))
+            total_ll += math.log(total) + ref
             inv = 1.0 / total
             x, y, z = X[start + j], Y[start + j], Z[start + j]
             xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
@@ -235,3 +236,45 @@ def point_rows(G, seg, offset, Jv, Jw, out):  # pragma: no cover - compiled
             p2 = Jv[s, 2, v] + (w0 * o1 - w1 * o0)
             for c in range(C):
                 out[i * C + c, v] = G[i, c, 0] * p0 + G[i, c, 1] * p1 + G[i, c, 2] * p2
+
+
+@numba.njit(cache=True, nogil=True)
+def place_points(mu, R, seg, local, scale, points, offset):  # pragma: no cover - compiled
+    """Model points fixed in their segments: ``offset_i = scale R[seg_i] local_i``, ``points_i = mu[seg_i] +
+    offset_i`` (written), for (n,) segments and (n, 3) component-frame points; where the view terms look at the
+    model, some 40 times a frame (two einsums and a gather in NumPy, about 25 microseconds a call)."""
+    for i in range(seg.shape[0]):
+        s = seg[i]
+        for a in range(3):
+            o = scale * (R[s, a, 0] * local[i, 0] + R[s, a, 1] * local[i, 1] + R[s, a, 2] * local[i, 2])
+            offset[i, a] = o
+            points[i, a] = mu[s, a] + o
+
+
+@numba.njit(cache=True, nogil=True)
+def rotate_rows(R, seg, v, out):  # pragma: no cover - compiled
+    """``out_i = R[seg_i] v_i`` (written): component-frame directions (n, 3) to the world."""
+    for i in range(seg.shape[0]):
+        s = seg[i]
+        for a in range(3):
+            out[i, a] = R[s, a, 0] * v[i, 0] + R[s, a, 1] * v[i, 1] + R[s, a, 2] * v[i, 2]
+
+
+@numba.njit(cache=True, nogil=True)
+def explained_count(points, centre, axis, half, radius, reach):  # pragma: no cover - compiled
+    """How many points lie within ``reach`` of a solid: ``|t| <= half + reach`` along its axis from its centre and
+    ``rho <= radius + reach`` from it (:func:`estimation.tracker.explained_fraction`, twice a frame; its NumPy
+    form makes six (N, solids) arrays). A point stops at the first solid that holds it."""
+    count = 0
+    S = centre.shape[0]
+    for n in range(points.shape[0]):
+        for s in range(S):
+            dx, dy, dz = points[n, 0] - centre[s, 0], points[n, 1] - centre[s, 1], points[n, 2] - centre[s, 2]
+            t = dx * axis[s, 0] + dy * axis[s, 1] + dz * axis[s, 2]
+            if abs(t) > half[s] + reach:
+                continue
+            rr = radius[s] + reach
+            if dx * dx + dy * dy + dz * dz - t * t <= rr * rr:
+                count += 1
+                break
+    return count

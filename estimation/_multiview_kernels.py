@@ -17,7 +17,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["nearest_solids", "silhouette_residuals"]
+__all__ = ["match_rays", "nearest_solids", "point_plane", "silhouette_residuals"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -118,6 +118,25 @@ def silhouette_residuals(points, radii, rot, trans, intr, dist, sdf, d_du, d_dv,
                                      * rot[c, 1, k] + (gx * dnx[2] + gy * dny[2]) * rot[c, 2, k])
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ray_solid(ox, oy, oz, dx, dy, dz, ends, axes, radius, s):  # pragma: no cover - compiled
+    """The gap between a ray and solid s, and the nearest points of its axis segment and of the ray."""
+    ex, ey, ez = axes[s, 0], axes[s, 1], axes[s, 2]
+    wx, wy, wz = ends[s, 0] - ox, ends[s, 1] - oy, ends[s, 2] - oz
+    ed = ex * dx + ey * dy + ez * dz
+    ee = ex * ex + ey * ey + ez * ez
+    we = wx * ex + wy * ey + wz * ez
+    wd = wx * dx + wy * dy + wz * dz
+    den = ee - ed * ed
+    t = -(we - wd * ed) / den if den > 1e-12 else 0.5
+    t = min(max(t, 0.0), 1.0)
+    xx, xy, xz = ends[s, 0] + t * ex, ends[s, 1] + t * ey, ends[s, 2] + t * ez
+    along = (xx - ox) * dx + (xy - oy) * dy + (xz - oz) * dz
+    px, py, pz = ox + along * dx, oy + along * dy, oz + along * dz
+    g = math.sqrt((px - xx) ** 2 + (py - xy) ** 2 + (pz - xz) ** 2) - radius[s]
+    return g, xx, xy, xz, px, py, pz
+
+
 @numba.njit(cache=True, nogil=True)
 def nearest_solids(origins, directions, ends, axes, radius, best, on_axis, on_ray, gap):  # pragma: no cover
     """For every ray, the solid (capsule about a segment) whose surface passes nearest, and where.
@@ -127,31 +146,99 @@ def nearest_solids(origins, directions, ends, axes, radius, best, on_axis, on_ra
     origins, directions : (M, 3) float, the rays (unit directions)
     ends : (S, 3) float, each solid's first axis end; axes : (S, 3), from the first end to the second
     radius : (S,) float
-    best : (M,) int, written: the nearest solid
+    best : (M,) int, read and written: on entry the solid to try first (the ray's nearest at the last match, any
+        solid index otherwise), on return the nearest solid
     on_axis, on_ray : (M, 3) float, written: the nearest points of its axis segment and of the ray
     gap : (M,) float, written: the ray's distance from the solid's surface (negative: it passes through it)
+
+    A solid whose bounding sphere (about its centre, half its length plus its radius) is farther from the ray than
+    the nearest gap found so far is skipped: the gap to it can only be larger. Trying the last match first makes
+    that the common case, since the model moves little between matches.
     """
+    S = ends.shape[0]
+    centre = np.empty((S, 3))
+    reach = np.empty(S)
+    for s in range(S):
+        for k in range(3):
+            centre[s, k] = ends[s, k] + 0.5 * axes[s, k]
+        reach[s] = 0.5 * math.sqrt(axes[s, 0] ** 2 + axes[s, 1] ** 2 + axes[s, 2] ** 2) + radius[s]
     for m in range(origins.shape[0]):
         ox, oy, oz = origins[m, 0], origins[m, 1], origins[m, 2]
         dx, dy, dz = directions[m, 0], directions[m, 1], directions[m, 2]
-        top = np.inf
-        for s in range(ends.shape[0]):
-            ex, ey, ez = axes[s, 0], axes[s, 1], axes[s, 2]
-            wx, wy, wz = ends[s, 0] - ox, ends[s, 1] - oy, ends[s, 2] - oz
-            ed = ex * dx + ey * dy + ez * dz
-            ee = ex * ex + ey * ey + ez * ez
-            we = wx * ex + wy * ey + wz * ez
+        first = best[m] if 0 <= best[m] < S else 0
+        top, xx, xy, xz, px, py, pz = _ray_solid(ox, oy, oz, dx, dy, dz, ends, axes, radius, first)
+        b = first
+        for s in range(S):
+            if s == first:
+                continue
+            # the distance of the solid's centre from the ray's line, against the best gap plus its reach
+            wx, wy, wz = centre[s, 0] - ox, centre[s, 1] - oy, centre[s, 2] - oz
             wd = wx * dx + wy * dy + wz * dz
-            den = ee - ed * ed
-            t = -(we - wd * ed) / den if den > 1e-12 else 0.5
-            t = min(max(t, 0.0), 1.0)
-            xx, xy, xz = ends[s, 0] + t * ex, ends[s, 1] + t * ey, ends[s, 2] + t * ez
-            along = (xx - ox) * dx + (xy - oy) * dy + (xz - oz) * dz
-            px, py, pz = ox + along * dx, oy + along * dy, oz + along * dz
-            g = math.sqrt((px - xx) ** 2 + (py - xy) ** 2 + (pz - xz) ** 2) - radius[s]
+            bound = top + reach[s]
+            if bound <= 0.0 or wx * wx + wy * wy + wz * wz - wd * wd >= bound * bound:
+                continue
+            g, x0, x1, x2, p0, p1, p2 = _ray_solid(ox, oy, oz, dx, dy, dz, ends, axes, radius, s)
             if g < top:
-                top = g
-                best[m] = s
-                on_axis[m, 0], on_axis[m, 1], on_axis[m, 2] = xx, xy, xz
-                on_ray[m, 0], on_ray[m, 1], on_ray[m, 2] = px, py, pz
+                top, b = g, s
+                xx, xy, xz, px, py, pz = x0, x1, x2, p0, p1, p2
+        best[m] = b
+        on_axis[m, 0], on_axis[m, 1], on_axis[m, 2] = xx, xy, xz
+        on_ray[m, 0], on_ray[m, 1], on_ray[m, 2] = px, py, pz
         gap[m] = top
+
+
+@numba.njit(cache=True, nogil=True)
+def match_rays(best, on_axis, on_ray, gap, radius, solid_segment, rotations, means, scale, seg, local, normal,
+               points):  # pragma: no cover - compiled
+    """The matches of the rays that miss the model, after :func:`nearest_solids` (in NumPy some fifteen small
+    array operations, about 0.1 ms a match and ten matches a frame).
+
+    Parameters
+    ----------
+    best, on_axis, on_ray, gap : what :func:`nearest_solids` wrote
+    radius : (S,) the solids' (scaled) radii; solid_segment : (S,) int, each solid's segment
+    rotations : (16, 3, 3), means : (16, 3), the component frames (scaled means); scale : float
+    seg : (M,) int, local, normal, points : (M, 3), written for the first K rays that miss (gap > 0): the
+        segment, the matched surface point and its normal in the component frame (unscaled), and the ray's point
+
+    Returns
+    -------
+    int : K
+    """
+    k = 0
+    for m in range(best.shape[0]):
+        if not gap[m] > 0.0:
+            continue  # a ray through the model is explained: it costs nothing
+        b = best[m]
+        nx, ny, nz = on_ray[m, 0] - on_axis[m, 0], on_ray[m, 1] - on_axis[m, 1], on_ray[m, 2] - on_axis[m, 2]
+        norm = max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        cx = on_axis[m, 0] + radius[b] * nx
+        cy = on_axis[m, 1] + radius[b] * ny
+        cz = on_axis[m, 2] + radius[b] * nz
+        s = solid_segment[b]
+        seg[k] = s
+        wx, wy, wz = cx - means[s, 0], cy - means[s, 1], cz - means[s, 2]
+        for i in range(3):  # R^T (component frame)
+            local[k, i] = (rotations[s, 0, i] * wx + rotations[s, 1, i] * wy + rotations[s, 2, i] * wz) / scale
+            normal[k, i] = rotations[s, 0, i] * nx + rotations[s, 1, i] * ny + rotations[s, 2, i] * nz
+            points[k, i] = on_ray[m, i]
+        k += 1
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def point_plane(points, closest, normal, gain, robust, r, G):  # pragma: no cover - compiled
+    """The data-to-model residuals ``gain normal . (point - closest)`` (M,) and their gradients ``-gain normal``
+    (M, 3) with respect to ``closest`` (written), Huber beyond ``robust`` as :func:`estimation.multiview._huber`."""
+    for i in range(points.shape[0]):
+        v = gain * (normal[i, 0] * (points[i, 0] - closest[i, 0]) + normal[i, 1] * (points[i, 1] - closest[i, 1])
+                    + normal[i, 2] * (points[i, 2] - closest[i, 2]))
+        g = -gain
+        if abs(v) > robust:
+            new = math.sqrt(2.0 * robust * abs(v) - robust * robust)
+            g *= robust / new
+            v = new if v > 0 else -new
+        r[i] = v
+        for a in range(3):
+            G[i, a] = g * normal[i, a]

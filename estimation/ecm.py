@@ -37,7 +37,8 @@ from handkin.io import VoxelImage
 from handkin.model import HandModel
 from handkin.rotations import euler_to_matrix, geodesic_angle
 
-from ._fit_kernels import mixture_residuals, point_rows
+from ._fit_frames import FitFrames
+from ._fit_kernels import mixture_residuals, place_points, point_rows, rotate_rows
 from .gmm import box_e_step, e_step, paper_orientation_step, quadratic_features
 from .projection import IpoptProjection, NewtonProjection
 
@@ -485,40 +486,17 @@ class ECM:
         return FitResult(q, means, cov, weights, np.array(trace), n_iter, converged, residual, flags, timings,
                          scale, view_cost)
 
-    # ------------------------------------------------------------------ kinematics, remembered
-    _FRAMES_KEPT = 4
+    # ------------------------------------------------------------------ kinematics
+    @cached_property
+    def _kinematics(self) -> FitFrames:
+        """The component frames at the fit's poses (:mod:`estimation._fit_frames` says why not the hand's own)."""
+        return FitFrames(self.hand)
 
     def _frames(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`HandModel.segment_frames` of q, remembered for the last few poses (read-only arrays).
-
-        A fit asks for the frames of one pose several times: the M-step's accepted trial, the next E-step, the
-        settled-pose test, the scale update; each Pinocchio pass and read-back costs about 0.1 ms."""
-        key = q.tobytes()
-        cache = self.__dict__.setdefault("_frame_cache", {})
-        hit = cache.get(key)
-        if hit is None:
-            mu, R = self.hand.segment_frames(q)
-            hit = self._remember(cache, key, (mu, R, None))
-        return hit[0], hit[1]
+        return self._kinematics.frames(q)
 
     def _frames_and_jacobians(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`HandModel.frames_and_jacobians` of q, remembered as :meth:`_frames` (read-only arrays)."""
-        key = q.tobytes()
-        cache = self.__dict__.setdefault("_frame_cache", {})
-        hit = cache.get(key)
-        if hit is None or hit[2] is None:
-            hit = self._remember(cache, key, self.hand.frames_and_jacobians(q))
-        return hit
-
-    def _remember(self, cache: dict, key: bytes, entry: tuple) -> tuple:
-        for a in entry:
-            if a is not None:
-                a.setflags(write=False)
-        cache.pop(key, None)
-        cache[key] = entry
-        while len(cache) > self._FRAMES_KEPT:
-            cache.pop(next(iter(cache)))
-        return entry
+        return self._kinematics.frames_and_jacobians(q)
 
     def _moved(self, q0, q1, s0: float, s1: float) -> float:
         """Largest displacement of a component's centroid (metres) from (q0, s0) to (q1, s1), rotation included
@@ -591,15 +569,19 @@ class ECM:
         at the axis samples, then, when it holds surface points, its data-to-model term at the surface points
         ``matches`` gives (:meth:`DepthView.correspondences`; matched afresh at this pose without it)."""
         seg, local, radius = self._axis_samples
-        offset = scale * np.einsum("nij,nj->ni", R[seg], local)
-        r, G = view.residuals(mu[seg] + offset, scale * radius)
+        points, offset = np.empty((len(seg), 3)), np.empty((len(seg), 3))
+        place_points(mu, R, seg, local, scale, points, offset)  # compiled: estimation._fit_kernels says why
+        r, G = view.residuals(points, scale * radius)
         r = r.reshape(-1)
         with_points = getattr(view, "points", None) is not None
         if with_points:
             p_seg, p_local, p_normal = matches if matches is not None else view.correspondences(self.hand, mu, R,
                                                                                                  scale)
-            p_offset = scale * np.einsum("nij,nj->ni", R[p_seg], p_local)
-            r_p, G_p = view.point_residuals(mu[p_seg] + p_offset, np.einsum("nij,nj->ni", R[p_seg], p_normal))
+            p_seg = np.asarray(p_seg, dtype=np.int64)
+            p_points, p_offset, normal = (np.empty((len(p_seg), 3)) for _ in range(3))
+            place_points(mu, R, p_seg, np.ascontiguousarray(p_local, dtype=float), scale, p_points, p_offset)
+            rotate_rows(R, p_seg, np.ascontiguousarray(p_normal, dtype=float), normal)
+            r_p, G_p = view.point_residuals(p_points, normal)
             r = np.concatenate([r, r_p])
         if Jf is None:
             return r
@@ -609,8 +591,7 @@ class ECM:
         n_axis = G.shape[0] * G.shape[1]
         point_rows(np.ascontiguousarray(G, dtype=float), seg, np.ascontiguousarray(offset), Jv, Jw, J[:n_axis])
         if with_points:
-            point_rows(np.ascontiguousarray(G_p[:, None, :], dtype=float), np.asarray(p_seg, dtype=np.int64),
-                       np.ascontiguousarray(p_offset), Jv, Jw, J[n_axis:])
+            point_rows(np.ascontiguousarray(G_p[:, None, :], dtype=float), p_seg, p_offset, Jv, Jw, J[n_axis:])
         return r, J
 
     def _centroid_jacobian(self, R, Jf, scale: float):
@@ -727,7 +708,7 @@ class ECM:
                 A = Hf + lam * (np.diag(np.diag(Hf)) + 1e-9 * np.eye(len(Hf)))
                 step = np.zeros(self.hand.nv)
                 step[free] = -np.linalg.solve(A, g[free])
-                q_new = self.hand.clip_to_limits(self.hand.integrate(q, step))
+                q_new = self._kinematics.step(q, step)
                 r_new = self._residuals(q_new, E, C_half, False, prior, scale, view, matches)
                 f_new = 0.5 * r_new @ r_new
                 if f_new < f:

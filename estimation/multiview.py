@@ -173,6 +173,7 @@ class SilhouetteView:
         self._ray_o = np.concatenate(origins) if origins else np.zeros((0, 3))
         self._ray_d = np.concatenate(dirs) if dirs else np.zeros((0, 3))
         self.points = self._ray_o.copy() if len(self._ray_o) else None
+        self._best = np.zeros(len(self._ray_o), dtype=np.int64)
 
     def _pack(self) -> None:
         """Every camera's window in one flat array each, for :func:`._multiview_kernels.silhouette_residuals`."""
@@ -240,26 +241,22 @@ class SilhouetteView:
         """
         if self.points is None:
             return None
-        from ._multiview_kernels import nearest_solids
+        from ._multiview_kernels import match_rays, nearest_solids
 
         seg_s, radius, half, centre, axis = hand.placed_solids(means, rotations, scale)
         o, d = self._ray_o, self._ray_d
         m = len(o)
-        best = np.empty(m, dtype=np.int64)
+        best = self._best  # each ray's last match, tried first (the model moves little between matches)
         xb, pb, gb = np.empty((m, 3)), np.empty((m, 3)), np.empty(m)
         nearest_solids(o, d, np.ascontiguousarray(centre - half[:, None] * axis),
                        np.ascontiguousarray(2.0 * half[:, None] * axis), np.ascontiguousarray(radius), best, xb, pb, gb)
         # a ray through the model is explained and costs nothing: only the others are matched
-        missed = gb > 0
-        best, xb, pb = best[missed], xb[missed], pb[missed]
-        normal = pb - xb
-        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        closest = xb + radius[best, None] * normal
-        self.points = pb
-        seg = seg_s[best]
-        R = rotations[seg]
-        local = np.einsum("nji,nj->ni", R, closest - means[seg]) / scale
-        return seg, local, np.einsum("nji,nj->ni", R, normal)
+        seg, local, normal, points = np.empty(m, dtype=np.int64), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
+        k = match_rays(best, xb, pb, gb, np.ascontiguousarray(radius), np.asarray(seg_s, dtype=np.int64),
+                       np.ascontiguousarray(rotations), np.ascontiguousarray(means), float(scale), seg, local, normal,
+                       points)
+        self.points = points[:k]
+        return seg[:k], local[:k], normal[:k]
 
     def point_residuals(self, closest: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The data-to-model term: each ray's point (:attr:`points`) on its matched solid's surface, point to
@@ -270,9 +267,13 @@ class SilhouetteView:
         r : (M,) float
         G : (M, 3) float, d r / d closest (the normal held fixed)
         """
+        from ._multiview_kernels import point_plane  # compiled: its NumPy form is some ten small operations
+
         gain = math.sqrt(self.ray_weight) / self.sigma
-        r = gain * np.einsum("ni,ni->n", normal, self.points - closest)
-        return _huber(r, -gain * normal, self.robust)
+        r, G = np.empty(len(closest)), np.empty((len(closest), 3))
+        point_plane(self.points, np.ascontiguousarray(closest, dtype=float), np.ascontiguousarray(normal, dtype=float),
+                    gain, self.robust, r, G)
+        return r, G
 
 
 def _huber(r: np.ndarray, G: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:

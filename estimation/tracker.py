@@ -177,11 +177,10 @@ def explained_fraction(hand: HandModel, q, image: VoxelImage, *, scale: float = 
         mu = q[:3] + scale * (mu - q[:3])
     _, radius, half, c, a = hand.placed_solids(mu, R, scale)
     reach = max(image.voxel_size, 0.006)
-    t = points @ a.T - np.sum(c * a, axis=1)  # (N, solids): along each axis from its centre
-    dist2 = np.sum(points**2, axis=1)[:, None] - 2.0 * points @ c.T + np.sum(c**2, axis=1)
-    rho2 = dist2 - t * t  # squared distance from each axis
-    near = (np.abs(t) <= half + reach) & (rho2 <= (radius + reach) ** 2)
-    return float(np.mean(near.any(axis=1)))
+    from ._fit_kernels import explained_count  # one compiled pass (estimation._fit_kernels says why)
+
+    return explained_count(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(c),
+                           np.ascontiguousarray(a), half, radius, float(reach)) / len(points)
 
 
 def moved_onto(hand: HandModel, q, points, scale: float = 1.0) -> np.ndarray:

@@ -111,3 +111,107 @@ def test_point_rows_match_numpy(hand):
     point_rows(G, seg, offset, Jv, Jw, out)
     ref = np.einsum("nka,nav->nkv", G, Jv[seg] - hat(offset) @ Jw[seg]).reshape(-1, hand.nv)
     np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+def test_nearest_solids_matches_every_pair_tried():
+    from estimation._multiview_kernels import nearest_solids
+
+    rng = np.random.default_rng(7)
+    S, M = 20, 300
+    ends = rng.normal(scale=0.05, size=(S, 3))
+    axes = rng.normal(scale=0.02, size=(S, 3))
+    radius = rng.uniform(0.004, 0.01, S)
+    origins = np.tile([0.0, 0.0, -0.5], (M, 1)) + rng.normal(scale=0.01, size=(M, 3))
+    directions = np.column_stack([rng.normal(scale=0.15, size=(M, 2)), np.ones(M)])
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    # every ray against every solid: the capsule axis point nearest the line, then the line's point nearest it
+    w = ends[None] - origins[:, None]  # (M, S, 3)
+    ed = axes @ directions.T  # (S, M)
+    ee = np.sum(axes**2, axis=1)
+    we = np.einsum("msk,sk->ms", w, axes)
+    wd = np.einsum("msk,mk->ms", w, directions)
+    t = np.clip(-(we - wd * ed.T) / (ee[None] - ed.T**2), 0.0, 1.0)
+    x = ends[None] + t[..., None] * axes[None]
+    along = np.einsum("msk,mk->ms", x - origins[:, None], directions)
+    p = origins[:, None] + along[..., None] * directions[:, None]
+    g = np.linalg.norm(p - x, axis=2) - radius[None]
+    want = g.argmin(axis=1)
+    best = rng.integers(0, S, M)  # any first guess: the result does not depend on it
+    on_axis, on_ray, gap = np.empty((M, 3)), np.empty((M, 3)), np.empty(M)
+    nearest_solids(origins, directions, ends, axes, radius, best, on_axis, on_ray, gap)
+    np.testing.assert_array_equal(best, want)
+    np.testing.assert_allclose(gap, g.min(axis=1), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(on_axis, x[np.arange(M), want], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(on_ray, p[np.arange(M), want], rtol=0, atol=1e-12)
+
+
+def test_place_points_and_rotate_rows_match_numpy():
+    from estimation._fit_kernels import place_points, rotate_rows
+
+    rng = np.random.default_rng(8)
+    mu = rng.normal(size=(16, 3))
+    R = euler_to_matrix(rng.uniform(-np.pi, np.pi, (16, 3)))
+    seg = rng.integers(0, 16, 50)
+    local = rng.normal(scale=0.01, size=(50, 3))
+    points, offset, turned = np.empty((50, 3)), np.empty((50, 3)), np.empty((50, 3))
+    place_points(mu, R, seg, local, 1.1, points, offset)
+    ref = 1.1 * np.einsum("nij,nj->ni", R[seg], local)
+    np.testing.assert_allclose(offset, ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(points, mu[seg] + ref, rtol=0, atol=1e-15)
+    rotate_rows(R, seg, local, turned)
+    np.testing.assert_allclose(turned, np.einsum("nij,nj->ni", R[seg], local), rtol=0, atol=1e-15)
+
+
+def test_explained_count_matches_numpy(hand):
+    from estimation._fit_kernels import explained_count
+
+    rng = np.random.default_rng(9)
+    q = hand.random_configuration(rng, position_range=0.05)
+    mu, R = hand.segment_frames(q)
+    _, radius, half, c, a = hand.placed_solids(mu, R, 1.0)
+    points = mu.mean(axis=0) + rng.normal(scale=0.05, size=(2000, 3))
+    reach = 0.006
+    t = points @ a.T - np.sum(c * a, axis=1)
+    rho2 = np.sum((points[:, None] - c[None]) ** 2, axis=2) - t * t
+    near = (np.abs(t) <= half + reach) & (rho2 <= (radius + reach) ** 2)
+    assert 100 < near.any(axis=1).sum() < 1900  # both kinds of points in the sample
+    assert explained_count(points, c, a, half, radius, reach) == near.any(axis=1).sum()
+
+
+def test_match_rays_and_point_plane_match_numpy(hand):
+    from estimation._multiview_kernels import match_rays, point_plane
+    from estimation.multiview import _huber
+
+    rng = np.random.default_rng(10)
+    q = hand.random_configuration(rng, position_range=0.05)
+    means, R = hand.segment_frames(q)
+    scale = 1.08
+    means = q[:3] + scale * (means - q[:3])
+    seg_s, radius, _, _, _ = hand.placed_solids(means, R, scale)
+    M = 60
+    best = rng.integers(0, len(seg_s), M)
+    on_axis = rng.normal(scale=0.05, size=(M, 3))
+    on_ray = on_axis + rng.normal(scale=0.01, size=(M, 3))
+    gap = rng.normal(size=M)
+    seg, local, normal, points = np.empty(M, dtype=np.int64), np.empty((M, 3)), np.empty((M, 3)), np.empty((M, 3))
+    k = match_rays(best, on_axis, on_ray, gap, radius, seg_s, R, means, scale, seg, local, normal, points)
+    missed = gap > 0
+    n_ref = on_ray[missed] - on_axis[missed]
+    n_ref /= np.linalg.norm(n_ref, axis=1, keepdims=True)
+    closest = on_axis[missed] + radius[best[missed], None] * n_ref
+    s_ref = seg_s[best[missed]]
+    assert k == missed.sum()
+    np.testing.assert_array_equal(seg[:k], s_ref)
+    np.testing.assert_allclose(local[:k], np.einsum("nji,nj->ni", R[s_ref], closest - means[s_ref]) / scale,
+                               rtol=0, atol=1e-14)
+    np.testing.assert_allclose(normal[:k], np.einsum("nji,nj->ni", R[s_ref], n_ref), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(points[:k], on_ray[missed], rtol=0, atol=0)
+
+    gain, robust = 300.0, 3.0
+    target = closest + rng.normal(scale=0.02, size=closest.shape)  # residuals on both sides of the Huber knee
+    r, G = np.empty(k), np.empty((k, 3))
+    point_plane(target, closest, n_ref, gain, robust, r, G)
+    r_ref, G_ref = _huber(gain * np.einsum("ni,ni->n", n_ref, target - closest), -gain * n_ref, robust)
+    assert np.any(np.abs(r_ref) > robust) and np.any(np.abs(r_ref) < robust)
+    np.testing.assert_allclose(r, r_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(G, G_ref, rtol=1e-12, atol=1e-12)
