@@ -29,8 +29,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["SKIP_LOG_WEIGHT", "box_e_step", "explained_count", "mixture_residuals", "place_points", "point_rows",
-           "rotate_rows"]
+__all__ = ["SKIP_LOG_WEIGHT", "box_e_step", "explained_count", "largest_motion", "mixture_residuals", "place_points",
+           "point_rows", "rotate_rows"]
 
 #: A component whose log-weight at a voxel is this far below the voxel's largest gets weight 0 there
 #: (exp(-69) = 1e-30: below any count or moment the fit can tell from 0).
@@ -278,3 +278,32 @@ def explained_count(points, centre, axis, half, radius, reach):  # pragma: no co
                 count += 1
                 break
     return count
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rel(R0, R1, s, i, k):  # pragma: no cover - compiled
+    """Entry (i, k) of ``R0[s]^T R1[s]``."""
+    return R0[s, 0, i] * R1[s, 0, k] + R0[s, 1, i] * R1[s, 1, k] + R0[s, 2, i] * R1[s, 2, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def largest_motion(m0, R0, m1, R1, p0, s0, p1, s1, lever):  # pragma: no cover - compiled
+    """The largest motion of a component between two poses, metres: its centroid's, scaled about the palm
+    origins ``p0``, ``p1`` by ``s0``, ``s1`` (``p + s (m - p)``), or the arc its rotation moves a point ``lever``
+    away, whichever is larger; the rotation angle as :func:`handkin.rotations.geodesic_angle` computes it. The
+    ECM's settled-pose test, once an M-step (a dozen small NumPy operations, about 60 microseconds)."""
+    top = 0.0
+    for s in range(m0.shape[0]):
+        d2 = 0.0
+        for a in range(3):
+            d = (p1[a] + s1 * (m1[s, a] - p1[a])) - (p0[a] + s0 * (m0[s, a] - p0[a]))
+            d2 += d * d
+        top = max(top, math.sqrt(d2))
+        # D = R0^T R1: its trace and its antisymmetric part
+        trace = _rel(R0, R1, s, 0, 0) + _rel(R0, R1, s, 1, 1) + _rel(R0, R1, s, 2, 2)
+        cos = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
+        sin = 0.5 * math.sqrt((_rel(R0, R1, s, 2, 1) - _rel(R0, R1, s, 1, 2)) ** 2
+                              + (_rel(R0, R1, s, 0, 2) - _rel(R0, R1, s, 2, 0)) ** 2
+                              + (_rel(R0, R1, s, 1, 0) - _rel(R0, R1, s, 0, 1)) ** 2)
+        top = max(top, lever * math.atan2(sin, cos))
+    return top

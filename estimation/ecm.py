@@ -35,10 +35,10 @@ import numpy as np
 from handkin.constraints import Constraints
 from handkin.io import VoxelImage
 from handkin.model import HandModel
-from handkin.rotations import euler_to_matrix, geodesic_angle
+from handkin.rotations import euler_to_matrix
 
 from ._fit_frames import FitFrames
-from ._fit_kernels import mixture_residuals, place_points, point_rows, rotate_rows
+from ._fit_kernels import largest_motion, mixture_residuals, place_points, point_rows, rotate_rows
 from .gmm import box_e_step, e_step, paper_orientation_step, quadratic_features
 from .projection import IpoptProjection, NewtonProjection
 
@@ -417,19 +417,18 @@ class ECM:
                 means, R = self._frames(q)
                 if scale != 1.0:
                     means = q[:3] + scale * (means - q[:3])
-            lam = self.lam * scale**2
-            cov = np.einsum("sij,sj,skj->sik", R, lam, R)
             log_w = np.log(weights) + (np.log1p(-self.outlier_weight) if outlier else 0.0)
             if self.membership == "box":  # one compiled pass (estimation._fit_kernels says why)
                 variances = self.lam
                 if self.wrist_weight > 0:  # a 17th, membership-only component for the wrist and forearm
-                    means, R, cov, log_w = self._with_wrist(means, R, cov, log_w, scale)
+                    means, R, log_w = self._with_wrist(means, R, log_w, scale)
                     variances = self._lam_with_wrist
                 E = box_e_step(points, means, R, variances, log_w, self.box_beta, size=scale,
                                outlier_log_weight=outlier[0] if outlier else None,
                                outlier_log_density=outlier[1] if outlier else None, n_stats=16, reference=ref,
                                centred=centred)
             else:
+                cov = np.einsum("sij,sj,skj->sik", R, self.lam * scale**2, R)
                 E = e_step(points, means, cov, log_w, outlier_log_weight=outlier[0] if outlier else None,
                            outlier_log_density=outlier[1] if outlier else None, features=features, reference=ref)
             timings["e_step"] += time.perf_counter() - t0
@@ -503,21 +502,21 @@ class ECM:
         as the arc it moves a point 5 cm from the centroid."""
         m0, R0 = self._frames(q0)
         m1, R1 = self._frames(q1)
-        m0 = q0[:3] + s0 * (m0 - q0[:3])
-        m1 = q1[:3] + s1 * (m1 - q1[:3])
-        angle = geodesic_angle(R0, R1)
-        return float(max(np.linalg.norm(m1 - m0, axis=1).max(), 0.05 * angle.max()))
+        return largest_motion(m0, R0, m1, R1, q0[:3].copy(), float(s0), q1[:3].copy(), float(s1), 0.05)
 
-    def _with_wrist(self, means, R, cov, log_w, scale: float = 1.0):
-        """Append the wrist component: a soft box proximal to the palm link frame (the wrist centre)."""
+    def _with_wrist(self, means, R, log_w, scale: float = 1.0):
+        """Append the wrist component: a soft box proximal to the palm link frame (the wrist centre); its
+        variances are the 17th row of ``_lam_with_wrist``."""
         p0, C0 = self.hand.component_offsets[0]
         R_link = R[0] @ C0.T
-        origin = means[0] - scale * (R_link @ p0)
-        centre = origin + scale * (R_link @ self._wrist_centre)
-        cov_w = scale**2 * (R_link @ np.diag(self._wrist_var) @ R_link.T)
-        log_w = np.concatenate([log_w + np.log1p(-self.wrist_weight), [np.log(self.wrist_weight)]])
-        return (np.vstack([means, centre]), np.concatenate([R, R_link[None]]), np.concatenate([cov, cov_w[None]]),
-                log_w)
+        centre = means[0] + scale * (R_link @ (self._wrist_centre - p0))
+        means17, R17 = np.empty((17, 3)), np.empty((17, 3, 3))
+        means17[:16], means17[16] = means, centre
+        R17[:16], R17[16] = R, R_link
+        log_w17 = np.empty(17)
+        log_w17[:16] = log_w + np.log1p(-self.wrist_weight)
+        log_w17[16] = np.log(self.wrist_weight)
+        return means17, R17, log_w17
 
     # ------------------------------------------------------------------ the paper's M-step and projection
 

@@ -215,3 +215,22 @@ def test_match_rays_and_point_plane_match_numpy(hand):
     assert np.any(np.abs(r_ref) > robust) and np.any(np.abs(r_ref) < robust)
     np.testing.assert_allclose(r, r_ref, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(G, G_ref, rtol=1e-12, atol=1e-12)
+
+
+def test_largest_motion_matches_numpy():
+    from estimation._fit_kernels import largest_motion
+    from handkin.rotations import geodesic_angle
+
+    rng = np.random.default_rng(11)
+    for spin in (1e-6, 0.3, 3.1):  # near 0, moderate and near pi
+        m0, m1 = rng.normal(scale=0.05, size=(2, 16, 3))
+        R0 = euler_to_matrix(rng.uniform(-np.pi, np.pi, (16, 3)))
+        R1 = R0 @ euler_to_matrix(rng.uniform(-spin, spin, (16, 3)) / np.sqrt(3))
+        p0, p1 = rng.normal(scale=0.05, size=(2, 3))
+        a = p0 + 0.95 * (m0 - p0)
+        b = p1 + 1.02 * (m1 - p1)
+        ref = max(np.linalg.norm(b - a, axis=1).max(), 0.05 * geodesic_angle(R0, R1).max())
+        np.testing.assert_allclose(largest_motion(m0, R0, m1, R1, p0, 0.95, p1, 1.02, 0.05), ref, rtol=1e-12)
+        # with the centroids still, the rotation's arc decides
+        rot = largest_motion(m0, R0, m0, R1, p0, 1.0, p0, 1.0, 0.05)
+        np.testing.assert_allclose(rot, 0.05 * geodesic_angle(R0, R1).max(), rtol=1e-9, atol=1e-15)
