@@ -12,7 +12,9 @@ their centroids' RMS distance from the truth against the seen ones', and how man
 are unseen. Speed is of the whole frame (reading the PNG, segmenting, voxelising, fitting, diagnostics), frames
 streamed one at a time through :func:`estimation.depth.stream_depth` as from a camera, over all frames and over
 those after the first (the sustained rate: the first frame's detection, and the loading of the compiled kernels,
-left out), with the time of each stage a frame (milliseconds) and the share of frames that re-detected.
+left out), with the time of each stage a frame (milliseconds), the process's CPU time a frame after the first (all
+its threads: on a loaded machine the clock's figures measure the load, this one less so) and the share of frames
+that re-detected.
 
 Run: ``.venv/bin/python bench/bench_depth.py [--sequences wave fold-turn] [--step 10] [--views off]``. Prints
 figures; asserts nothing.
@@ -62,13 +64,14 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
         if ahead is not None:
             extra["ahead"] = ahead
         t0 = time.perf_counter()
-        frames, done = [], []  # done: when each frame was yielded
+        frames, done, cpu = [], [], []  # done, cpu: the clock and the process's CPU time when each frame came
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for frame in stream_depth(read(list_depth_images(Path(tmp))), SR305_INTRINSICS, hand=model,
                                       free_space=free_space, redetect=redetect, **extra):
                 frames.append(frame)
                 done.append(time.perf_counter())
+                cpu.append(time.process_time())
         seconds = time.perf_counter() - t0
     from estimation.tracker import Tracker
 
@@ -89,6 +92,7 @@ def run(hand: HandModel, name: str, step: int, roll_step: float, palm_toward_cam
             "flex_rms": float(np.sqrt(np.mean(joint_err**2))), "flex_max": float(np.abs(joint_err).max()),
             "s_per_frame": seconds / len(truth),
             "sustained": (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else float("nan"),
+            "cpu_ms": 1e3 * (cpu[-1] - cpu[0]) / (len(cpu) - 1) if len(cpu) > 1 else float("nan"),
             "flagged": sum(bool(f) for f in flags),
             "redetected": sum("re-detected" in f for f in flags), "stages": stages,
             "unseen": int(unseen.sum()), "unseen_mm": _rms(off[unseen]), "seen_mm": _rms(off[~unseen]),
@@ -144,8 +148,8 @@ def main() -> None:
                       f"{r['redetected'] / r['frames']:6.0%}   "
                       f"{r['unseen']:3d}, {r['unseen_mm']:5.1f} ({r['seen_mm']:4.1f}), {r['far_unseen']} of {r['far']}",
                       flush=True)
-                print("    ms a frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stages"].items() if v > 0.05),
-                      flush=True)
+                print("    ms a frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stages"].items() if v > 0.05)
+                      + f"; CPU {r['cpu_ms']:.1f} ms a frame after the 1st (all threads)", flush=True)
 
 
 if __name__ == "__main__":
