@@ -1,5 +1,6 @@
 """Speed of tracking at 6 mm and 2.5 mm voxels, split into E-step, M-step and projection, and one ECM iteration
-beside one EM iteration of scikit-learn's GaussianMixture(16, covariance_type="full") on the same voxels.
+beside one EM iteration of scikit-learn's GaussianMixture(16, covariance_type="full") on the same voxels, and the
+E-step compiled (what the ECM runs) beside its NumPy form.
 
 Run: ``.venv/bin/python bench/bench_tracking.py [--frames 200] [--paper-frames 40]``. Prints figures; asserts
 nothing (speed is measured here, never in a unit test).
@@ -14,7 +15,7 @@ import warnings
 import numpy as np
 
 from estimation.ecm import ECM, ConvergenceWarning
-from estimation.gmm import box_log_densities, e_step, quadratic_features
+from estimation.gmm import box_e_step, box_log_densities, e_step, quadratic_features
 from handkin import HandModel
 from handkin.sequences import make_sequence
 from handkin.voxelize import voxelize
@@ -47,12 +48,21 @@ def one_iteration_vs_sklearn(hand, image, q, repeats=50):
     features = quadratic_features(points - ref)
     mu, R = hand.segment_frames(q)
     cov = np.einsum("sij,sj,skj->sik", R, ecm.lam, R)
+    log_w = np.log(ecm.volume_weights)
+    t0 = time.perf_counter()
+    for _ in range(repeats):  # the NumPy E-step of the default's membership densities
+        log_dens = box_log_densities(points, mu, R, ecm.lam, ecm.box_beta)
+        e_step(points, mu, cov, log_w, features=features, reference=ref, log_dens=log_dens)
+    numpy_e = (time.perf_counter() - t0) / repeats
+    centred = np.ascontiguousarray((points - ref).T)
+    t0 = time.perf_counter()
+    for _ in range(repeats):  # the compiled one the ECM uses, and its M-step
+        E = box_e_step(points, mu, R, ecm.lam, log_w, ecm.box_beta, reference=ref, centred=centred)
+    compiled_e = (time.perf_counter() - t0) / repeats
     t0 = time.perf_counter()
     for _ in range(repeats):
-        log_dens = box_log_densities(points, mu, R, ecm.lam, ecm.box_beta)  # the default's membership densities
-        E = e_step(points, mu, cov, np.log(ecm.volume_weights), features=features, reference=ref, log_dens=log_dens)
         ecm._joint_m_step(q, E, q)
-    ours = (time.perf_counter() - t0) / repeats
+    ours = compiled_e + (time.perf_counter() - t0) / repeats
     gm = GaussianMixture(16, covariance_type="full", max_iter=1, weights_init=ecm.volume_weights, means_init=mu,
                          precisions_init=np.linalg.inv(cov))
     gm._initialize_parameters(points, np.random.default_rng(0).integers(1 << 31))  # private: one clean iteration
@@ -61,7 +71,7 @@ def one_iteration_vs_sklearn(hand, image, q, repeats=50):
         _, log_resp = gm._e_step(points)
         gm._m_step(points, log_resp)
     theirs = (time.perf_counter() - t0) / repeats
-    return ours, theirs
+    return ours, theirs, compiled_e, numpy_e
 
 
 def main() -> None:
@@ -82,9 +92,11 @@ def main() -> None:
             per = {k: 1000 * v / frames for k, v in totals.items()}
             print(f"{voxel_size * 1000:>5.1f}mm {label:>14} {frames:>6} {n:>8.0f} {frames / wall:>7.1f} "
                   f"{iters / frames:>8.1f} {per['e_step']:>7.2f} {per['m_step']:>7.2f} {per['projection']:>8.2f}")
-        ours, theirs = one_iteration_vs_sklearn(hand, images[100 % len(images)], qs[100 % len(images)])
+        ours, theirs, compiled_e, numpy_e = one_iteration_vs_sklearn(hand, images[100 % len(images)],
+                                                                     qs[100 % len(images)])
         print(f"{voxel_size * 1000:>5.1f}mm one iteration: joint-space ECM {1000 * ours:.3f} ms, "
-              f"scikit-learn GaussianMixture(16, full) EM {1000 * theirs:.3f} ms ({theirs / ours:.1f}x)")
+              f"scikit-learn GaussianMixture(16, full) EM {1000 * theirs:.3f} ms ({theirs / ours:.1f}x); "
+              f"its E-step compiled {1000 * compiled_e:.3f} ms, in NumPy {1000 * numpy_e:.3f} ms")
 
 
 if __name__ == "__main__":

@@ -234,3 +234,24 @@ def test_largest_motion_matches_numpy():
         # with the centroids still, the rotation's arc decides
         rot = largest_motion(m0, R0, m0, R1, p0, 1.0, p0, 1.0, 0.05)
         np.testing.assert_allclose(rot, 0.05 * geodesic_angle(R0, R1).max(), rtol=1e-9, atol=1e-15)
+
+
+def test_fit_frames_match_the_hand_model(hand):
+    from estimation._fit_frames import FitFrames
+
+    rng = np.random.default_rng(12)
+    frames = FitFrames(hand, kept=2)
+    qs = [hand.random_configuration(rng, position_range=0.05) for _ in range(3)]
+    for q in qs + qs[::-1]:  # the second pass partly from what is remembered
+        mu, R = frames.frames(q)
+        mu_ref, R_ref = hand.segment_frames(q)
+        np.testing.assert_allclose(mu, mu_ref, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(R, R_ref, rtol=0, atol=1e-15)
+        mu, R, J = frames.frames_and_jacobians(q)
+        np.testing.assert_allclose(J, hand.jacobians(q), rtol=0, atol=1e-14)
+        assert not J.flags.writeable and not mu.flags.writeable
+    v = rng.normal(scale=0.5, size=hand.nv)  # far enough to cross joint limits
+    np.testing.assert_allclose(frames.step(qs[0], v), hand.clip_to_limits(hand.integrate(qs[0], v)), rtol=0,
+                               atol=1e-15)
+    with pytest.raises(ValueError, match="finite"):
+        frames.step(qs[0], np.full(hand.nv, np.nan))
