@@ -20,6 +20,10 @@ most.
   every fit of every frame): the seen points' distances to the model's surface by the match of
   :func:`support_counts`, in one pass: the whole-array match (:func:`~estimation.depth.surface_distance`) builds a
   dozen (N,) and (N, 3) arrays for its 1,500 points, about 1 ms against 0.2 here, on the tracker's thread.
+* :func:`view_terms`, for :meth:`~estimation.depth.DepthView.residuals`, called in every iteration of every fit
+  (about ten a frame) on the model's hundred-odd axis points: the free-space and silhouette residuals, their
+  gradients and the Huber step, point by point, after OpenCV's projection. As whole arrays they were two dozen
+  NumPy calls on arrays of a hundred, 0.25 ms a call on the tracker's thread; here 0.02.
 * :func:`far_side`, for :func:`~estimation.depth.segmentation.segment_hand`'s blobs: the pixels behind a depth
   jump, one pass over the whole image instead of eight whole-image array operations: 0.5 ms against 4.
 * :func:`extruded_keys`, for :func:`~estimation.depth.depth_to_voxels`: the lattice key of every point of the
@@ -43,7 +47,7 @@ import numba
 import numpy as np
 
 __all__ = ["band_sums", "extruded_bounds", "extruded_grid", "extruded_keys", "far_side", "nearest_solid", "ring_sums",
-           "support_counts", "surface_distances"]
+           "support_counts", "surface_distances", "view_terms"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -365,3 +369,70 @@ def surface_distances(points, radius, half, centre, axis):  # pragma: no cover -
         else:
             out[n] = math.hypot(max(best_dr, 0.0), max(best_dt, 0.0))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def view_terms(points, radii, uv, duv, front, dt, dt_du, dt_dv, top, left, margin, sigma, f,
+               robust):  # pragma: no cover - compiled
+    """:meth:`~estimation.depth.DepthView.residuals` after the projection: per axis point, the free-space and the
+    silhouette residual and their gradients, Huber beyond ``robust``.
+
+    Parameters
+    ----------
+    points : (n, 3) float, metres
+        The model's axis points, camera frame.
+    radii : (n,) float, metres
+    uv : (m, 2) float, duv : (m, 2, 3) float
+        The pixels of the points in front of the camera (z > 1 mm), in order, and d pixel / d point there.
+    front, dt, dt_du, dt_dv : (h, w) float
+        The view's maps over its window: the hand's observed depth (inf elsewhere), the distance transform of the
+        hand's pixels and its derivatives along u and v.
+    top, left : int
+        The window's first row and column in the image.
+    margin, sigma, f, robust : float
+
+    Returns
+    -------
+    r : (n, 2) float
+    G : (n, 2, 3) float
+    """
+    n = len(points)
+    r = np.zeros((n, 2))
+    G = np.zeros((n, 2, 3))
+    h, w = dt.shape
+    k = 0
+    for i in range(n):
+        z = points[i, 2]
+        if not z > 1e-3:
+            continue
+        u = uv[k, 0] - left
+        v = uv[k, 1] - top
+        iu = int(min(max(np.rint(u), 0.0), w - 1.0))
+        iv = int(min(max(np.rint(v), 0.0), h - 1.0))
+        outside = math.hypot(u - iu, v - iv) if (u < 0 or u > w - 1 or v < 0 or v > h - 1) else 0.0
+        # free space: the segment's front, a radius toward the camera along the ray (same pixel)
+        x, y = points[i, 0], points[i, 1]
+        z_front = z * (1.0 - radii[i] / math.sqrt(x * x + y * y + z * z))
+        violation = front[iv, iu] - margin - z_front
+        if math.isfinite(violation) and violation > 0:
+            r[i, 0] = violation / sigma
+            G[i, 0, 2] = -1.0 / sigma
+        # silhouette: metric distance to the nearest hand pixel
+        metres_per_px = z / f
+        d_px = dt[iv, iu] + outside
+        if d_px > 0:
+            r[i, 1] = d_px * metres_per_px / sigma
+            gain = metres_per_px / sigma
+            g0, g1 = dt_du[iv, iu], dt_dv[iv, iu]
+            for c in range(3):
+                G[i, 1, c] = gain * (g0 * duv[k, 0, c] + g1 * duv[k, 1, c])
+        k += 1
+    for i in range(n):  # Huber: r -> sign(r) sqrt(2 c |r| - c^2) beyond c, its gradient scaled by c / |r_new|
+        for j in range(2):
+            a = abs(r[i, j])
+            if a > robust:
+                new = math.sqrt(2.0 * robust * a - robust * robust)
+                for c in range(3):
+                    G[i, j, c] *= robust / new
+                r[i, j] = new if r[i, j] > 0 else -new
+    return r, G

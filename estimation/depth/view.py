@@ -217,37 +217,18 @@ class DepthView:
         """
         import cv2
 
-        points = np.asarray(points, dtype=float)
-        n = len(points)
-        r, G = np.zeros((n, 2)), np.zeros((n, 2, 3))
+        from ._kernels import view_terms
+
+        points = np.ascontiguousarray(points, dtype=float)
         ahead = points[:, 2] > 1e-3
         if not ahead.any():
-            return r, G
-        P = points[ahead]
-        uv, jac = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self._K, self._dist)
-        uv = uv.reshape(-1, 2)
-        duv_dP = jac[:, 3:6].reshape(-1, 2, 3)  # d pixel / d tvec = d pixel / d point (rvec = 0)
-        h, w = self._dt.shape
-        uv = uv - np.array([self._origin[1], self._origin[0]], dtype=float)  # in the window's pixels
-        iu = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(int)
-        iv = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(int)
-        outside = np.hypot(uv[:, 0] - iu, uv[:, 1] - iv) * ((uv[:, 0] < 0) | (uv[:, 0] > w - 1) |
-                                                            (uv[:, 1] < 0) | (uv[:, 1] > h - 1))
-        idx = np.flatnonzero(ahead)
-        # free space: the segment's front, a radius toward the camera along the ray (same pixel)
-        z_front = P[:, 2] * (1.0 - radii[ahead] / np.linalg.norm(P, axis=1))
-        violation = self._front[iv, iu] - self.margin - z_front
-        hit = np.isfinite(violation) & (violation > 0)
-        r[idx[hit], 0] = violation[hit] / self.sigma
-        G[idx[hit], 0, 2] = -1.0 / self.sigma
-        # silhouette: metric distance to the nearest hand pixel
-        metres_per_px = P[:, 2] / self._f
-        d_px = self._dt[iv, iu] + outside
-        off = d_px > 0
-        r[idx[off], 1] = d_px[off] * metres_per_px[off] / self.sigma
-        grad = np.stack([self._dt_du[iv, iu], self._dt_dv[iv, iu]], axis=1)  # d distance / d pixel
-        G[idx[off], 1] = (metres_per_px[off, None] / self.sigma) * np.einsum("na,nab->nb", grad[off], duv_dP[off])
-        return _huber(r, G, self.robust)
+            return np.zeros((len(points), 2)), np.zeros((len(points), 2, 3))
+        uv, jac = cv2.projectPoints(points[ahead].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self._K, self._dist)
+        duv_dP = np.ascontiguousarray(jac[:, 3:6].reshape(-1, 2, 3))  # d pixel / d tvec = d pixel / d point
+        # the penalties point by point, compiled (:mod:`._kernels` says why)
+        return view_terms(points, np.ascontiguousarray(radii, dtype=float), uv.reshape(-1, 2), duv_dP, self._front,
+                          self._dt, self._dt_du, self._dt_dv, self._origin[0], self._origin[1], self.margin,
+                          self.sigma, self._f, self.robust)
 
     def correspondences(self, hand: HandModel, means: np.ndarray, rotations: np.ndarray,
                         scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

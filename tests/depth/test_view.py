@@ -216,3 +216,59 @@ def test_depth_view_keeps_its_maps_over_the_hands_window():
         true = full[v, u] * 0.5 / view._f / view.sigma
         assert true <= r[0, 1] * (1 + 1e-6) and r[0, 1] < 1.06 * true
         assert np.all(np.isfinite(G))
+
+
+def _numpy_residuals(view, points, radii):
+    """The view's penalties as whole arrays (the form :func:`estimation.depth._kernels.view_terms` replaces)."""
+    import cv2
+
+    n = len(points)
+    r, G = np.zeros((n, 2)), np.zeros((n, 2, 3))
+    ahead = points[:, 2] > 1e-3
+    P = points[ahead]
+    uv, jac = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), view._K, view._dist)
+    uv = uv.reshape(-1, 2) - np.array([view._origin[1], view._origin[0]], dtype=float)
+    duv_dP = jac[:, 3:6].reshape(-1, 2, 3)
+    h, w = view._dt.shape
+    iu = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(int)
+    iv = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(int)
+    outside = np.hypot(uv[:, 0] - iu, uv[:, 1] - iv) * ((uv[:, 0] < 0) | (uv[:, 0] > w - 1) | (uv[:, 1] < 0)
+                                                        | (uv[:, 1] > h - 1))
+    idx = np.flatnonzero(ahead)
+    violation = view._front[iv, iu] - view.margin - P[:, 2] * (1.0 - radii[ahead] / np.linalg.norm(P, axis=1))
+    hit = np.isfinite(violation) & (violation > 0)
+    r[idx[hit], 0] = violation[hit] / view.sigma
+    G[idx[hit], 0, 2] = -1.0 / view.sigma
+    metres_per_px = P[:, 2] / view._f
+    d_px = view._dt[iv, iu] + outside
+    off = d_px > 0
+    r[idx[off], 1] = d_px[off] * metres_per_px[off] / view.sigma
+    grad = np.stack([view._dt_du[iv, iu], view._dt_dv[iv, iu]], axis=1)
+    G[idx[off], 1] = (metres_per_px[off, None] / view.sigma) * np.einsum("na,nab->nb", grad[off], duv_dP[off])
+    big = r > view.robust
+    new = np.sqrt(2.0 * view.robust * r[big] - view.robust**2)
+    G[big] *= (view.robust / new)[:, None]
+    r[big] = new
+    return r, G
+
+
+def test_the_compiled_penalties_are_the_whole_array_ones(hand):
+    """:meth:`DepthView.residuals` (compiled, :func:`view_terms`) against the whole-array form, to 1e-9 relative,
+    on a rendered hand's view at axis points around and off it, behind the camera, beyond the window, Huber and
+    not."""
+    from estimation.rig import place_before_camera, render_depth
+
+    q = place_before_camera(hand, [hand.neutral()])[0]
+    seg = segment_hand(render_depth(hand, q, INTR), INTR)
+    rng = np.random.default_rng(10)
+    mu, _ = hand.segment_frames(q)
+    points = np.concatenate([mu[rng.integers(0, 16, 300)] + rng.normal(scale=0.02, size=(300, 3)),
+                             [[0.0, 0.0, -0.1], [0.0, 0.0, 0.0005], [0.4, 0.3, 0.5], [-0.5, -0.3, 0.6]]])
+    radii = rng.uniform(0.005, 0.012, len(points))
+    for robust in (1e9, 3.0):
+        view = DepthView.from_segmentation(seg, INTR, robust=robust)
+        r, G = view.residuals(points, radii)
+        r0, G0 = _numpy_residuals(view, points, radii)
+        assert (r0[:, 0] > 0).sum() > 10 and (r0[:, 1] > 0).sum() > 10 and (robust > 10 or (r0 > robust).any())
+        np.testing.assert_allclose(r, r0, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(G, G0, rtol=1e-9, atol=1e-9)
