@@ -196,10 +196,13 @@ def test_observations_made_ahead_in_a_thread_are_those_made_in_line(rendered):
     depths = [read_depth_image(p) for p in list_depth_images(folder)]
     inline = list(depth_observations(depths, INTR, ahead=0))
     ahead = list(depth_observations(depths, INTR, ahead=2))
-    assert len(ahead) == len(inline) == len(depths)
-    for a, b in zip(ahead, inline, strict=True):
+    whole = list(depth_observations(depths, INTR, ahead=0, near_previous=False))  # each image searched whole
+    assert len(ahead) == len(inline) == len(whole) == len(depths)
+    for a, b, c in zip(ahead, inline, whole, strict=True):
         np.testing.assert_array_equal(a.image.points, b.image.points)
         np.testing.assert_array_equal(a.data.mask, b.data.mask)
+        np.testing.assert_array_equal(c.data.mask, b.data.mask)
+        np.testing.assert_array_equal(c.image.points, b.image.points)
 
     def broken():
         yield depths[0]
@@ -211,8 +214,17 @@ def test_observations_made_ahead_in_a_thread_are_those_made_in_line(rendered):
         next(made)
     stream = depth_observations(iter(depths * 5), INTR, ahead=1)
     next(stream)
-    stream.close()
-    assert not any(t.name == "depth-observations" and t.is_alive() for t in threading.enumerate())
+    stream.close()  # the observations' thread, and the images' thread it takes from, stop
+    assert not any(t.name in ("depth-observations", "depth-images") and t.is_alive() for t in threading.enumerate())
+    taken = []
+
+    def source():  # the images are taken from their source in a thread of their own, ahead of the observations
+        for depth in depths:
+            taken.append(threading.current_thread().name)
+            yield depth
+
+    assert len(list(depth_observations(source(), INTR, ahead=2))) == len(depths)
+    assert set(taken) == {"depth-images"}
     with pytest.raises(ValueError, match="ahead"):
         list(depth_observations(depths, INTR, ahead=-1))
 
