@@ -395,7 +395,8 @@ class ECM:
         centred = np.ascontiguousarray((points - ref).T) if self.membership == "box" else None
         outlier = None
         if self.outlier_weight > 0:
-            box = np.prod(np.ptp(points, axis=0) + 0.02)  # metres^3, 1 cm margin
+            # metres^3, 1 cm margin (the extent along the rows of ``centred``: a contiguous reduction)
+            box = np.prod((np.ptp(centred, axis=1) if centred is not None else np.ptp(points, axis=0)) + 0.02)
             outlier = (np.log(self.outlier_weight), -np.log(box))
         weights = self.volume_weights.copy()
         timings = {"e_step": 0.0, "m_step": 0.0, "projection": 0.0}
@@ -645,18 +646,28 @@ class ECM:
             return r
         blocks = [J_mix]
         if q_prior is not None and self.prior_sigma:
-            Jp = np.zeros((len(self._joint_v), self.hand.nv))
-            Jp[np.arange(len(self._joint_v)), self._joint_v] = self._prior_gain / self.prior_sigma
-            blocks.append(Jp)
+            blocks.append(self._prior_jacobian)
         if self._coupling is not None:
-            _, _, dip_v, pip_v = self._coupling
-            Jc = np.zeros((len(dip_v), self.hand.nv))
-            Jc[np.arange(len(dip_v)), dip_v] = 1.0 / self.dip_coupling
-            Jc[np.arange(len(dip_v)), pip_v] = -self.dip_ratio / self.dip_coupling
-            blocks.append(Jc)
+            blocks.append(self._coupling_jacobian)
         if view_J is not None:
             blocks.append(view_J)
         return r, np.vstack(blocks)
+
+    @cached_property
+    def _prior_jacobian(self) -> np.ndarray:
+        """The joint-angle prior's rows of the Jacobian (joints, nv): constant."""
+        Jp = np.zeros((len(self._joint_v), self.hand.nv))
+        Jp[np.arange(len(self._joint_v)), self._joint_v] = self._prior_gain / self.prior_sigma
+        return Jp
+
+    @cached_property
+    def _coupling_jacobian(self) -> np.ndarray:
+        """The DIP-PIP coupling's rows of the Jacobian (4, nv): constant."""
+        _, _, dip_v, pip_v = self._coupling
+        Jc = np.zeros((len(dip_v), self.hand.nv))
+        Jc[np.arange(len(dip_v)), dip_v] = 1.0 / self.dip_coupling
+        Jc[np.arange(len(dip_v)), pip_v] = -self.dip_ratio / self.dip_coupling
+        return Jc
 
     def _update_scale(self, q, E) -> float:
         """The hand's scale at pose q, in closed form (``scale_from``).
