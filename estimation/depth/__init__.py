@@ -12,6 +12,7 @@ Submodules, in the order the data flows:
 - :mod:`~estimation.depth.intrinsics`: the camera's pinhole model and depth unit, read from JSON or the SR305 readme.
 - :mod:`~estimation.depth.images`: depth PNGs, a folder's frames in order, back-projection to camera-frame points.
 - :mod:`~estimation.depth.segmentation`: the hand's pixels (nearest blob or box, palm, wrist cut), its seen points.
+- :mod:`~estimation.depth.parts`: a blob's palm and the forearm cut, and the image filters they use (private).
 - :mod:`~estimation.depth.voxels`: the hand as a voxel image with its unseen back filled; a folder as voxel images.
 - :mod:`~estimation.depth.view`: :class:`DepthView`, the camera's free space, silhouette and point terms in a fit.
 - :mod:`~estimation.depth.frames`: depth images, from a folder or as they come, as the tracker's observations.

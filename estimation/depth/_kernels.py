@@ -1,7 +1,7 @@
 """Compiled loops (numba) for the per-frame steps of the depth path whose whole-array NumPy or OpenCV form costs
 most.
 
-* :func:`ring_sums`, for :func:`~estimation.depth.segmentation.segment_hand`'s palm search: the finger area within
+* :func:`ring_sums`, for :func:`~estimation.depth.segment_hand`'s palm search (:mod:`.parts`): the finger area within
   12 cm of each palm-wide pixel. The sum over a 24 cm disc is wanted only at those pixels (a few thousand), but
   OpenCV's ``filter2D`` computes it at every pixel of the blob's window through a DFT larger than the window (the
   disc is wider than the hand): about 6 of the 25 ms a frame took, 1.5 ms here.

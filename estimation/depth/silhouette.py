@@ -15,7 +15,8 @@ from handkin.model import HandModel
 from handkin.rotations import orthonormal_complement
 
 from .intrinsics import Intrinsics
-from .segmentation import HandSegmentation, _closed
+from .parts import _closed
+from .segmentation import HandSegmentation
 
 __all__ = [
     "SilhouetteAgreement",

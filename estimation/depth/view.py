@@ -16,7 +16,8 @@ from handkin.model import HandModel
 
 from .exceptions import DepthError
 from .intrinsics import Intrinsics
-from .segmentation import VIEW_POINTS, HandSegmentation, _bounds, _closed, _segmentation_depth, visible_points
+from .parts import _closed
+from .segmentation import VIEW_POINTS, HandSegmentation, _bounds, _segmentation_depth, visible_points
 from .surface import nearest_surface
 
 __all__ = [

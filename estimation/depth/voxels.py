@@ -33,7 +33,8 @@ from handkin.voxelize import unique_keys
 from .exceptions import DepthError, DepthFrameError
 from .images import _checked_depth, _depth_metres, _lift, _metres, list_depth_images, read_depth_image
 from .intrinsics import Intrinsics, load_intrinsics
-from .segmentation import HandSegmentation, _bounds, _disc_filter, _window, segment_hand
+from .parts import _disc_filter
+from .segmentation import HandSegmentation, _bounds, _window, segment_hand
 
 __all__ = [
     "DEFAULT_FILL_BACK",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from estimation.depth._kernels import band_sums, extruded_bounds, extruded_grid, extruded_keys, far_side, ring_sums
-from estimation.depth.segmentation import _disc_bounds, _disc_filter, _disc_runs
+from estimation.depth.parts import _disc_bounds, _disc_filter, _disc_runs
 
 
 @pytest.mark.parametrize("radius", [2, 7, 40, 117])

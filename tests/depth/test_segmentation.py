@@ -200,7 +200,7 @@ def test_a_window_keeps_the_hand_when_something_nearer_appears_elsewhere():
 
 
 def test_row_lengths_are_numpys_norm_to_the_bit():
-    from estimation.depth.segmentation import _lengths
+    from estimation.depth.parts import _lengths
 
     rng = np.random.default_rng(9)
     for scale in (1e-3, 1.0, 1e3):
