@@ -541,9 +541,9 @@ class HandModel:
 
     def _read_components(self) -> tuple[np.ndarray, np.ndarray]:
         oMf = self.data.oMf
-        positions = np.array([oMf[f].translation for f in self._component_frames])
-        rotations = np.array([oMf[f].rotation for f in self._component_frames])
-        return positions, rotations
+        # One 4x4 matrix per frame: reading translation and rotation separately costs twice the Python calls.
+        H = np.array([oMf[f].homogeneous for f in self._component_frames])
+        return np.ascontiguousarray(H[:, :3, 3]), np.ascontiguousarray(H[:, :3, :3])
 
     def link_placements(self, q) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """World (position, rotation) of every URDF link frame, virtual links included, by link name."""
