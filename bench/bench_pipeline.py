@@ -5,11 +5,14 @@ wave and the harder fist-and-pinch with the palm rolling (:data:`estimation.demo
 each, not timed) first; the frames are then fed from memory to
 :class:`estimation.pipeline.RigPipeline`, once with every stage in the calling thread (per-stage times, a stage
 alone) and once with the stages in threads of their own (the end-to-end rate, stages overlapping on the cores).
-At 2.5 mm (the target: 30 frames/s end to end) and 6 mm. Beside it, in the same run on the same frames: Horprasert
+Each rate is given over the whole run and sustained, after the first ``--settle`` frames (a voxel track refits its
+first frames once it has settled the hand's size, a cost paid once a stream). At 2.5 mm (the target: 30 frames/s
+end to end) and 6 mm. Beside it, in the same run on the same frames: Horprasert
 per color frame against OpenCV's ``BackgroundSubtractorMOG2.apply`` (shadows on, history warmed on the background
 frames), and the accuracy of the threaded run against the rendered truth.
 
-Run: ``.venv/bin/python bench/bench_pipeline.py [--frames 40] [--voxel-sizes 0.0025 0.006] [--sequences ...]``.
+Run: ``.venv/bin/python bench/bench_pipeline.py [--frames 120] [--settle 20] [--voxel-sizes 0.0025 0.006]
+[--sequences ...]``.
 Prints figures; asserts nothing. The machine's load matters: note ``uptime`` beside the figures.
 """
 
@@ -27,7 +30,7 @@ from estimation.metrics import evaluate_tracks
 from estimation.pipeline import RigPipeline
 from estimation.rig import SilhouettePipeline, SyntheticRig
 from handkin import HandModel
-from handkin.io import PoseTrack
+from handkin.synth import truth_track
 
 TARGET_FPS = 30.0
 
@@ -36,9 +39,23 @@ def _per_frame(frames, key: str) -> float:
     return float(np.mean([f.timings.get(key, 0.0) for f in frames]))
 
 
+def _rates(stream, n: int, settle: int) -> tuple[float, float, list]:
+    """Frames/s over the whole stream and after its first ``settle`` frames (from the arrival of frame
+    ``settle - 1`` to the last), and the frames it yielded."""
+    t0 = time.perf_counter()
+    arrivals, out = [], []
+    for frame in stream:
+        arrivals.append(time.perf_counter())
+        out.append(frame)
+    whole = n / (arrivals[-1] - t0)
+    sustained = (n - settle) / (arrivals[-1] - arrivals[settle - 1]) if 0 < settle < n else float("nan")
+    return whole, sustained, out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=40, help="frames of the demo's wave")
+    parser.add_argument("--frames", type=int, default=120, help="frames of each sequence (the demo tracks 40)")
+    parser.add_argument("--settle", type=int, default=20, help="frames left out of the sustained rate")
     parser.add_argument("--voxel-sizes", type=float, nargs="+", default=[0.0025, 0.006])
     parser.add_argument("--sequences", nargs="+", default=list(SEQUENCES), choices=SEQUENCES,
                         help="the demo's wave, and the harder fist and pinch with the palm rolling")
@@ -54,10 +71,7 @@ def main() -> None:
     rendered = {}
     for name in args.sequences:
         qs = demo_poses(hand, rig, name, args.frames)
-        positions, rotations = zip(*(hand.segment_frames(q) for q in qs), strict=True)
-        truth = PoseTrack(q=qs, joint_names=np.array(hand.joint_names), segment_names=np.array(hand.segment_names),
-                          positions=np.array(positions), rotations=np.array(rotations))
-        rendered[name] = (qs, list(rig.frames(hand, qs, rng)), truth)
+        rendered[name] = (qs, list(rig.frames(hand, qs, rng)), truth_track(hand, qs))
     frames = rendered[args.sequences[0]][1]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{args.frames} frames of each sequence, 4 cameras 640x480 color + thermal, background models "
@@ -88,24 +102,24 @@ def main() -> None:
           f"{1000 * timings['mog2'] / n:.2f} ms; thermal window with gain {1000 * timings['thermal'] / n:.2f} ms")
     print()
     print(f"{'sequence':>16} {'voxel':>6} {'silh ms':>8} {'carve ms':>9} {'view ms':>8} {'track ms':>9} "
-          f"{'serial f/s':>11} {'threaded f/s':>13} {'target':>7} {'voxels':>7} {'geo deg':>8} {'mm':>6} {'lost':>5}")
+          f"{'serial f/s (sust.)':>19} {'threaded f/s (sust.)':>21} {'target':>7} {'voxels':>7} {'geo deg':>8} "
+          f"{'mm':>6} {'lost':>5}")
     for (name, (qs, frames, truth)), vs in ((item, vs) for item in rendered.items() for vs in args.voxel_sizes):
         pipe = RigPipeline(rig.rig, silhouettes, rig.bounds, voxel_size=vs)
         list(pipe.stream(frames[:2], qs[0], hand=hand, threads=False))  # warm up: compilation, caches
-        t0 = time.perf_counter()
-        serial = list(pipe.stream(frames, qs[0], hand=hand, threads=False))
-        serial_fps = len(frames) / (time.perf_counter() - t0)
+        n = len(frames)
+        serial_fps, serial_sus, serial = _rates(pipe.stream(frames, qs[0], hand=hand, threads=False), n, args.settle)
         kept: list = []
         tracker = pipe.tracker(hand)
-        t0 = time.perf_counter()
-        threaded = list(pipe.stream(frames, qs[0], tracker=tracker, keep=kept))
-        threaded_fps = len(frames) / (time.perf_counter() - t0)
+        threaded_fps, threaded_sus, threaded = _rates(pipe.stream(frames, qs[0], tracker=tracker, keep=kept), n,
+                                                      args.settle)
         acc = evaluate_tracks(tracker.pose_track(threaded), truth)
         stages = [1000 * _per_frame(serial, k) for k in ("silhouettes", "carving", "view")]
         track_ms = 1000 * float(np.mean([f.seconds for f in serial]))
         voxels = np.mean([o.data.hull.n_points for o in kept])
         print(f"{name:>16} {vs * 1000:>4.1f}mm {stages[0]:>8.1f} {stages[1]:>9.1f} {stages[2]:>8.1f} {track_ms:>9.1f} "
-              f"{serial_fps:>11.1f} {threaded_fps:>13.1f} {TARGET_FPS:>7.0f} {voxels:>7.0f} "
+              f"{serial_fps:>12.1f} ({serial_sus:4.1f}) {threaded_fps:>14.1f} ({threaded_sus:4.1f}) {TARGET_FPS:>7.0f} "
+              f"{voxels:>7.0f} "
               f"{acc.rms_geodesic_deg:>8.2f} {acc.rms_distance_mm:>6.2f} {acc.lost_frames:>5d}")
 
 

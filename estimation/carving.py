@@ -24,6 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import ndimage
 
+from estimation._carving_kernels import largest_component_of
 from estimation.cameras import Camera, CameraRig
 from handkin.io import VoxelImage
 
@@ -203,6 +204,7 @@ class VoxelCarver:
             n_seen += seen
         candidates = np.flatnonzero(n_seen >= self.min_views)
         self._candidates = candidates
+        self._shape_array = np.array(self.shape, dtype=np.int64)
         self._lut = np.ascontiguousarray(lut[:, candidates])
         self._centres = centres[candidates]
         self._n_seen = n_seen.reshape(self.shape)
@@ -319,7 +321,9 @@ class VoxelCarver:
             When no voxel survives (a voxel image cannot be empty); see :meth:`carve_grid`.
         """
         keep = self._keep(masks)
-        if self.opening == 0 and self.cleanup is None:
+        if self.opening == 0 and self.cleanup in (None, "largest"):
+            if self.cleanup == "largest":  # labelled in a compiled pass that releases the interpreter lock
+                keep = keep[largest_component_of(self._candidates[keep], self._shape_array)]
             grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
             grid[self._candidates[keep]] = True
             points = np.take(self._centres, keep, axis=0)

@@ -157,6 +157,37 @@ def test_min_views_and_cleanup(rig4, masks4):
     np.testing.assert_array_equal(largest_component(raw.grid).sum(), sizes[0])
 
 
+def test_compiled_cleanup_keeps_what_ndimage_labels_largest(rig4, masks4):
+    """The carver's compiled labelling against largest_component (scipy.ndimage.label, 26-connected): random
+    sparse grids with several components, equal-size ties (the first in raster order wins in both), diagonal
+    contacts, the grid's faces; and a carve with cleanup against the raw hull's largest component, to the bit."""
+    from estimation._carving_kernels import largest_component_of
+
+    rng = np.random.default_rng(11)
+    for density in (0.02, 0.05, 0.08):
+        grid = rng.random((13, 9, 17)) < density
+        flat = np.flatnonzero(grid)
+        keep = largest_component_of(flat, np.array(grid.shape, dtype=np.int64))
+        ref = np.flatnonzero(largest_component(grid))
+        assert 0 < ref.size < flat.size  # more than one component
+        np.testing.assert_array_equal(flat[keep], ref)
+    ties = np.zeros((6, 6, 6), dtype=bool)
+    ties[0, 0, 0] = ties[1, 1, 1] = True  # corner contact: one component of 2 under 26-connectivity
+    ties[4, 4, 4] = ties[5, 5, 5] = True  # another of 2, later in raster order
+    flat = np.flatnonzero(ties)
+    keep = largest_component_of(flat, np.array(ties.shape, dtype=np.int64))
+    np.testing.assert_array_equal(flat[keep], np.flatnonzero(largest_component(ties)))
+    assert keep.tolist() == [True, True, False, False]
+    assert largest_component_of(np.zeros(0, dtype=np.int64), np.array([2, 2, 2])).size == 0
+    noisy = [m.copy() for m in masks4]
+    for m in noisy:
+        m[5:8, 5:8] = True
+    raw = VoxelCarver(rig4, BOUNDS, 0.006, min_views=1).carve_grid(noisy)
+    clean = VoxelCarver(rig4, BOUNDS, 0.006, min_views=1, cleanup="largest").carve(noisy)
+    np.testing.assert_array_equal(clean.grid, largest_component(raw))
+    np.testing.assert_allclose(clean.points, clean.origin + 0.006 * np.argwhere(clean.grid), atol=1e-12)
+
+
 def test_reprojection_agrees_with_the_silhouettes(rig4, masks4):
     vi = VoxelCarver(rig4, BOUNDS, 0.004).carve(masks4)
     ious = [mask_iou(reproject(vi, cam), m) for cam, m in zip(rig4, masks4, strict=True)]
