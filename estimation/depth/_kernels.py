@@ -238,6 +238,35 @@ def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - com
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _matched_solid(p0, p1, p2, j_prev, reach, radius, half, centre, axis):  # pragma: no cover - compiled
+    """The solid :func:`nearest_solid` picks for the point ``p`` and its ``dr``, ``dt``, trying ``j_prev`` (the
+    previous point's, mostly the same for the next pixel) first and skipping a solid whose circumscribed sphere
+    (``reach``) cannot beat the best so far; an earlier solid wins ties, as in :func:`nearest_solid`."""
+    best = np.inf
+    j = j_prev
+    best_dr = 0.0
+    best_dt = 0.0
+    for k in range(-1, len(radius)):
+        s = j_prev if k < 0 else k
+        if k == j_prev:
+            continue
+        d0 = p0 - centre[s, 0]
+        d1 = p1 - centre[s, 1]
+        d2 = p2 - centre[s, 2]
+        if k >= 0:  # a solid's key outside it is at least (|d| - reach)^2
+            gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - reach[s]
+            if gap > 0.0 and gap * gap > best * (1.0 + 1e-9) + 1e-30:
+                continue
+        key, dr, dt = _solid_key(d0, d1, d2, axis, radius, half, s)
+        if key < best or (key == best and s < j):
+            best = key
+            j = s
+            best_dr = dr
+            best_dt = dt
+    return j, best_dr, best_dt
+
+
 @numba.njit(cache=True, nogil=True)
 def support_counts(points, segment, radius, half, centre, axis, tolerance, n_segments):  # pragma: no cover
     """Per segment, how many points lie within ``tolerance`` of the surface of the solid they are matched to.
@@ -259,35 +288,11 @@ def support_counts(points, segment, radius, half, centre, axis, tolerance, n_seg
         max(dt, 0))`` outside) is below ``tolerance``, counted by their solid's segment.
     """
     counts = np.zeros(n_segments, np.int64)
-    # A solid's key outside it is at least (|d| - its circumscribed radius)^2: a solid that cannot beat the best
-    # so far is skipped. The previous point's solid (the next pixel's, mostly the same) is tried first; the others
-    # then in order, an earlier one winning ties: the first of equals, as in :func:`nearest_solid`.
     reach = np.sqrt(radius * radius + half * half)
-    j_prev = 0
+    j = 0
     for n in range(len(points)):
-        p0, p1, p2 = points[n, 0], points[n, 1], points[n, 2]
-        best = np.inf
-        j = j_prev
-        best_dr = 0.0
-        best_dt = 0.0
-        for k in range(-1, len(radius)):
-            s = j_prev if k < 0 else k
-            if k == j_prev:
-                continue
-            d0 = p0 - centre[s, 0]
-            d1 = p1 - centre[s, 1]
-            d2 = p2 - centre[s, 2]
-            if k >= 0:
-                gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - reach[s]
-                if gap > 0.0 and gap * gap > best * (1.0 + 1e-9) + 1e-30:
-                    continue
-            key, dr, dt = _solid_key(d0, d1, d2, axis, radius, half, s)
-            if key < best or (key == best and s < j):
-                best = key
-                j = s
-                best_dr = dr
-                best_dt = dt
-        j_prev = j
+        j, best_dr, best_dt = _matched_solid(points[n, 0], points[n, 1], points[n, 2], j, reach, radius, half,
+                                             centre, axis)
         if best_dr <= 0.0 and best_dt <= 0.0:
             signed = max(best_dr, best_dt)
         else:
@@ -339,31 +344,10 @@ def surface_distances(points, radius, half, centre, axis):  # pragma: no cover -
     """
     out = np.empty(len(points))
     reach = np.sqrt(radius * radius + half * half)
-    j_prev = 0
+    j = 0
     for n in range(len(points)):
-        p0, p1, p2 = points[n, 0], points[n, 1], points[n, 2]
-        best = np.inf
-        j = j_prev
-        best_dr = 0.0
-        best_dt = 0.0
-        for k in range(-1, len(radius)):
-            s = j_prev if k < 0 else k
-            if k == j_prev:
-                continue
-            d0 = p0 - centre[s, 0]
-            d1 = p1 - centre[s, 1]
-            d2 = p2 - centre[s, 2]
-            if k >= 0:
-                gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - reach[s]
-                if gap > 0.0 and gap * gap > best * (1.0 + 1e-9) + 1e-30:
-                    continue
-            key, dr, dt = _solid_key(d0, d1, d2, axis, radius, half, s)
-            if key < best or (key == best and s < j):
-                best = key
-                j = s
-                best_dr = dr
-                best_dt = dt
-        j_prev = j
+        j, best_dr, best_dt = _matched_solid(points[n, 0], points[n, 1], points[n, 2], j, reach, radius, half,
+                                             centre, axis)
         if best_dr <= 0.0 and best_dt <= 0.0:
             out[n] = abs(max(best_dr, best_dt))
         else:

@@ -121,6 +121,19 @@ def test_disc_filter_is_opencvs_dilation_and_erosion_by_the_ellipse(radius):
         np.testing.assert_array_equal(_disc_filter(image, radius, dilate=False), cv2.erode(image, disc))
 
 
+
+def _points_about_a_pose(hand, rng, n, *, spread, ordered):
+    """A random pose 0.5 m before the camera, its frames, and ``n`` points scattered ``spread`` metres about its
+    segments' centres, in pixel-like order (runs of neighbours) when ``ordered``, else shuffled."""
+    q = hand.random_configuration(rng)
+    q[:3] = [0.0, 0.0, 0.5]
+    mu, R = hand.segment_frames(q)
+    points = mu[rng.integers(0, 16, n)] + rng.normal(scale=spread, size=(n, 3))
+    if ordered:
+        points = points[np.lexsort((points[:, 0], np.round(points[:, 1], 2)))]
+    return q, mu, R, points
+
+
 def test_support_counts_are_the_matched_points_near_their_surface(hand):
     """Per segment, the points within the tolerance of the surface of the solid they match
     (:func:`estimation.depth.surface._match`, the general match), the same counts, on points about a random pose
@@ -130,12 +143,7 @@ def test_support_counts_are_the_matched_points_near_their_surface(hand):
 
     rng = np.random.default_rng(5)
     for trial in range(6):
-        q = hand.random_configuration(rng)
-        q[:3] = [0.0, 0.0, 0.5]
-        mu, R = hand.segment_frames(q)
-        points = mu[rng.integers(0, 16, 6000)] + rng.normal(scale=(0.01, 0.03)[trial % 2], size=(6000, 3))
-        if trial < 3:
-            points = points[np.lexsort((points[:, 0], np.round(points[:, 1], 2)))]
+        q, mu, R, points = _points_about_a_pose(hand, rng, 6000, spread=(0.01, 0.03)[trial % 2], ordered=trial < 3)
         segment, _, (*_, signed) = _match(points, *hand.placed_solids(mu, R))
         expected = np.bincount(segment[signed < 0.006], minlength=16)
         assert expected.sum() > 500
@@ -152,12 +160,7 @@ def test_surface_distances_are_those_of_the_general_match(hand):
 
     rng = np.random.default_rng(6)
     for trial in range(4):
-        q = hand.random_configuration(rng)
-        q[:3] = [0.0, 0.0, 0.5]
-        mu, R = hand.segment_frames(q)
-        points = mu[rng.integers(0, 16, 3000)] + rng.normal(scale=(0.01, 0.03)[trial % 2], size=(3000, 3))
-        if trial < 2:
-            points = points[np.lexsort((points[:, 0], np.round(points[:, 1], 2)))]
+        q, mu, R, points = _points_about_a_pose(hand, rng, 3000, spread=(0.01, 0.03)[trial % 2], ordered=trial < 2)
         _, radius, half, centre, axis = hand.placed_solids(mu, R)
         np.testing.assert_allclose(surface_distances(points, radius, half, centre, axis),
                                    surface_distance(hand, q, points), rtol=0, atol=1e-12)
