@@ -2,12 +2,12 @@
 
 A joint-space ECM fit asks for the 16 component frames (and their Jacobians) some 20 times a frame, and for the
 frames of one pose several times (the M-step's accepted trial, the next E-step, the settled-pose test, the scale
-update). :meth:`handkin.model.HandModel.segment_frames` costs about 0.1 ms a call, nearly all of it reading the
-frames back from Pinocchio one property at a time (the forward kinematics themselves take 3 microseconds) and
-checking q again. Here the read-back is one ``homogeneous`` matrix a frame, the poses come from the fit itself
-(checked once, at its start), and the last few poses' frames are kept. The frames, Jacobians, ``integrate`` and
-joint limits are Pinocchio's and the hand's, as :class:`~handkin.model.HandModel` gives them; this class owns a
-Pinocchio ``Data`` of its own, so it does not disturb the hand's.
+update). :meth:`handkin.model.HandModel.segment_frames` checks q again on every call, and reading the frames back
+from Pinocchio costs more than the forward kinematics themselves (3 microseconds). Here the poses come from the fit
+itself (checked once, at its start) and the last few poses' frames are kept. The frames and Jacobians are read as
+the hand reads them (:func:`handkin.model.read_component_frames`, :func:`~handkin.model.read_component_jacobians`),
+``integrate`` and the joint limits are Pinocchio's and the hand's; this class owns a Pinocchio ``Data`` of its own,
+so it does not disturb the hand's.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from handkin.exceptions import ConfigurationError
-from handkin.model import HandModel
+from handkin.model import HandModel, read_component_frames, read_component_jacobians
 
 __all__ = ["FitFrames"]
 
@@ -34,7 +34,7 @@ class FitFrames:
     def __init__(self, hand: HandModel, kept: int = 4):
         self.model = hand.model
         self.data = hand.model.createData()
-        self.frame_ids = [hand.model.getFrameId(f"{s}_component") for s in hand.segment_names]
+        self.frame_ids = hand.component_frame_ids
         self.nv = hand.nv
         self.joint_q = np.array([hand.joint_index(n) for n in hand.joint_names])
         self.lower, self.upper = np.asarray(hand.joint_lower), np.asarray(hand.joint_upper)
@@ -50,18 +50,13 @@ class FitFrames:
         self.__dict__.update(state)
         self.data = self.model.createData()
 
-    def _read(self) -> tuple[np.ndarray, np.ndarray]:
-        oMf = self.data.oMf
-        H = np.array([oMf[f].homogeneous for f in self.frame_ids])
-        return np.ascontiguousarray(H[:, :3, 3]), np.ascontiguousarray(H[:, :3, :3])
-
     def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Centroids (16, 3) metres and rotations (16, 3, 3) at q, read-only (``segment_frames``)."""
         key = q.tobytes()
         hit = self._cache.get(key)
         if hit is None:
             pin.framesForwardKinematics(self.model, self.data, q)
-            hit = self._remember(key, (*self._read(), None))
+            hit = self._remember(key, (*read_component_frames(self.data, self.frame_ids), None))
         return hit[0], hit[1]
 
     def frames_and_jacobians(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -72,10 +67,8 @@ class FitFrames:
         if hit is None or hit[2] is None:
             pin.computeJointJacobians(self.model, self.data, q)
             pin.updateFramePlacements(self.model, self.data)
-            mu, R = self._read()
-            J = np.array([pin.getFrameJacobian(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED)
-                          for f in self.frame_ids])
-            hit = self._remember(key, (mu, R, J))
+            mu, R = read_component_frames(self.data, self.frame_ids)
+            hit = self._remember(key, (mu, R, read_component_jacobians(self.model, self.data, self.frame_ids)))
         return hit
 
     def step(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -39,7 +39,22 @@ from .urdf import (
     with_limits,
 )
 
-__all__ = ["HandModel", "Solid"]
+__all__ = ["HandModel", "Solid", "read_component_frames", "read_component_jacobians"]
+
+
+def read_component_frames(data: pin.Data, frame_ids) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (n, 3) metres and rotations (n, 3, 3) of the frames ``frame_ids`` in ``data`` after Pinocchio has
+    placed them (``framesForwardKinematics`` or ``updateFramePlacements``)."""
+    oMf = data.oMf
+    # One 4x4 matrix per frame: reading translation and rotation separately costs twice the Python calls.
+    H = np.array([oMf[f].homogeneous for f in frame_ids])
+    return np.ascontiguousarray(H[:, :3, 3]), np.ascontiguousarray(H[:, :3, :3])
+
+
+def read_component_jacobians(model: pin.Model, data: pin.Data, frame_ids) -> np.ndarray:
+    """(n, 6, nv) ``LOCAL_WORLD_ALIGNED`` Jacobians of the frames ``frame_ids`` after ``computeJointJacobians``
+    and ``updateFramePlacements`` on ``data``."""
+    return np.array([pin.getFrameJacobian(model, data, f, pin.LOCAL_WORLD_ALIGNED) for f in frame_ids])
 
 # Anatomical joints -> (type, URDF chain). Order here is the order of HandModel.joint_specs.
 _JOINT_CHAINS: tuple[tuple[str, JointType, tuple[str, ...]], ...] = (
@@ -540,10 +555,12 @@ class HandModel:
         return self._read_components()
 
     def _read_components(self) -> tuple[np.ndarray, np.ndarray]:
-        oMf = self.data.oMf
-        # One 4x4 matrix per frame: reading translation and rotation separately costs twice the Python calls.
-        H = np.array([oMf[f].homogeneous for f in self._component_frames])
-        return np.ascontiguousarray(H[:, :3, 3]), np.ascontiguousarray(H[:, :3, :3])
+        return read_component_frames(self.data, self._component_frames)
+
+    @property
+    def component_frame_ids(self) -> tuple[int, ...]:
+        """Pinocchio frame ids of the 16 component frames, segment order (for :func:`read_component_frames`)."""
+        return tuple(self._component_frames)
 
     def link_placements(self, q) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """World (position, rotation) of every URDF link frame, virtual links included, by link name."""
@@ -576,9 +593,7 @@ class HandModel:
         q = self.validate(q)
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
-        return np.array([
-            pin.getFrameJacobian(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED) for f in self._component_frames
-        ])
+        return read_component_jacobians(self.model, self.data, self._component_frames)
 
     def frames_and_jacobians(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``segment_frames(q)`` and ``jacobians(q)`` from one kinematics pass (what estimators need)."""
@@ -586,10 +601,7 @@ class HandModel:
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
         mu, R = self._read_components()
-        J = np.array([
-            pin.getFrameJacobian(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED) for f in self._component_frames
-        ])
-        return mu, R, J
+        return mu, R, read_component_jacobians(self.model, self.data, self._component_frames)
 
     @cached_property
     def fingertip_links(self) -> tuple[tuple[str, np.ndarray], ...]:
