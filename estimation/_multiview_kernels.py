@@ -230,7 +230,8 @@ def match_rays(best, on_axis, on_ray, gap, radius, solid_segment, rotations, mea
 @numba.njit(cache=True, nogil=True)
 def point_plane(points, closest, normal, gain, robust, r, G):  # pragma: no cover - compiled
     """The data-to-model residuals ``gain normal . (point - closest)`` (M,) and their gradients ``-gain normal``
-    (M, 3) with respect to ``closest`` (written), Huber beyond ``robust`` as :func:`estimation.multiview._huber`."""
+    (M, 3) with respect to ``closest`` (written), Huber beyond ``robust`` as :func:`estimation.multiview._huber`:
+    the data-to-model term of both the silhouette and the depth views."""
     for i in range(points.shape[0]):
         v = gain * (normal[i, 0] * (points[i, 0] - closest[i, 0]) + normal[i, 1] * (points[i, 1] - closest[i, 1])
                     + normal[i, 2] * (points[i, 2] - closest[i, 2]))

@@ -269,16 +269,11 @@ class DepthView:
         G : (N, 3) float
             d r / d closest, per metre (the normal held fixed, Gauss-Newton).
         """
+        from .._multiview_kernels import point_plane  # the silhouette view's data-to-model term, compiled
+
         gain = math.sqrt(self.point_weight) / self.sigma
-        r = gain * np.einsum("ni,ni->n", normal, self.points - closest)
-        return _huber(r, -gain * normal, self.robust)
+        r, G = np.empty(len(closest)), np.empty((len(closest), 3))
+        point_plane(np.ascontiguousarray(self.points, dtype=float), np.ascontiguousarray(closest, dtype=float),
+                    np.ascontiguousarray(normal, dtype=float), gain, self.robust, r, G)
+        return r, G
 
-
-def _huber(r: np.ndarray, G: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
-    """Huber residuals in place: r -> sign(r) sqrt(2 c |r| - c^2) beyond c (cost linear in |r|), and the gradient
-    rows ``G[...]`` (last axis 3) of those residuals scaled by c / |r_new|."""
-    big = np.abs(r) > c
-    r_big = np.sign(r[big]) * np.sqrt(2.0 * c * np.abs(r[big]) - c * c)
-    G[big] *= (c / np.abs(r_big))[:, None]
-    r[big] = r_big
-    return r, G
