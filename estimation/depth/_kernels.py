@@ -240,9 +240,10 @@ def nearest_solid(points, radius, half, centre, axis):  # pragma: no cover - com
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _matched_solid(p0, p1, p2, j_prev, reach, radius, half, centre, axis):  # pragma: no cover - compiled
-    """The solid :func:`nearest_solid` picks for the point ``p`` and its ``dr``, ``dt``, trying ``j_prev`` (the
-    previous point's, mostly the same for the next pixel) first and skipping a solid whose circumscribed sphere
-    (``reach``) cannot beat the best so far; an earlier solid wins ties, as in :func:`nearest_solid`."""
+    """The solid :func:`nearest_solid` picks for the point ``p`` and the point's signed distance to its surface
+    (``max(dr, dt)`` inside, ``hypot(max(dr, 0), max(dt, 0))`` outside). ``j_prev`` (the previous point's solid,
+    mostly the same for the next pixel) is tried first, and a solid whose circumscribed sphere (``reach``) cannot
+    beat the best so far is skipped; an earlier solid wins ties, as in :func:`nearest_solid`."""
     best = np.inf
     j = j_prev
     best_dr = 0.0
@@ -264,7 +265,9 @@ def _matched_solid(p0, p1, p2, j_prev, reach, radius, half, centre, axis):  # pr
             j = s
             best_dr = dr
             best_dt = dt
-    return j, best_dr, best_dt
+    if best_dr <= 0.0 and best_dt <= 0.0:
+        return j, max(best_dr, best_dt)
+    return j, math.hypot(max(best_dr, 0.0), max(best_dt, 0.0))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -291,12 +294,7 @@ def support_counts(points, segment, radius, half, centre, axis, tolerance, n_seg
     reach = np.sqrt(radius * radius + half * half)
     j = 0
     for n in range(len(points)):
-        j, best_dr, best_dt = _matched_solid(points[n, 0], points[n, 1], points[n, 2], j, reach, radius, half,
-                                             centre, axis)
-        if best_dr <= 0.0 and best_dt <= 0.0:
-            signed = max(best_dr, best_dt)
-        else:
-            signed = math.hypot(max(best_dr, 0.0), max(best_dt, 0.0))
+        j, signed = _matched_solid(points[n, 0], points[n, 1], points[n, 2], j, reach, radius, half, centre, axis)
         if signed < tolerance:
             counts[segment[j]] += 1
     return counts
@@ -346,12 +344,8 @@ def surface_distances(points, radius, half, centre, axis):  # pragma: no cover -
     reach = np.sqrt(radius * radius + half * half)
     j = 0
     for n in range(len(points)):
-        j, best_dr, best_dt = _matched_solid(points[n, 0], points[n, 1], points[n, 2], j, reach, radius, half,
-                                             centre, axis)
-        if best_dr <= 0.0 and best_dt <= 0.0:
-            out[n] = abs(max(best_dr, best_dt))
-        else:
-            out[n] = math.hypot(max(best_dr, 0.0), max(best_dt, 0.0))
+        j, signed = _matched_solid(points[n, 0], points[n, 1], points[n, 2], j, reach, radius, half, centre, axis)
+        out[n] = abs(signed)
     return out
 
 
