@@ -1,7 +1,8 @@
-"""``handpose calibrate SEQUENCE_OR_DEPTH_DIR [--intrinsics FILE] --out OWN.urdf``: the user's own hand.
+"""``handpose calibrate DIR [--intrinsics FILE | --calibration CAL] --out OWN.urdf``: the user's own hand.
 
-The frames (a voxel sequence folder, or with ``--intrinsics`` a folder of depth images) are tracked with the adult
-hand, then its proportions and the frames' poses fitted together (:mod:`estimation.calibration`); the URDF of the
+The frames (a voxel sequence folder; with ``--intrinsics`` a folder of depth images; with ``--calibration`` a
+recorded rig folder, calibrated from its silhouettes' outlines) are tracked with the adult hand, then its
+proportions and the frames' poses fitted together (:mod:`estimation.calibration`); the URDF of the
 calibrated hand is written (atomically) and the per-parameter table printed: value, prior, how well the data told
 it. ``handpose track ... --urdf OWN.urdf`` then tracks with it.
 """
@@ -20,15 +21,19 @@ def register(sub, common) -> None:
                        help="calibrate the hand's proportions from a short sequence and write its URDF",
                        description="Fit the hand's segment lengths, palm and radii, jointly with the frames' poses, "
                                    "to a short sequence (open, spread, each digit bent): a voxel sequence folder, "
-                                   "or depth images with --intrinsics. Writes the hand's URDF (for track --urdf) "
+                                   "depth images with --intrinsics, or a recorded rig folder with --calibration "
+                                   "(fitted to its silhouettes' outlines). Writes the hand's URDF (for track --urdf) "
                                    "and prints each parameter with how well the data constrained it.")
-    s.add_argument("dir", type=Path, metavar="SEQUENCE_OR_DEPTH_DIR")
+    s.add_argument("dir", type=Path, metavar="SEQUENCE_DEPTH_OR_RIG_DIR")
     s.add_argument("--intrinsics", type=Path, help="depth images: the camera's intrinsics (JSON, or the SR305 readme)")
+    s.add_argument("--calibration", type=Path,
+                   help="DIR is a recorded rig folder and this its cameras' calibration: a folder of "
+                        "<camera>/config.xml (OpenCV) or a rig JSON file")
     s.add_argument("--box", **BOX_ARGUMENT)
     s.add_argument("--side", choices=("right", "left"), default="right")
     s.add_argument("--frames", type=int, help="use at most this many frames, evenly spread (default all)")
     s.add_argument("--init", default=None,
-                   help="voxel sequence: the tracker's start, auto (default) or first-truth")
+                   help="voxel sequence or rig folder: the tracker's start, auto (default) or first-truth")
     s.add_argument("--out", type=Path, required=True, help="the calibrated hand's URDF")
     s.set_defaults(func=cmd_calibrate)
 
@@ -52,7 +57,11 @@ def cmd_calibrate(args) -> int:
         raise UsageError(f"{args.dir}: no such folder")
     if args.frames is not None and args.frames < 2:
         raise UsageError(f"--frames must be at least 2, got {args.frames}")
-    if args.intrinsics is not None:
+    if args.calibration is not None and args.intrinsics is not None:
+        raise UsageError("give --intrinsics (depth images) or --calibration (a rig folder), not both")
+    if args.calibration is not None:
+        result, what = _calibrate_rig(args, keep_of=_pick)
+    elif args.intrinsics is not None:
         from ..depth import folder_observations, list_depth_images, load_intrinsics
 
         if args.init not in (None, "auto"):
@@ -70,17 +79,7 @@ def cmd_calibrate(args) -> int:
         _check_outputs({"--out": args.out}, {**_file_inputs(args), **_sequence_inputs(sequence)})
         keep = _pick(len(sequence), args.frames)
         images = [sequence[k] for k in keep]
-        init = args.init or "auto"
-        if init == "first-truth":
-            truth = sequence.truth
-            if truth is None:
-                raise UsageError(f"--init first-truth: {args.dir} has no truth.npz")
-            q0 = truth.q[keep[0]]
-        elif init == "auto":
-            q0 = "auto"
-        else:
-            raise UsageError(f"--init must be auto or first-truth, got {init!r}")
-        result = calibrate_voxels(images, side=args.side, q0=q0)
+        result = calibrate_voxels(images, side=args.side, q0=_start(args, sequence.truth, keep[0]))
         what = f"{len(images)} voxel frames"
     try:
         write_urdf(build_description(result.dimensions), args.out)
@@ -94,3 +93,37 @@ def cmd_calibrate(args) -> int:
               f"{len(result.unconstrained)} of {len(result.parameters)} parameters unconstrained and "
               f"{sum(p.held for p in result.parameters)} held (kept at the prior); wrote {args.out}")
     return 0
+
+
+def _start(args, truth, first: int):
+    """The tracker's start of a voxel sequence or rig folder: "auto", or the truth's pose of the first frame kept."""
+    from ..cli import UsageError
+
+    init = args.init or "auto"
+    if init == "first-truth":
+        if truth is None:
+            raise UsageError(f"--init first-truth: {args.dir} has no truth.npz")
+        return truth.q[first]
+    if init != "auto":
+        raise UsageError(f"--init must be auto or first-truth, got {init!r}")
+    return "auto"
+
+
+def _calibrate_rig(args, keep_of):
+    """A recorded rig folder (:mod:`estimation.rigfolder`) calibrated from its silhouettes' outlines."""
+    from ..calibration.rig import calibrate_rig
+    from ..cli import UsageError, _box, _check_outputs, _file_inputs
+    from ..rigfolder import open_rig_folder
+
+    _box(args)  # --box is for depth images
+    rig = open_rig_folder(args.dir, args.calibration)  # every file checked before the work
+    _check_outputs({"--out": args.out}, _file_inputs(args))
+    keep = keep_of(len(rig.frame_numbers), args.frames)
+    numbers = {rig.frame_numbers[k] for k in keep}
+    q0 = _start(args, rig.truth, keep[0])
+    try:
+        pipeline = rig.pipeline()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    frames = (f for f in rig.frames() if f.index in numbers)
+    return calibrate_rig(pipeline, frames, side=args.side, q0=q0), f"{len(keep)} frames of {len(rig.cameras)} cameras"
