@@ -7,6 +7,9 @@ set of silhouettes is then gathers over unsigned bytes: for ``rule="all"`` the v
 of the smallest silhouette are read from its rows (or, when that is a large part of the grid, that silhouette
 is read at every voxel) and each further camera is read only at the voxels still standing; for
 ``rule="k-of-n"`` every camera is read everywhere and the votes are counted. No Python loop over voxels.
+:meth:`VoxelCarver.carve` does the ``"all"`` rule in one compiled pass (:func:`._carving_kernels.carve_all`) over
+per-camera tables of the voxels in pixel order, each with its pixels in the other cameras: ``4 n`` bytes per
+candidate voxel and camera more (about 88 MB for four cameras at 2.5 mm over a 30 cm workspace).
 
 The lattice: voxel ``(i, j, k)`` has its centre at ``origin + voxel_size * (i, j, k)``; the grid holds
 ``ceil(extent / voxel_size)`` voxels per axis and is centred on the workspace box, so it covers the box.
@@ -24,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import ndimage
 
-from estimation._carving_kernels import largest_component_of
+from estimation._carving_kernels import carve_all, largest_component_of
 from estimation.cameras import Camera, CameraRig
 from handkin.io import VoxelImage
 
@@ -211,11 +214,30 @@ class VoxelCarver:
         self.n_candidates = int(candidates.size)
         # the inverse lookup, pixel -> voxels, as compressed rows: the candidates that camera c sees through
         # pixel p are _by_pixel[c][_row[c][p] : _row[c][p + 1]] (the last row holds those c does not see)
-        self._by_pixel, self._row = [], []
+        by_pixel, rows = [], []
         for c, cam in enumerate(self.rig):
-            self._by_pixel.append(np.argsort(self._lut[c], kind="stable").astype(np.int32))
+            by_pixel.append(np.argsort(self._lut[c], kind="stable").astype(np.int32))
             counts = np.bincount(self._lut[c], minlength=cam.width * cam.height + 1)
-            self._row.append(np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+            rows.append(np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+        self._by_pixel, self._row = tuple(by_pixel), tuple(rows)
+        # the compiled carve's tables: per camera its candidates in the order of its pixels, each with its flat grid
+        # index and its pixel in the other cameras (as indices into all the cameras' pixels one after the other;
+        # -1 where a camera does not see it), so that the voxels behind a run of pixels are one run of memory
+        sizes = [cam.width * cam.height for cam in self.rig]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        pixels = np.empty_like(self._lut)
+        for c in range(n):
+            seen = self._lut[c] < sizes[c]
+            pixels[c] = np.where(seen, self._lut[c] + self._offsets[c], -1)
+        tables = []
+        for c in range(n):
+            order = self._by_pixel[c]
+            table = np.empty((order.size, n), dtype=np.int32)
+            table[:, 0] = candidates[order]
+            if n > 1:
+                table[:, 1:] = pixels[[d for d in range(n) if d != c]][:, order].T
+            tables.append(table)
+        self._tables = tuple(tables)
         logger.debug(
             "carver %s voxels of %.4g m, %d of %d seen by >= %d cameras",
             self.shape,
@@ -258,6 +280,35 @@ class VoxelCarver:
             buf[-1] = sentinel
             bufs.append(buf)
         return bufs
+
+    def _inside(self, masks) -> np.ndarray:
+        """The masks one after the other, flat, as uint8 (non-zero: inside): the compiled carve's ``inside``.
+        Checked as :meth:`_buffers` checks them. Without a copy when they are one C-ordered (n, H, W) bool or uint8
+        array, or the planes of one in order (as :meth:`estimation.rig.SilhouettePipeline.masks` gives them)."""
+        stack = masks if isinstance(masks, np.ndarray) else _planes_of(masks)
+        if isinstance(masks, np.ndarray) and masks.ndim == 3:
+            masks = list(masks)
+        if not isinstance(masks, (list, tuple)) or len(masks) != len(self.rig):
+            got = len(masks) if isinstance(masks, (list, tuple)) else type(masks).__name__
+            raise CarvingError(f"masks must be a sequence of {len(self.rig)} (H, W) silhouettes, got {got}")
+        for c, (mask, cam) in enumerate(zip(masks, self.rig, strict=True)):
+            if np.shape(mask) != cam.shape:
+                raise CarvingError(
+                    f"masks[{c}] must be ({cam.height}, {cam.width}) for camera {cam.name or c}, got "
+                    f"{np.shape(mask)}"
+                )
+        if (stack is not None and stack.ndim == 3 and stack.flags.c_contiguous
+                and stack.dtype in (np.bool_, np.uint8) and stack.size == self._offsets[-1]):
+            return stack.reshape(-1).view(np.uint8)
+        out = np.empty(int(self._offsets[-1]), dtype=np.uint8)
+        for c, mask in enumerate(masks):
+            m = np.asarray(mask)
+            part = out[self._offsets[c]:self._offsets[c + 1]]
+            if m.dtype == np.bool_ or m.dtype == np.uint8:
+                np.not_equal(m.reshape(-1), 0, out=part.view(np.bool_))
+            else:
+                part[:] = m.reshape(-1) != 0
+        return out
 
     def carve_grid(self, masks) -> np.ndarray:
         """Carve and return only the (X, Y, Z) bool occupancy grid (no cleanup)."""
@@ -320,8 +371,15 @@ class VoxelCarver:
         EmptyHullError
             When no voxel survives (a voxel image cannot be empty); see :meth:`carve_grid`.
         """
-        keep = self._keep(masks)
-        if self.opening == 0 and self.cleanup in (None, "largest"):
+        if self.rule == "all" and self.opening == 0:
+            # one compiled pass that releases the interpreter lock: the rule, the cleanup and the centres
+            flat, points = carve_all(self._inside(masks), self._offsets, self._tables, self._row, self._shape_array,
+                                     self.cleanup == "largest", self.origin, self.voxel_size)
+            grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
+            grid[flat] = True
+            grid = grid.reshape(self.shape)
+        elif self.opening == 0:
+            keep = self._keep(masks)
             if self.cleanup == "largest":  # labelled in a compiled pass that releases the interpreter lock
                 keep = keep[largest_component_of(self._candidates[keep], self._shape_array)]
             grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
@@ -329,6 +387,7 @@ class VoxelCarver:
             points = np.take(self._centres, keep, axis=0)
             grid = grid.reshape(self.shape)
         else:
+            keep = self._keep(masks)
             grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
             flat = self._candidates[keep]
             grid[flat] = True
@@ -356,6 +415,22 @@ class VoxelCarver:
                 empty,
             )
         return VoxelImage(points=points, voxel_size=self.voxel_size, grid=grid, origin=self.origin.copy())
+
+
+def _planes_of(masks) -> np.ndarray | None:
+    """The (n, H, W) array whose planes, in order, the masks are (the same memory), or None."""
+    if not isinstance(masks, (list, tuple)) or not masks or not isinstance(masks[0], np.ndarray):
+        return None
+    base = masks[0].base
+    if not (isinstance(base, np.ndarray) and base.ndim == 3 and base.shape[0] == len(masks)
+            and base.flags.c_contiguous):
+        return None
+    address = base.__array_interface__["data"][0]
+    for c, m in enumerate(masks):
+        if not (isinstance(m, np.ndarray) and m.base is base and m.shape == base.shape[1:] and m.dtype == base.dtype
+                and m.__array_interface__["data"][0] == address + c * base.strides[0]):
+            return None
+    return base
 
 
 # ---------------------------------------------------------------------- re-projection

@@ -46,17 +46,17 @@ _PAD = 24  # pixels of signed distance kept around each silhouette's bounding bo
 class _CameraSilhouette:
     """One camera's signed distance transform (pixels, positive outside) on a window around its silhouette."""
 
-    def __init__(self, camera: Camera, mask: np.ndarray, ray_pixels: int):
+    def __init__(self, camera: Camera, mask: np.ndarray, ray_pixels: int, rows: np.ndarray):
         h, w = camera.shape
-        rows = np.flatnonzero(mask.any(axis=1))
-        cols = np.flatnonzero(mask.any(axis=0))
+        cols = np.flatnonzero(mask[rows[0]:rows[-1] + 1].any(axis=0))
         self.r0, self.r1 = max(int(rows[0]) - _PAD, 0), min(int(rows[-1]) + _PAD + 1, h)
         self.c0, self.c1 = max(int(cols[0]) - _PAD, 0), min(int(cols[-1]) + _PAD + 1, w)
         win = np.ascontiguousarray(mask[self.r0:self.r1, self.c0:self.c1], dtype=np.uint8)
         outside = cv2.distanceTransform(1 - win, cv2.DIST_L2, 5)
         inside = cv2.distanceTransform(win, cv2.DIST_L2, 5)
         # half a pixel either side of the outline: the boundary between an inside and an outside pixel centre
-        sdf = np.where(win > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+        sdf = outside - np.float32(0.5)
+        np.subtract(np.float32(0.5), inside, out=sdf, where=win.view(bool))
         self.sdf = sdf
         self.d_du = cv2.Sobel(sdf, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
         self.d_dv = cv2.Sobel(sdf, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
@@ -67,10 +67,10 @@ class _CameraSilhouette:
         self.f = 0.5 * (self.K[0, 0] + self.K[1, 1])
         self.centre = camera.center
         # the rays of an even sample of the silhouette's pixels, at most about ``ray_pixels`` of them
-        vv, uu = np.nonzero(win)
-        stride = max(1, int(math.ceil(math.sqrt(len(uu) / max(ray_pixels, 1)))))
-        pick = ((vv % stride) == (stride // 2)) & ((uu % stride) == (stride // 2))
-        pix = np.stack([uu[pick] + self.c0, vv[pick] + self.r0], axis=1).astype(np.float64)
+        stride = max(1, int(math.ceil(math.sqrt(np.count_nonzero(win) / max(ray_pixels, 1)))))
+        half = stride // 2
+        vv, uu = np.nonzero(win[half::stride, half::stride])  # the pixels at (half, half) modulo the stride
+        pix = np.stack([uu * stride + (half + self.c0), vv * stride + (half + self.r0)], axis=1).astype(np.float64)
         _, d = camera.pixel_to_ray(pix)
         self.ray_dirs = d[np.all(np.isfinite(d), axis=1)]
 
@@ -159,9 +159,10 @@ class SilhouetteView:
             mask = np.asarray(mask, dtype=bool)
             if mask.shape != cam.shape:
                 raise ValueError(f"mask {c} must be the camera's {cam.shape}, got {mask.shape}")
-            if not mask.any():
+            rows = np.flatnonzero(mask.any(axis=1))
+            if rows.size == 0:
                 continue
-            self._views.append(_CameraSilhouette(cam, mask, int(rays_per_camera) if ray_weight > 0 else 0))
+            self._views.append(_CameraSilhouette(cam, mask, int(rays_per_camera) if ray_weight > 0 else 0, rows))
             used.append(c)
         self.cameras = tuple(used)
         self._pack()

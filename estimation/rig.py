@@ -590,11 +590,16 @@ class SilhouettePipeline:
             raise ValueError("SilhouettePipeline is not fitted: call fit(color_backgrounds, thermal_backgrounds)")
         return len(self.color_)
 
-    def camera_mask(self, c: int, color, thermal, *, details: bool = False):
+    def camera_mask(self, c: int, color, thermal, *, details: bool = False, into: np.ndarray | None = None):
         """Camera ``c``'s combined, cleaned (H, W) bool silhouette from its color and thermal frames (either None
         when the camera has no such modality, or dropped that frame); None when there is neither. With
-        ``details``, ``(mask, color_mask, thermal_mask)`` (None for a missing modality)."""
+        ``details``, ``(mask, color_mask, thermal_mask)`` (None for a missing modality). ``into``: an (H, W) bool
+        array of zeros the silhouette may be written into (and then returned)."""
         model, therm = self.color_[c], self.thermal_[c]
+        if (self.combine == "and" and not details and model is not None and color is not None and therm is not None
+                and thermal is not None):  # both at once, with the mask's box (one compiled pass over the frames)
+            mask, box = therm.segment_with(thermal, model, color)
+            return self._clean(mask, box=box, into=into)
         tm = therm.segment(thermal) if therm is not None and thermal is not None else None
         cm = None
         if model is not None and color is not None:
@@ -617,7 +622,20 @@ class SilhouettePipeline:
             raise ValueError(f"need {n} color and thermal frames (None for one a camera lacks), got {len(color)} and "
                              f"{len(thermal)}")
         if not details:
-            return [self.camera_mask(c, color[c], thermal[c]) for c in range(n)]
+            # the planes of one (n, H, W) array when the cameras' images are alike: the carver reads it as it is
+            shapes = {np.shape(color[c])[:2] if color[c] is not None else np.shape(thermal[c]) for c in range(n)
+                      if color[c] is not None or thermal[c] is not None}
+            if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+                return [self.camera_mask(c, color[c], thermal[c]) for c in range(n)]
+            stack = np.zeros((n, *next(iter(shapes))), dtype=bool)
+            out = []
+            for c in range(n):
+                m = self.camera_mask(c, color[c], thermal[c], into=stack[c])
+                if m is not None and m.shape == stack.shape[1:] and not np.shares_memory(m, stack):
+                    stack[c] = m
+                    m = stack[c]
+                out.append(m)
+            return out
         out, cms, tms = [], [], []
         for c in range(n):
             m, cm, tm = self.camera_mask(c, color[c], thermal[c], details=True)
@@ -626,21 +644,27 @@ class SilhouettePipeline:
             tms.append(tm)
         return out, cms, tms
 
-    def _clean(self, mask: np.ndarray, pad: int = 16) -> np.ndarray:
-        """:func:`clean_mask` on the bounding box of the mask (plus ``pad`` pixels): the same result, faster."""
+    def _clean(self, mask: np.ndarray, pad: int = 16, box=None, into: np.ndarray | None = None) -> np.ndarray:
+        """:func:`clean_mask` on the bounding box of the mask (plus ``pad`` pixels): the same result, faster.
+        ``box``: the mask's box when known (first and one past the last row, first and one past the last
+        column); ``into``: an array of zeros like the mask to write the result into."""
         if self.clean is None:
             return mask
-        rows = np.flatnonzero(mask.any(axis=1))
-        if rows.size == 0:
-            return mask.copy()
-        cols = np.flatnonzero(mask.any(axis=0))
-        r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
-        c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
+        if box is None:
+            rows = np.flatnonzero(mask.any(axis=1))
+            if rows.size == 0:
+                return mask.copy()
+            cols = np.flatnonzero(mask.any(axis=0))
+            box = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
+        elif box[1] <= box[0]:
+            return np.zeros_like(mask, dtype=bool) if into is None else into
+        r0, r1 = max(int(box[0]) - pad, 0), min(int(box[1]) + pad, mask.shape[0])
+        c0, c1 = max(int(box[2]) - pad, 0), min(int(box[3]) + pad, mask.shape[1])
         kw = dict(self.clean)
         area = kw.get("min_area", 0.002)
         if 0 < area < 1:  # a fraction of the whole image, not of the box
             kw["min_area"] = max(area * mask.size, 1.0)
-        out = np.zeros_like(mask, dtype=bool)
+        out = np.zeros_like(mask, dtype=bool) if into is None or into.shape != mask.shape else into
         out[r0:r1, c0:c1] = clean_mask(mask[r0:r1, c0:c1], **kw)
         return out
 

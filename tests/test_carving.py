@@ -188,6 +188,38 @@ def test_compiled_cleanup_keeps_what_ndimage_labels_largest(rig4, masks4):
     np.testing.assert_allclose(clean.points, clean.origin + 0.006 * np.argwhere(clean.grid), atol=1e-12)
 
 
+@pytest.mark.parametrize("cleanup", [None, "largest"])
+def test_compiled_carve_gives_the_array_form(rig4, cleanup):
+    """carve()'s one compiled pass against carve_grid()'s gathers (and largest_component), to the bit: masks with
+    specks and holes (several components), a camera whose silhouette is the whole image, voxels some camera does
+    not see (min_views below the cameras), uint8 and float masks, an (n, H, W) stack and its planes."""
+    rng = np.random.default_rng(31)
+    masks = []
+    for cam in rig4:
+        noise = np.kron(rng.random((cam.height // 8, cam.width // 8)), np.ones((8, 8))) < 0.04
+        small = sphere_silhouette(cam, center=CENTER + np.array([0.11, -0.11, 0.1]), radius=0.012)
+        masks.append((sphere_silhouette(cam) | small) ^ noise)  # a second, small component
+    whole = [masks[0], masks[1], np.ones_like(masks[2]), masks[3]]
+    for min_views in (4, 2):
+        carver = VoxelCarver(rig4, BOUNDS, 0.006, min_views=min_views, cleanup=cleanup)
+        for case in (masks, whole, [m.astype(np.uint8) * 255 for m in masks], [m * 0.5 for m in masks]):
+            want = carver.carve_grid(case)
+            if cleanup:
+                want = largest_component(want)
+                assert np.count_nonzero(want) < np.count_nonzero(carver.carve_grid(case))  # specks were dropped
+            got = carver.carve(case)
+            np.testing.assert_array_equal(got.grid, want)
+            np.testing.assert_array_equal(got.points, carver.voxel_centres(np.flatnonzero(want)))
+        stack = np.stack(masks)
+        for case in (stack, list(stack)):  # read in place, not copied
+            inside = carver._inside(case)
+            assert np.shares_memory(inside, stack)
+            np.testing.assert_array_equal(carver.carve(case).grid, carver.carve(masks).grid)
+    assert not np.shares_memory(carver._inside(list(stack)[::-1]), stack)  # planes out of order: copied
+    with pytest.raises(CarvingError, match=r"masks\[1\] must be \(240, 320\)"):
+        carver.carve([masks[0], masks[1][:10], masks[2], masks[3]])
+
+
 def test_reprojection_agrees_with_the_silhouettes(rig4, masks4):
     vi = VoxelCarver(rig4, BOUNDS, 0.004).carve(masks4)
     ious = [mask_iou(reproject(vi, cam), m) for cam, m in zip(rig4, masks4, strict=True)]

@@ -204,6 +204,25 @@ def test_compiled_silhouettes_against_the_array_forms(setting):
         whole, color_masks, _ = sil.masks(frame.color, frame.thermal, details=True)
         assert all(np.array_equal(a, b) for a, b in zip(restricted, whole, strict=True))
         assert all(c.sum() > m.sum() for c, m in zip(color_masks, whole, strict=True))  # the raw ones are whole
+    for frame in frames:  # the window and the foreground in one pass: the same mask as the two, and its box
+        for c in range(4):
+            model, thermal = sil.color_[c], sil.thermal_[c]
+            mask, box = thermal.segment_with(frame.thermal[c], model, frame.color[c])
+            tm = thermal.segment(frame.thermal[c])
+            np.testing.assert_array_equal(mask, tm & model.segment(frame.color[c], where=tm))
+            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+            assert box.tolist() == [rows[0], rows[-1] + 1, cols[0], cols[-1] + 1]
+        masks = sil.masks(frame.color, frame.thermal)  # the planes of one array, in order, as the carver reads them
+        assert all(m.base is masks[0].base for m in masks) and masks[0].base.shape == (4, *masks[0].shape)
+    celsius = ThermalSilhouette(window=sil.thermal_[0].window, to_celsius=lambda t: t).fit(
+        sil.thermal_[0].background_)  # no compiled gain: the two calls
+    frame = frames[0]
+    mask, box = celsius.segment_with(frame.thermal[0], sil.color_[0], frame.color[0])
+    tm = celsius.segment(frame.thermal[0])
+    np.testing.assert_array_equal(mask, tm & sil.color_[0].segment(frame.color[0]))
+    assert mask.any() and box[1] > box[0] and not mask[:box[0]].any() and not mask[box[1]:].any()
+    empty, box = celsius.segment_with(np.full_like(frame.thermal[0], 21.0), sil.color_[0], frame.color[0])
+    assert not empty.any() and box[1] <= box[0]
     rng = np.random.default_rng(5)
     background = rng.integers(1000, 3000, (60, 80)).astype(np.uint16)
     image = (background * 1.1).astype(np.uint16)

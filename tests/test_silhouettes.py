@@ -156,6 +156,30 @@ def test_clean_mask_removes_speckle_and_fills_holes():
     assert out[10:50, 10:40].all()
 
 
+def _clean_mask_reference(m, opening, min_area, closing):
+    """clean_mask's steps with OpenCV's labelling with statistics (what it did before it counted the areas
+    itself)."""
+    out = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((opening, opening), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(out, connectivity=8)
+    keep = np.zeros(n, dtype=bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+    out = keep[labels].astype(np.uint8)
+    return cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((closing, closing), np.uint8)).astype(bool)
+
+
+def test_clean_mask_drops_the_blobs_labelling_with_statistics_drops():
+    rng = np.random.default_rng(8)
+    one = np.zeros((50, 70), bool)
+    one[10:30, 20:45] = True  # 500 pixels: kept at 300, dropped at 600
+    cases = [(one, 300), (one, 600), (np.zeros((50, 70), bool), 10)]
+    for density in (0.03, 0.1, 0.3):
+        blocks = np.kron(rng.random((10, 14)) < density, np.ones((5, 5), bool))
+        cases += [(blocks, 30), (blocks, 60), (blocks, 1)]
+    for m, area in cases:
+        got = clean_mask(m, opening=3, min_area=area, closing=5, fill_holes=False)
+        np.testing.assert_array_equal(got, _clean_mask_reference(m, 3, area, 5))
+
+
 # ---------------------------------------------------------------------- thermal
 def _thermal_scene(rng, shape=(120, 160)):
     h, w = shape

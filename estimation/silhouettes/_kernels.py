@@ -9,8 +9,13 @@ costs most.
 * :func:`gain_window`, for :meth:`~estimation.silhouettes.ThermalSilhouette.segment`: the gain's least squares
   over the border and the temperature window on the compensated frame in two passes, instead of float64 copies
   of both frames, a border mask and boolean indexing.
+* :func:`window_and_foreground`, for :meth:`~estimation.silhouettes.ThermalSilhouette.segment_with` (the rig's
+  silhouettes combined by AND): the two above in one pass over a camera's pair of frames, Horprasert's test only
+  where the window holds, and the result's bounding box, so that the cleanup and the view terms that follow
+  need not scan the whole frame for it. On this machine's memory a pass over a frame costs as much as the
+  arithmetic in it.
 
-Both are the plain loops of what their callers document, in IEEE arithmetic (no fast-math): float32 as the NumPy
+They are the plain loops of what their callers document, in IEEE arithmetic (no fast-math): float32 as the NumPy
 form, so that the foreground differs from it only where a sum's order changes its last bit at a threshold. They
 release the GIL (``nogil``), so that the rig pipeline's silhouette stage runs beside its tracking stage. They are
 imported by the methods that use them, not with the package.
@@ -21,7 +26,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["gain_window", "horprasert_foreground", "horprasert_foreground_at"]
+__all__ = ["gain_window", "horprasert_foreground", "horprasert_foreground_at", "window_and_foreground"]
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -74,23 +79,11 @@ def horprasert_foreground_at(frame, table, tau_cd, tau_lo, min_brightness, where
             out[y, x] = _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness)
 
 
-@numba.njit(cache=True, nogil=True)
-def gain_window(background, image, border, sat_b, sat_i, lo, hi, out):  # pragma: no cover - compiled
-    """The gain ``m`` of ``image = m background`` over the border, and the window ``lo <= image / m <= hi``.
-
-    Parameters
-    ----------
-    background, image : (H, W) float or integer
-    border : int, pixels of the border frame (the whole image when it covers it)
-    sat_b, sat_i : float, the pixels at or above these (per frame) are left out of the gain (infinity: none)
-    lo, hi : float, the window
-    out : (H, W) bool, written
-
-    Returns
-    -------
-    m : float (0 when no pixel was usable, ``out`` then untouched)
-    """
-    h, w = out.shape
+@numba.njit(cache=True, nogil=True, inline="always")
+def _border_gain(background, image, border, sat_b, sat_i):  # pragma: no cover - compiled
+    """The gain ``m`` of ``image = m background`` over the border (see :func:`gain_window`); 0 without a usable
+    pixel."""
+    h, w = image.shape
     whole = 2 * border >= h or 2 * border >= w
     ab = 0.0
     aa = 0.0
@@ -109,11 +102,75 @@ def gain_window(background, image, border, sat_b, sat_i, lo, hi, out):  # pragma
             x += 1
     if aa == 0.0:
         return 0.0
-    m = ab / aa
+    return ab / aa
+
+
+@numba.njit(cache=True, nogil=True)
+def gain_window(background, image, border, sat_b, sat_i, lo, hi, out):  # pragma: no cover - compiled
+    """The gain ``m`` of ``image = m background`` over the border, and the window ``lo <= image / m <= hi``.
+
+    Parameters
+    ----------
+    background, image : (H, W) float or integer
+    border : int, pixels of the border frame (the whole image when it covers it)
+    sat_b, sat_i : float, the pixels at or above these (per frame) are left out of the gain (infinity: none)
+    lo, hi : float, the window
+    out : (H, W) bool, written
+
+    Returns
+    -------
+    m : float (0 when no pixel was usable, ``out`` then untouched)
+    """
+    h, w = out.shape
+    m = _border_gain(background, image, border, sat_b, sat_i)
     if not m > 0.0:
         return m
     for y in range(h):
         for x in range(w):
             t = float(image[y, x]) / m
             out[y, x] = lo <= t <= hi
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def window_and_foreground(background, image, border, sat_b, sat_i, lo, hi, frame, table, tau_cd, tau_lo,
+                          min_brightness, out, box):  # pragma: no cover - compiled
+    """:func:`gain_window` and :func:`horprasert_foreground_at` on its window, combined by AND, in one pass over
+    the frame, with the bounding box of the result.
+
+    Parameters
+    ----------
+    background, image, border, sat_b, sat_i, lo, hi : the thermal camera's, as :func:`gain_window`
+    frame, table, tau_cd, tau_lo, min_brightness : the color camera's, as :func:`horprasert_foreground`
+    out : (H, W) bool, written: in the thermal window and color foreground
+    box : (4,) int64, written: the first and one past the last row, the first and one past the last column of
+        ``out``'s pixels (first > last when there are none)
+
+    Returns
+    -------
+    m : float, the thermal gain (0 when no pixel was usable, or not positive: ``out`` and ``box`` then untouched)
+    """
+    h, w = out.shape
+    m = _border_gain(background, image, border, sat_b, sat_i)
+    if not m > 0.0:
+        return m
+    tau_cd32 = np.float32(tau_cd)
+    r0, r1, c0, c1 = h, 0, w, 0
+    for y in range(h):
+        row = False
+        for x in range(w):
+            t = float(image[y, x]) / m
+            inside = lo <= t <= hi and _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness)
+            out[y, x] = inside
+            if inside:
+                row = True
+                if x < c0:
+                    c0 = x
+                if x >= c1:
+                    c1 = x + 1
+        if row:
+            if y < r0:
+                r0 = y
+            r1 = y + 1
+    box[0], box[1], box[2], box[3] = r0, r1, c0, c1
     return m

@@ -254,21 +254,26 @@ class HorprasertModel:
         with another one needs only that one's pixels)."""
         from ._kernels import horprasert_foreground, horprasert_foreground_at
 
-        img = self._frame(frame)
-        if img.dtype != np.uint8 and img.dtype != np.float32:
-            img = img.astype(np.float32)
+        img, table, tau_cd, lo, dark = self._kernel_args(frame)
         out = np.empty(img.shape[:2], dtype=bool)
-        lo = -np.inf if self.tau_alpha_lo is None else float(self.tau_alpha_lo)
-        dark = -np.inf if self.min_brightness is None else float(self.min_brightness)
         if where is None:
-            horprasert_foreground(np.ascontiguousarray(img), self._table, self.tau_cd_, lo, dark, out)
+            horprasert_foreground(img, table, tau_cd, lo, dark, out)
         else:
             where = np.asarray(where, dtype=bool)
             if where.shape != out.shape:
                 raise SilhouetteError(f"where must be the frame's {out.shape}, got {where.shape}")
-            horprasert_foreground_at(np.ascontiguousarray(img), self._table, self.tau_cd_, lo, dark,
-                                     np.ascontiguousarray(where), out)
+            horprasert_foreground_at(img, table, tau_cd, lo, dark, np.ascontiguousarray(where), out)
         return out
+
+    def _kernel_args(self, frame) -> tuple:
+        """The compiled foreground test's arguments but its output: the checked, contiguous frame (uint8 or
+        float32), the per-pixel table and the three thresholds."""
+        img = self._frame(frame)
+        if img.dtype != np.uint8 and img.dtype != np.float32:
+            img = img.astype(np.float32)
+        lo = -np.inf if self.tau_alpha_lo is None else float(self.tau_alpha_lo)
+        dark = -np.inf if self.min_brightness is None else float(self.min_brightness)
+        return np.ascontiguousarray(img), self._table, self.tau_cd_, lo, dark
 
     @property
     def _table(self) -> np.ndarray:
@@ -318,10 +323,17 @@ def clean_mask(
         out = cv2.morphologyEx(out, cv2.MORPH_OPEN, np.ones((int(opening), int(opening)), np.uint8))
     area = min_area * out.size if min_area < 1 else min_area
     if area > 0:
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(out, connectivity=8)
-        keep = np.zeros(n, dtype=bool)
-        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= area
-        out = keep[labels].astype(np.uint8)
+        # the blobs' areas from their labels (OpenCV's labelling with statistics costs five times more), and the
+        # mask rewritten only when one is dropped
+        n, labels = cv2.connectedComponents(out, connectivity=8)
+        if n == 2:
+            if np.count_nonzero(out) < area:
+                out = np.zeros_like(out)
+        elif n > 2:
+            keep = np.bincount(labels.ravel(), minlength=n) >= area
+            keep[0] = False
+            if not keep[1:].all():
+                out = keep[labels].astype(np.uint8)
     if closing > 1:
         out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((int(closing), int(closing)), np.uint8))
     result = out.astype(bool)

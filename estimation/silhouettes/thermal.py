@@ -46,7 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimation.silhouettes.color import SilhouetteError
+from estimation.silhouettes.color import HorprasertModel, SilhouetteError
 
 __all__ = [
     "FlirFormatError",
@@ -246,6 +246,21 @@ class ThermalSilhouette:
             raise SilhouetteError(f"to_celsius must keep the image shape {img.shape}, returned {temp.shape}")
         return temp
 
+    def _kernel_args(self, img: np.ndarray) -> tuple | None:
+        """The compiled gain's arguments after the image (border, the two saturation levels), or None when the
+        compiled form does not apply (a ``to_celsius``, no gain compensation, no reference of the image's
+        shape)."""
+        if not (self.to_celsius is None and self.compensate_gain and hasattr(self, "background_")
+                and img.ndim == 2 and img.shape == self.background_.shape):
+            return None
+        sat_b = _saturation_of(self.background_, self.saturation)
+        sat_i = _saturation_of(img, self.saturation)
+        keep = 1.0 - self.saturation_margin
+        width = self.border_width
+        if width is None:
+            width = max(1, int(round(0.1 * min(img.shape))))
+        return (int(width), np.inf if sat_b is None else sat_b * keep, np.inf if sat_i is None else sat_i * keep)
+
     def segment(self, image) -> np.ndarray:
         """Silhouette of an (H, W) thermal image: pixels with ``lo <= T <= hi``, (H, W) bool.
 
@@ -254,24 +269,57 @@ class ThermalSilhouette:
         pixel across an edge of the window."""
         lo, hi = self.window
         img = np.asarray(image)
-        if (self.to_celsius is None and self.compensate_gain and hasattr(self, "background_") and img.ndim == 2
-                and img.shape == self.background_.shape):
+        args = self._kernel_args(img)
+        if args is not None:
             from ._kernels import gain_window
 
-            sat_b = _saturation_of(self.background_, self.saturation)
-            sat_i = _saturation_of(img, self.saturation)
-            keep = 1.0 - self.saturation_margin
-            width = self.border_width
-            if width is None:
-                width = max(1, int(round(0.1 * min(img.shape))))
             out = np.zeros(img.shape, dtype=bool)
-            m = gain_window(self.background_, img, int(width), np.inf if sat_b is None else sat_b * keep,
-                            np.inf if sat_i is None else sat_i * keep, lo, hi, out)
+            m = gain_window(self.background_, img, *args, lo, hi, out)
             if m > 0:
                 return out
             # no usable pixel or a non-positive gain: the checked path below says which
         temp = self.temperature(image)
         return (temp >= lo) & (temp <= hi)
+
+    def segment_with(self, image, color: HorprasertModel, frame) -> tuple[np.ndarray, np.ndarray]:
+        """This window's silhouette of ``image`` AND ``color``'s foreground of ``frame`` (the camera's color image,
+        co-registered), with the result's bounding box.
+
+        The same mask as ``self.segment(image) & color.segment(frame, where=...)``: with the compiled gain, one
+        compiled pass over both images (:func:`._kernels.window_and_foreground`) that tests the color model only
+        inside the window; otherwise those two calls.
+
+        Returns
+        -------
+        mask : (H, W) bool
+        box : (4,) int64, the mask's first and one past its last row, first and one past its last column (first
+            > last when it is empty)
+        """
+        img = np.asarray(image)
+        args = self._kernel_args(img)
+        if args is not None:
+            from ._kernels import window_and_foreground
+
+            rgb, table, tau_cd, lo_alpha, dark = color._kernel_args(frame)
+            if rgb.shape[:2] == img.shape:
+                out = np.empty(img.shape, dtype=bool)
+                box = np.empty(4, dtype=np.int64)
+                lo, hi = self.window
+                if window_and_foreground(self.background_, img, *args, lo, hi, rgb, table, tau_cd, lo_alpha, dark,
+                                         out, box) > 0:
+                    return out, box
+        mask = self.segment(img)
+        mask &= color.segment(frame, where=mask)
+        return mask, _box_of(mask)
+
+
+def _box_of(mask: np.ndarray) -> np.ndarray:
+    """(4,) int64: first and one past the last row, first and one past the last column of ``mask``'s pixels."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return np.array([mask.shape[0], 0, mask.shape[1], 0], dtype=np.int64)
+    cols = np.flatnonzero(mask.any(axis=0))
+    return np.array([rows[0], rows[-1] + 1, cols[0], cols[-1] + 1], dtype=np.int64)
 
 
 # ---------------------------------------------------------------------- FLIR radiometric JPEGs
