@@ -112,7 +112,7 @@ def largest_component_of(flat: np.ndarray, shape: np.ndarray) -> np.ndarray:  # 
 
 
 @njit(cache=True, nogil=True)
-def carve_all(inside, offsets, tables, rows, shape, largest, origin, voxel_size):  # pragma: no cover - compiled
+def carve_all(inside, offsets, tables, voxels, rows, shape, largest, origin, voxel_size):  # pragma: no cover
     """The voxels inside every camera's silhouette, in ascending grid order, optionally only their largest
     26-connected component: :meth:`estimation.carving.VoxelCarver.carve` for ``rule="all"`` in one pass.
 
@@ -120,9 +120,11 @@ def carve_all(inside, offsets, tables, rows, shape, largest, origin, voxel_size)
     ----------
     inside : (P,) uint8, every camera's silhouette, flat, one after the other (non-zero: inside)
     offsets : (C + 1,) int64, where each camera's pixels start in ``inside`` (the last: P)
-    tables : tuple of (M, C) int32, per camera c its candidate voxels in the order of its pixels: each voxel's
-        flat grid index, then its pixel in every other camera in rig order, as an index into ``inside`` (-1: the
-        camera does not see it, which passes the rule)
+    tables : tuple of (M, C - 1) int32, per camera c its candidate voxels in the order of its pixels: each
+        voxel's pixel in every other camera in rig order, as an index into ``inside`` (-1: the camera does not
+        see it, which passes the rule)
+    voxels : tuple of (M,) int64, per camera its candidates in the same order: their grid indices ``(i, j, k)``
+        packed as ``i << 42 | j << 21 | k``
     rows : tuple of (H_c W_c + 2,) int64, per camera where each pixel's voxels start in its table (the last
         row: those it does not see)
     shape : (3,) int64, the grid
@@ -146,41 +148,43 @@ def carve_all(inside, offsets, tables, rows, shape, largest, origin, voxel_size)
     for c in range(n_cam):
         count = 0
         for p in range(offsets[c], offsets[c + 1]):
-            if inside[p] != 0:
-                count += 1
+            count += inside[p] != 0
         if least < 0 or count < least:
             least, first = count, c
     start = offsets[first]
     hw0 = offsets[first + 1] - start
     rows0 = rows[first]
     table = tables[first]
+    packed = voxels[first]
     total = rows0[hw0 + 1] - rows0[hw0]
     for p in range(hw0):
         if inside[start + p] != 0:
             total += rows0[p + 1] - rows0[p]
     kept = np.empty(total, np.int64)
     k = 0
+    n_other = n_cam - 1
     for p in range(hw0 + 1):
         if p < hw0 and inside[start + p] == 0:
             continue
         for r in range(rows0[p], rows0[p + 1]):
             ok = True
-            for col in range(1, n_cam):
+            for col in range(n_other):
                 pix = table[r, col]
                 if pix >= 0 and inside[pix] == 0:
                     ok = False
                     break
             if ok:
-                kept[k] = table[r, 0]
+                kept[k] = packed[r]
                 k += 1
     if k == 0:
         return np.empty(0, np.int64), np.empty((0, 3), np.float64)
+    bits = (1 << 21) - 1
     ny, nz = shape[1], shape[2]
     lo0, lo1, lo2 = shape[0], ny, nz
     hi0, hi1, hi2 = -1, -1, -1
     for q in range(k):
-        f = kept[q]
-        i, j, kk = f // (ny * nz), (f // nz) % ny, f % nz
+        v = kept[q]
+        i, j, kk = v >> 42, (v >> 21) & bits, v & bits
         lo0, hi0 = min(lo0, i), max(hi0, i)
         lo1, hi1 = min(lo1, j), max(hi1, j)
         lo2, hi2 = min(lo2, kk), max(hi2, kk)
@@ -188,8 +192,8 @@ def carve_all(inside, offsets, tables, rows, shape, largest, origin, voxel_size)
     bx, by, bz = hi0 - lo0 + 3, hi1 - lo1 + 3, hi2 - lo2 + 3
     labels = np.zeros(bx * by * bz, np.int32)  # 0 empty, -1 kept and unlabelled, >0 component
     for q in range(k):
-        f = kept[q]
-        labels[((f // (ny * nz) - lo0 + 1) * by + ((f // nz) % ny - lo1 + 1)) * bz + (f % nz - lo2 + 1)] = -1
+        v = kept[q]
+        labels[(((v >> 42) - lo0 + 1) * by + (((v >> 21) & bits) - lo1 + 1)) * bz + ((v & bits) - lo2 + 1)] = -1
     best = 0
     size_best = k
     if largest:

@@ -8,8 +8,9 @@ of the smallest silhouette are read from its rows (or, when that is a large part
 is read at every voxel) and each further camera is read only at the voxels still standing; for
 ``rule="k-of-n"`` every camera is read everywhere and the votes are counted. No Python loop over voxels.
 :meth:`VoxelCarver.carve` does the ``"all"`` rule in one compiled pass (:func:`._carving_kernels.carve_all`) over
-per-camera tables of the voxels in pixel order, each with its pixels in the other cameras: ``4 n`` bytes per
-candidate voxel and camera more (about 88 MB for four cameras at 2.5 mm over a 30 cm workspace).
+per-camera tables of the voxels in pixel order, each with its pixels in the other cameras and its packed grid
+index: ``4 n + 4`` bytes per candidate voxel and camera more (about 110 MB for four cameras at 2.5 mm over a 30
+cm workspace).
 
 The lattice: voxel ``(i, j, k)`` has its centre at ``origin + voxel_size * (i, j, k)``; the grid holds
 ``ceil(extent / voxel_size)`` voxels per axis and is centred on the workspace box, so it covers the box.
@@ -220,24 +221,26 @@ class VoxelCarver:
             counts = np.bincount(self._lut[c], minlength=cam.width * cam.height + 1)
             rows.append(np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
         self._by_pixel, self._row = tuple(by_pixel), tuple(rows)
-        # the compiled carve's tables: per camera its candidates in the order of its pixels, each with its flat grid
-        # index and its pixel in the other cameras (as indices into all the cameras' pixels one after the other;
-        # -1 where a camera does not see it), so that the voxels behind a run of pixels are one run of memory
+        # the compiled carve's tables: per camera its candidates in the order of its pixels, each with its pixel in
+        # the other cameras (as indices into all the cameras' pixels one after the other; -1 where a camera does
+        # not see it), so that the voxels behind a run of pixels are one run of memory, and their packed grid
+        # indices (i, j, k), which give the voxels' box and centres without a division
         sizes = [cam.width * cam.height for cam in self.rig]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         pixels = np.empty_like(self._lut)
         for c in range(n):
             seen = self._lut[c] < sizes[c]
             pixels[c] = np.where(seen, self._lut[c] + self._offsets[c], -1)
-        tables = []
-        for c in range(n):
-            order = self._by_pixel[c]
-            table = np.empty((order.size, n), dtype=np.int32)
-            table[:, 0] = candidates[order]
-            if n > 1:
-                table[:, 1:] = pixels[[d for d in range(n) if d != c]][:, order].T
-            tables.append(table)
-        self._tables = tuple(tables)
+        self._compiled = max(self.shape) < 1 << 21  # the packing's 21 bits an index
+        if self._compiled:
+            i, j, k = np.unravel_index(candidates, self.shape)
+            packed = (i.astype(np.int64) << 42) | (j.astype(np.int64) << 21) | k.astype(np.int64)
+            tables, voxels = [], []
+            for c in range(n):
+                order = self._by_pixel[c]
+                tables.append(np.ascontiguousarray(pixels[[d for d in range(n) if d != c]][:, order].T))
+                voxels.append(packed[order])
+            self._tables, self._voxels = tuple(tables), tuple(voxels)
         logger.debug(
             "carver %s voxels of %.4g m, %d of %d seen by >= %d cameras",
             self.shape,
@@ -371,10 +374,10 @@ class VoxelCarver:
         EmptyHullError
             When no voxel survives (a voxel image cannot be empty); see :meth:`carve_grid`.
         """
-        if self.rule == "all" and self.opening == 0:
+        if self.rule == "all" and self.opening == 0 and self._compiled:
             # one compiled pass that releases the interpreter lock: the rule, the cleanup and the centres
-            flat, points = carve_all(self._inside(masks), self._offsets, self._tables, self._row, self._shape_array,
-                                     self.cleanup == "largest", self.origin, self.voxel_size)
+            flat, points = carve_all(self._inside(masks), self._offsets, self._tables, self._voxels, self._row,
+                                     self._shape_array, self.cleanup == "largest", self.origin, self.voxel_size)
             grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
             grid[flat] = True
             grid = grid.reshape(self.shape)
