@@ -180,6 +180,21 @@ def test_clean_mask_drops_the_blobs_labelling_with_statistics_drops():
         np.testing.assert_array_equal(got, _clean_mask_reference(m, 3, area, 5))
 
 
+def test_window_bounds_decide_as_the_division_does():
+    """The compiled window compares t with two bounds instead of dividing it by the gain: the same decision as
+    ``lo <= t / m <= hi`` at every float64 within 60 ulps of either edge, for random gains and windows."""
+    from estimation.silhouettes._kernels import _window_bounds
+
+    rng = np.random.default_rng(12)
+    bounds = _window_bounds.py_func
+    for m in rng.uniform(0.3, 3.0, 100):
+        for lo, hi in ((26.0, 28.0), (2200.0, 2300.0), (0.1, 0.3)):
+            a, b = bounds(m, lo, hi)
+            edges = np.array([lo * m, hi * m])
+            t = (edges[:, None] + np.arange(-60, 61)[None, :] * np.spacing(edges)[:, None]).ravel()
+            np.testing.assert_array_equal((a <= t) & (t <= b), (lo <= t / m) & (t / m <= hi))
+
+
 # ---------------------------------------------------------------------- thermal
 def _thermal_scene(rng, shape=(120, 160)):
     h, w = shape

@@ -105,6 +105,32 @@ def _border_gain(background, image, border, sat_b, sat_i):  # pragma: no cover -
     return ab / aa
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _window_bounds(m, lo, hi):  # pragma: no cover - compiled
+    """The least ``a`` and the greatest ``b`` with ``lo <= a / m`` and ``b / m <= hi`` in float64, so that
+    ``a <= t <= b`` holds exactly where ``lo <= t / m <= hi`` does (division rounds monotonically) without a
+    division per pixel."""
+    a = lo * m
+    for _ in range(64):  # a step or two from the product
+        if not a / m >= lo:
+            break
+        a = np.nextafter(a, -np.inf)
+    for _ in range(64):
+        if a / m >= lo:
+            break
+        a = np.nextafter(a, np.inf)
+    b = hi * m
+    for _ in range(64):
+        if not b / m <= hi:
+            break
+        b = np.nextafter(b, np.inf)
+    for _ in range(64):
+        if b / m <= hi:
+            break
+        b = np.nextafter(b, -np.inf)
+    return a, b
+
+
 @numba.njit(cache=True, nogil=True)
 def gain_window(background, image, border, sat_b, sat_i, lo, hi, out):  # pragma: no cover - compiled
     """The gain ``m`` of ``image = m background`` over the border, and the window ``lo <= image / m <= hi``.
@@ -125,10 +151,11 @@ def gain_window(background, image, border, sat_b, sat_i, lo, hi, out):  # pragma
     m = _border_gain(background, image, border, sat_b, sat_i)
     if not m > 0.0:
         return m
+    a, b = _window_bounds(m, lo, hi)
     for y in range(h):
         for x in range(w):
-            t = float(image[y, x]) / m
-            out[y, x] = lo <= t <= hi
+            t = float(image[y, x])
+            out[y, x] = a <= t <= b
     return m
 
 
@@ -155,12 +182,13 @@ def window_and_foreground(background, image, border, sat_b, sat_i, lo, hi, frame
     if not m > 0.0:
         return m
     tau_cd32 = np.float32(tau_cd)
+    a, b = _window_bounds(m, lo, hi)
     r0, r1, c0, c1 = h, 0, w, 0
     for y in range(h):
         row = False
         for x in range(w):
-            t = float(image[y, x]) / m
-            inside = lo <= t <= hi and _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness)
+            t = float(image[y, x])
+            inside = a <= t <= b and _foreground(frame, table, y, x, tau_cd32, tau_lo, min_brightness)
             out[y, x] = inside
             if inside:
                 row = True
