@@ -12,7 +12,10 @@ per color frame against OpenCV's ``BackgroundSubtractorMOG2.apply`` (shadows on,
 frames), and the accuracy of the threaded run against the rendered truth.
 
 Run: ``.venv/bin/python bench/bench_pipeline.py [--frames 120] [--settle 20] [--voxel-sizes 0.0025 0.006]
-[--sequences ...]``.
+[--sequences ...] [--repeat 1]``. With ``--repeat N`` each row runs the serial and the threaded pipeline N
+times, one after the other, and gives the median rate with the lowest and highest beside it (the machine's own
+speed varies run to run by more than most changes measured here); the stage times are the medians of the serial
+runs.
 Prints figures; asserts nothing. The machine's load matters: note ``uptime`` beside the figures.
 """
 
@@ -59,6 +62,7 @@ def main() -> None:
     parser.add_argument("--voxel-sizes", type=float, nargs="+", default=[0.0025, 0.006])
     parser.add_argument("--sequences", nargs="+", default=list(SEQUENCES), choices=SEQUENCES,
                         help="the demo's wave, and the harder fist and pinch with the palm rolling")
+    parser.add_argument("--repeat", type=int, default=1, help="serial and threaded runs of each row, interleaved")
     args = parser.parse_args()
 
     hand = HandModel()
@@ -104,23 +108,46 @@ def main() -> None:
     print(f"{'sequence':>16} {'voxel':>6} {'silh ms':>8} {'carve ms':>9} {'view ms':>8} {'track ms':>9} "
           f"{'serial f/s (sust.)':>19} {'threaded f/s (sust.)':>21} {'target':>7} {'voxels':>7} {'geo deg':>8} "
           f"{'mm':>6} {'lost':>5}")
+    spreads = []
     for (name, (qs, frames, truth)), vs in ((item, vs) for item in rendered.items() for vs in args.voxel_sizes):
         pipe = RigPipeline(rig.rig, silhouettes, rig.bounds, voxel_size=vs)
         list(pipe.stream(frames[:2], qs[0], hand=hand, threads=False))  # warm up: compilation, caches
         n = len(frames)
-        serial_fps, serial_sus, serial = _rates(pipe.stream(frames, qs[0], hand=hand, threads=False), n, args.settle)
-        kept: list = []
-        tracker = pipe.tracker(hand)
-        threaded_fps, threaded_sus, threaded = _rates(pipe.stream(frames, qs[0], tracker=tracker, keep=kept), n,
-                                                      args.settle)
+        runs = {"serial": [], "threaded": []}
+        stage_ms = []
+        for _ in range(max(args.repeat, 1)):
+            serial_fps, serial_sus, serial = _rates(pipe.stream(frames, qs[0], hand=hand, threads=False), n,
+                                                    args.settle)
+            kept: list = []
+            tracker = pipe.tracker(hand)
+            threaded_fps, threaded_sus, threaded = _rates(pipe.stream(frames, qs[0], tracker=tracker, keep=kept), n,
+                                                          args.settle)
+            runs["serial"].append((serial_fps, serial_sus))
+            runs["threaded"].append((threaded_fps, threaded_sus))
+            stage_ms.append([1000 * _per_frame(serial, k) for k in ("silhouettes", "carving", "view")]
+                            + [1000 * float(np.mean([f.seconds for f in serial]))])
         acc = evaluate_tracks(tracker.pose_track(threaded), truth)
-        stages = [1000 * _per_frame(serial, k) for k in ("silhouettes", "carving", "view")]
-        track_ms = 1000 * float(np.mean([f.seconds for f in serial]))
+        stages = np.median(np.array(stage_ms), axis=0)
         voxels = np.mean([o.data.hull.n_points for o in kept])
-        print(f"{name:>16} {vs * 1000:>4.1f}mm {stages[0]:>8.1f} {stages[1]:>9.1f} {stages[2]:>8.1f} {track_ms:>9.1f} "
+        serial_fps, serial_sus = np.median(np.array(runs["serial"]), axis=0)
+        threaded_fps, threaded_sus = np.median(np.array(runs["threaded"]), axis=0)
+        print(f"{name:>16} {vs * 1000:>4.1f}mm {stages[0]:>8.1f} {stages[1]:>9.1f} {stages[2]:>8.1f} {stages[3]:>9.1f} "
               f"{serial_fps:>12.1f} ({serial_sus:4.1f}) {threaded_fps:>14.1f} ({threaded_sus:4.1f}) {TARGET_FPS:>7.0f} "
               f"{voxels:>7.0f} "
               f"{acc.rms_geodesic_deg:>8.2f} {acc.rms_distance_mm:>6.2f} {acc.lost_frames:>5d}")
+        if args.repeat > 1:
+            spreads.append((name, vs, runs))
+    if spreads:
+        print()
+        print(f"sustained f/s over {args.repeat} runs each (median, lowest-highest), the target {TARGET_FPS:.0f}:")
+        for name, vs, runs in spreads:
+            cells = []
+            for kind in ("serial", "threaded"):
+                sus = np.array([r[1] for r in runs[kind]])
+                cells.append(f"{kind} {np.median(sus):5.1f} ({sus.min():4.1f}-{sus.max():4.1f}, "
+                             f"{np.count_nonzero(sus >= TARGET_FPS)} of {sus.size} at {TARGET_FPS:.0f} or more)")
+            print(f"{name:>16} {vs * 1000:>4.1f}mm  " + "   ".join(cells))
+            print(f"{'':>24}threaded runs: " + " ".join(f"{r[1]:.1f}" for r in runs["threaded"]))
 
 
 if __name__ == "__main__":

@@ -227,10 +227,9 @@ class VoxelCarver:
         # indices (i, j, k), which give the voxels' box and centres without a division
         sizes = [cam.width * cam.height for cam in self.rig]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        pixels = np.empty_like(self._lut)
+        pixels = np.empty(self._lut.shape[::-1], dtype=np.int32)  # (M, n): a voxel's pixels side by side
         for c in range(n):
-            seen = self._lut[c] < sizes[c]
-            pixels[c] = np.where(seen, self._lut[c] + self._offsets[c], -1)
+            pixels[:, c] = np.where(self._lut[c] < sizes[c], self._lut[c] + self._offsets[c], -1)
         self._compiled = max(self.shape) < 1 << 21  # the packing's 21 bits an index
         if self._compiled:
             i, j, k = np.unravel_index(candidates, self.shape)
@@ -238,7 +237,7 @@ class VoxelCarver:
             tables, voxels = [], []
             for c in range(n):
                 order = self._by_pixel[c]
-                tables.append(np.ascontiguousarray(pixels[[d for d in range(n) if d != c]][:, order].T))
+                tables.append(np.take(pixels, order, axis=0)[:, [d for d in range(n) if d != c]])
                 voxels.append(packed[order])
             self._tables, self._voxels = tuple(tables), tuple(voxels)
         logger.debug(
