@@ -616,7 +616,12 @@ class SilhouettePipeline:
 
     def masks(self, color: Sequence, thermal: Sequence, *, details: bool = False):
         """One combined, cleaned (H, W) bool mask per camera (None for a camera with neither frame); with
-        ``details`` also the raw color and thermal masks, as ``(masks, color_masks, thermal_masks)``."""
+        ``details`` also the raw color and thermal masks, as ``(masks, color_masks, thermal_masks)``.
+
+        Without ``details``, when the cameras' images are all alike, the masks are the planes of one (n, H, W)
+        array, in order (what :meth:`estimation.carving.VoxelCarver.carve` reads without a copy), and each
+        camera's color and thermal silhouettes are made together in one compiled pass
+        (:meth:`~estimation.silhouettes.ThermalSilhouette.segment_with`, which also gives the cleanup its box)."""
         n = self.n_cameras
         if len(color) != n or len(thermal) != n:
             raise ValueError(f"need {n} color and thermal frames (None for one a camera lacks), got {len(color)} and "
