@@ -14,6 +14,7 @@ from estimation.calibration import (
     Parameters,
     calibrate_voxels,
     calibration_poses,
+    depth_frames,
     fit_calibration,
     parameter_vector,
     random_hand,
@@ -81,6 +82,57 @@ def test_distance_gradients_against_finite_differences():
             assert abs((dp - dm) / (2 * h) - grad[i, j]) < 1e-4, (kk, j)
 
 
+def test_capsule_ends_jacobian_against_finite_differences():
+    """The points fit_calibration(silhouettes=...) holds inside the silhouettes, each capsule's far ends and axis
+    middle: their Jacobian in the pose and the proportions (the capsules' through CasADi, the ends' chain rule
+    here) against central differences."""
+    from estimation.calibration.fit import capsule_ends
+
+    model = HandSurfaceModel("right")
+    hand = HandModel.adult()
+    theta = parameter_vector(random_hand(2))
+    q = hand.configuration(joints={"index_pip_flexion": 0.6, "thumb_mcp_flexion": 0.4})
+    x, R0 = model.pose_of(hand, q)
+    v, dv_dx, dv_dt = (np.asarray(a) for a in model.jacobian_function(theta, x, R0))
+    ends, d_ends = capsule_ends(Primitives.from_vector(v), np.hstack([dv_dx, dv_dt]))
+    assert ends.shape == (45, 3) and d_ends.shape == (45, 3, 27 + len(theta))
+    h = 1e-6
+    for k in (0, 7, 20, 27 + 3, 27 + 10, 27 + 30):
+        xp, xm, tp, tm = x.copy(), x.copy(), theta.copy(), theta.copy()
+        if k < 27:
+            xp[k] += h
+            xm[k] -= h
+        else:
+            tp[k - 27] += h
+            tm[k - 27] -= h
+        numeric = (capsule_ends(model.primitives(tp, xp, R0)) - capsule_ends(model.primitives(tm, xm, R0))) / (2 * h)
+        np.testing.assert_allclose(d_ends[:, :, k], numeric, atol=1e-6)
+
+
+def test_silhouette_rows_cost_only_what_lies_beyond_the_mask():
+    """A depth frame's hand mask in the fit, the hand's every length 12 % longer than the rendered one's: one row
+    per capsule end and middle, never negative, positive for the ends that reach beyond the mask, and those inside
+    it neither cost nor pull (zero Jacobian rows). The SR305 command test below shows what it does to a fit."""
+    from estimation.calibration.fit import _problem, _surface_model, _views
+    from estimation.calibration.sequence import _depth_camera
+    from estimation.depth import SR305_INTRINSICS, depth_observation, visible_points
+
+    dims = random_hand(2)
+    hand = HandModel.from_dimensions(dims)
+    images, placed = depth_frames(hand, calibration_poses(hand, frames=8)[4:5], SR305_INTRINSICS)
+    obs = depth_observation(images[0], SR305_INTRINSICS)
+    points = [visible_points(obs.data, SR305_INTRINSICS, 300)]
+    params = Parameters.about(dims)
+    theta = params.prior * np.where([n.startswith("radius:") for n in params.names], 1.0, 1.12)
+    views = _views([([_depth_camera(SR305_INTRINSICS)], [obs.data.mask])], np.array([0.0015]), 1)
+    problem, X, R0s, _, _ = _problem(_surface_model("right"), HandModel.from_dimensions(params.dimensions(theta)),
+                                     placed, points, np.array([0.0015]), [np.zeros(len(points[0]))], params, views)
+    r, J = problem._residuals(theta, X, R0s, 0, True)
+    beyond = r[len(points[0]):]
+    assert beyond.shape == (45,) and np.all(beyond >= 0) and np.sum(beyond > 0.5) >= 3
+    assert np.all(J[len(points[0]):][beyond == 0] == 0)
+
+
 def test_surface_points_straddle_the_surface():
     """The two layers' centres, moved by their offsets, lie on the rendered surface on average (6 mm voxels)."""
     hand = HandModel.from_dimensions(random_hand(2))
@@ -143,8 +195,9 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
     """handpose calibrate on the real open palm writes a URDF whose tracks cover the hand's pixels better (median
     IoU) than the adult hand's and than the hand ``--fit-fingers`` picks (``fit_finger_lengths``: the best of the
     adult's track and those with the four fingers 0.8 and 0.9 times as long, a 0.1 grid), and whose four fingertips
-    reach less far past the hand's pixels than the adult's (the mean distance, pixels, from each fingertip's image
-    to the nearest hand pixel). Every other frame of the folder on all sides; ``--fit-fingers``'s default 0.05 grid
+    reach past the hand's pixels less than a third as far as the adult's (the mean distance, pixels, from each
+    fingertip's image to the nearest hand pixel: about 2 against 11 here; the hand's mask holds the fit's capsule
+    ends, ``calibrate_depth(silhouette=True)``). Every other frame of the folder on all sides; ``--fit-fingers``'s default 0.05 grid
     over 0.75-1.15 takes about 100 s on these 4 frames and picks 0.85, below the calibrated hand too
     (docs/benchmarks.md, "The thumb")."""
     import shutil
@@ -189,7 +242,7 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
         scores[name] = (float(np.median(ious)), float(np.mean(past)))
     fit_fingers = max(scores["adult"][0], *longer.values())  # fit_finger_lengths' score of factor 1.0 is the adult's
     assert scores["own"][0] > fit_fingers, (scores, longer)
-    assert scores["own"][1] < scores["adult"][1], scores
+    assert scores["own"][1] < 0.3 * scores["adult"][1], scores
 
 
 def test_calibrate_command_on_a_voxel_sequence(tmp_path, capsys):

@@ -39,6 +39,7 @@ __all__ = [
     "UNCONSTRAINED_RATIO",
     "CalibrationResult",
     "ParameterEstimate",
+    "capsule_ends",
     "fit_calibration",
     "fit_size",
     "surface_distances",
@@ -263,9 +264,10 @@ class _Problem:
     """The frames' points and the cost's pieces; evaluates residuals and the reduced normal equations."""
 
     def __init__(self, surface: HandSurfaceModel, points: list[np.ndarray], noise: list[float],
-                 offsets: list[float], params: Parameters, q_start: np.ndarray):
+                 offsets: list[float], params: Parameters, q_start: np.ndarray, views=None):
         self.surface = surface
         self.points = points
+        self.views = list(views) if views is not None else [None] * len(points)
         self.noise = np.asarray(noise, float)
         self.offsets = offsets
         self.params = params
@@ -290,6 +292,10 @@ class _Problem:
         prims = Primitives.from_vector(np.asarray(v[0]))
         out = surface_distances(prims, self.points[frame], gradient)
         r = (out[0] + self.offsets[frame]) / self.noise[frame]
+        view = self.views[frame]
+        if view is not None:  # the capsules' ends and middles inside every silhouette, in noise units
+            r_view, G_view = view.residuals(capsule_ends(prims), np.zeros(3 * N_CAPSULES))
+            r = np.concatenate([r, r_view.ravel()])
         if not gradient:
             return r, None
         k, grad = out[1], out[2]
@@ -300,6 +306,9 @@ class _Problem:
         width = np.where(k < N_CAPSULES, 7, 15)
         g = np.where(np.arange(15)[None, :] < width[:, None], grad, 0.0)
         J = np.einsum("nk,nkp->np", g, dv[rows]) / self.noise[frame]
+        if view is not None:
+            d_ends = capsule_ends(prims, dv)[1]
+            J = np.vstack([J, np.einsum("ncj,njp->ncp", G_view, d_ends).reshape(-1, dv.shape[1])])
         return r, J
 
     def cost(self, theta, X, R0s) -> tuple[float, float]:
@@ -308,8 +317,9 @@ class _Problem:
         for f in range(len(self.points)):
             r, _ = self._residuals(theta, X, R0s, f, False)
             total += _huber(r).sum()
-            sq += float(np.sum((r * self.noise[f]) ** 2))
-            n += len(r)
+            surface = r[: len(self.points[f])]  # the silhouettes' rows aside
+            sq += float(np.sum((surface * self.noise[f]) ** 2))
+            n += len(surface)
         total += self._prior_cost(theta, X)
         return total, float(np.sqrt(sq / max(n, 1)))
 
@@ -342,6 +352,23 @@ class _Problem:
         return blocks, C, C_prior, g_t
 
 
+def capsule_ends(prims: Primitives, dv: np.ndarray | None = None):
+    """Each digit capsule's far ends (its axis' ends moved a radius outward along it) and its axis' middle: (45,
+    3), the 15 first ends, the 15 second ends, the 15 middles. With ``dv`` (N_PRIMITIVE_VALUES, K), the primitives'
+    Jacobian in K variables, also theirs, (45, 3, K)."""
+    axis = prims.b - prims.a
+    length = np.maximum(np.linalg.norm(axis, axis=1), 1e-9)
+    u = axis / length[:, None]
+    ends = np.concatenate([prims.a - prims.r[:, None] * u, prims.b + prims.r[:, None] * u, 0.5 * (prims.a + prims.b)])
+    if dv is None:
+        return ends
+    caps = dv[: 7 * N_CAPSULES].reshape(N_CAPSULES, 7, -1)
+    da, db, dr = caps[:, 0:3], caps[:, 3:6], caps[:, 6]
+    du = np.einsum("cij,cjp->cip", np.eye(3) - u[:, :, None] * u[:, None, :], db - da) / length[:, None, None]
+    lean = u[:, :, None] * dr[:, None, :] + prims.r[:, None, None] * du  # d (r u)
+    return ends, np.concatenate([da - lean, db + lean, 0.5 * (da + db)])
+
+
 def _huber(r: np.ndarray) -> np.ndarray:
     a = np.abs(r)
     return np.where(a <= HUBER, r * r, 2 * HUBER * a - HUBER**2)
@@ -366,7 +393,8 @@ def _schur(blocks, C, damping: float):
 
 def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters, *, noise, offsets=None,
                     max_iter: int = 30, tol: float = 1e-6, theta0=None,
-                    unconstrained_ratio: float = UNCONSTRAINED_RATIO, hold=()) -> CalibrationResult:
+                    unconstrained_ratio: float = UNCONSTRAINED_RATIO, hold=(), silhouettes=None
+                    ) -> CalibrationResult:
     """Fit the parameters and the frames' poses jointly (module docstring).
 
     Parameters
@@ -392,6 +420,12 @@ def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters
         See :data:`UNCONSTRAINED_RATIO`.
     hold : iterable of str
         Parameters held at their prior values (reported unconstrained).
+    silhouettes : sequence of (sequence of Camera, sequence of (H, W) bool or None), optional
+        Per frame (None for none) its cameras and their silhouettes of the hand: each capsule's two far ends (its
+        axis' ends moved a radius outward along it) and its axis' middle must project inside each of them, a
+        squared penalty on the metric distance beyond the outline in ``noise`` units (the model-to-data term of
+        :class:`estimation.multiview.SilhouetteView`). It tells what surface points cannot: where a digit ends
+        when its last segment shows few points.
 
     Returns
     -------
@@ -405,10 +439,31 @@ def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters
     from ..ecm import single_thread_blas
 
     with single_thread_blas():
-        return _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio, hold)
+        return _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio, hold,
+                    silhouettes)
 
 
-def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio, hold) -> CalibrationResult:
+def _views(silhouettes, noise: np.ndarray, F: int) -> list | None:
+    """Per frame the :class:`~estimation.multiview.SilhouetteView` of its silhouettes (model-to-data term only, at
+    the frame's noise, quadratic: the fit's own Huber loss applies), or None."""
+    if silhouettes is None:
+        return None
+    from ..multiview import SilhouetteView
+
+    if len(silhouettes) != F:
+        raise ValueError(f"need one entry of silhouettes (or None) per frame: {F} frames, {len(silhouettes)}")
+    views = []
+    for f, entry in enumerate(silhouettes):
+        view = None
+        if entry is not None:
+            cameras, masks = entry
+            view = SilhouetteView(cameras, masks, sigma=float(noise[f]), inset=0.0, robust=1e6, ray_weight=0.0)
+        views.append(view if view is not None and view.cameras else None)
+    return views
+
+
+def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstrained_ratio, hold,
+         silhouettes=None) -> CalibrationResult:
     t_start = time.perf_counter()
     q0 = np.atleast_2d(np.asarray(q0, dtype=float))
     F = len(points)
@@ -428,7 +483,7 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     surface = _surface_model(params.base.side)
     theta = np.array(params.prior if theta0 is None else theta0, dtype=float)
     problem, X, R0s, lo, hi = _problem(surface, HandModel.from_dimensions(params.dimensions(theta)), q0, points,
-                                       noise, offsets, params)
+                                       noise, offsets, params, _views(silhouettes, noise, F))
 
     free = np.ones(len(params), dtype=bool)
     for name in hold:
@@ -469,7 +524,7 @@ def _fit(points, q0, params, noise, offsets, max_iter, tol, theta0, unconstraine
     return CalibrationResult(dims, estimates, q, rms, iterations, seconds, start_rms)
 
 
-def _problem(surface, hand: HandModel, q0, points, noise, offsets, params: Parameters):
+def _problem(surface, hand: HandModel, q0, points, noise, offsets, params: Parameters, views=None):
     """The least-squares problem of the frames' points about ``hand`` posed at ``q0`` (F, nq): the problem, each
     frame's surface pose X (F, 27) and palm rotation (F, 3, 3), and the joints' lower and upper limits in the
     surface model's joint order."""
@@ -478,7 +533,7 @@ def _problem(surface, hand: HandModel, q0, points, noise, offsets, params: Param
     R0s = np.empty((F, 3, 3))
     for f in range(F):
         X[f], R0s[f] = surface.pose_of(hand, q0[f])
-    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy())
+    problem = _Problem(surface, points, noise, offsets, params, X[:, 6:].copy(), views)
     lo = np.array([hand.joint_lower[hand.joint_names.index(n)] for n in surface.joint_names])
     hi = np.array([hand.joint_upper[hand.joint_names.index(n)] for n in surface.joint_names])
     return problem, X, R0s, lo, hi

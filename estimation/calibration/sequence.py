@@ -102,8 +102,8 @@ def calibrate_voxels(images: Sequence[VoxelImage], *, side: str = "right", q0="a
 
 def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None, max_points: int = MAX_POINTS,
                     noise: float = DEPTH_NOISE, length_prior: float = LENGTH_PRIOR,
-                    radius_prior: float = RADIUS_PRIOR, max_iter: int = 30, hold_radii: bool = True
-                    ) -> CalibrationResult:
+                    radius_prior: float = RADIUS_PRIOR, max_iter: int = 30, hold_radii: bool = True,
+                    silhouette: bool = True) -> CalibrationResult:
     """The proportions of the hand in a few depth frames.
 
     Parameters
@@ -125,6 +125,9 @@ def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None
         Keep the radii at the prior (the default): one view sees the front of each segment only, and a fit to
         its seen points alone thickens the segments behind them (on the SR305 open palm the radii grew by up to
         30 % and the model's image covered the hand's pixels worse).
+    silhouette : bool
+        Hold the model inside each frame's hand mask too (the default; ``fit_calibration(silhouettes=...)``): the
+        seen points tell where a finger's front is, not where it ends when its last segment shows few of them.
     Other parameters as :func:`calibrate_voxels`.
 
     Returns
@@ -156,5 +159,19 @@ def calibrate_depth(observations, intrinsics, *, side: str = "right", track=None
                               radius_prior=radius_prior)
     log.info("calibrating from %d depth frames, the tracked size %.3f times the adult's", len(keep), scale)
     hold = [n for n in params.names if n.startswith("radius:")] if hold_radii else []
-    result = fit_calibration(points, track.q[keep], params, noise=noise, max_iter=max_iter, hold=hold)
+    silhouettes = None
+    if silhouette:
+        camera = _depth_camera(intrinsics)
+        silhouettes = [([camera], [observations[k].data.mask]) for k in keep]
+    result = fit_calibration(points, track.q[keep], params, noise=noise, max_iter=max_iter, hold=hold,
+                             silhouettes=silhouettes)
     return _result(result, {"track": t1 - t0, "points": t2 - t1})
+
+
+def _depth_camera(intrinsics):
+    """The depth camera as an :class:`estimation.cameras.Camera` whose world frame is the camera's own."""
+    from ..cameras import Camera
+
+    dist = np.zeros(5) if intrinsics.distortion is None else np.asarray(intrinsics.distortion, dtype=float)
+    return Camera(K=intrinsics.camera_matrix, dist=dist, R=np.eye(3), t=np.zeros(3), width=intrinsics.width,
+                  height=intrinsics.height, name="depth")
