@@ -33,7 +33,7 @@ from handkin.dimensions import HandDimensions
 from handkin.model import HandModel
 
 from .parameters import Parameters, palm_length
-from .surface import N_CAPSULES, N_PRIMITIVE_VALUES, HandSurfaceModel, Primitives
+from .surface import N_CAPSULES, HandSurfaceModel, Primitives
 
 __all__ = [
     "UNCONSTRAINED_RATIO",
@@ -138,49 +138,18 @@ def surface_distances(prims: Primitives, points: np.ndarray, gradient: bool = Fa
         d(d)/d(the primitive's values): a capsule's (a, b, r) in its first 7 columns; the ellipsoid's (centre,
         axes column-major, semi) in all 15.
     """
-    p = np.asarray(points, dtype=float)
-    ba = prims.b - prims.a  # (C, 3)
-    pa = p[:, None, :] - prims.a[None]  # (N, C, 3)
-    t = np.clip(np.einsum("ncj,cj->nc", pa, ba) / np.einsum("cj,cj->c", ba, ba), 0.0, 1.0)
-    v = pa - t[..., None] * ba
-    dist = np.sqrt(np.einsum("ncj,ncj->nc", v, v))
-    d_caps = dist - prims.r
-    u = (p - prims.centre) @ prims.axes  # (N, 3) in the ellipsoid's frame
-    s = prims.semi
-    w = u / s**2
-    f = np.sqrt(np.maximum(np.einsum("nj,nj->n", u, w), 1e-30))
-    wn = np.sqrt(np.maximum(np.einsum("nj,nj->n", w, w), 1e-30))
-    d_ell = (f - 1.0) * f / wn  # first-order distance to the surface f = 1: exact on it, gradient of unit length
-    D = np.concatenate([d_caps, d_ell[:, None]], axis=1)
-    k = np.argmin(D, axis=1)
+    from ._kernels import primitive_distances  # one compiled pass over the points (its module says why)
+
+    p = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
     n = len(p)
-    d = D[np.arange(n), k]
+    d, k = np.empty(n), np.empty(n, dtype=np.int64)
+    grad = np.empty((n, 15) if gradient else (0, 15))
+    c = np.ascontiguousarray
+    primitive_distances(p, c(prims.a, dtype=float), c(prims.b, dtype=float), c(prims.r, dtype=float),
+                        c(prims.centre, dtype=float), c(prims.axes, dtype=float), c(prims.semi, dtype=float),
+                        bool(gradient), d, k, grad)
     if not gradient:
         return d, k
-    grad = np.zeros((n, 15))
-    cap = k < N_CAPSULES
-    i = np.flatnonzero(cap)
-    kc = k[i]
-    nv = v[i, kc] / np.maximum(dist[i, kc], 1e-12)[:, None]
-    tc = t[i, kc][:, None]
-    grad[i, 0:3] = -(1.0 - tc) * nv
-    grad[i, 3:6] = -tc * nv
-    grad[i, 6] = -1.0
-    e = np.flatnonzero(~cap)
-    if len(e):
-        ue, we, fe, wne = u[e], w[e], f[e][:, None], wn[e][:, None]
-        g = (fe - 1.0) * fe
-        df_du = we / fe
-        df_ds = -(ue**2) / (s**3 * fe)
-        dwn_du = (ue / s**4) / wne
-        dwn_ds = -2.0 * ue**2 / (s**5 * wne)
-        dd_du = (2 * fe - 1) * df_du / wne - g * dwn_du / wne**2
-        dd_ds = (2 * fe - 1) * df_ds / wne - g * dwn_ds / wne**2
-        rel = p[e] - prims.centre
-        grad[e, 0:3] = -dd_du @ prims.axes.T
-        # axes column j, entry i: u_j = sum_i axes[i, j] rel_i
-        grad[e, 3:12] = (rel[:, :, None] * dd_du[:, None, :]).transpose(0, 2, 1).reshape(-1, 9)
-        grad[e, 12:15] = dd_ds
     return d, k, grad
 
 
@@ -300,12 +269,15 @@ class _Problem:
             return r, None
         k, grad = out[1], out[2]
         dv = np.hstack([np.asarray(v[1]), np.asarray(v[2])])  # (N_PRIMITIVE_VALUES, 27 + P)
-        rows = np.where((k < N_CAPSULES)[:, None], 7 * np.minimum(k, N_CAPSULES - 1)[:, None] + np.arange(15),
-                        7 * N_CAPSULES + np.arange(15))
-        rows = np.minimum(rows, N_PRIMITIVE_VALUES - 1)
-        width = np.where(k < N_CAPSULES, 7, 15)
-        g = np.where(np.arange(15)[None, :] < width[:, None], grad, 0.0)
-        J = np.einsum("nk,nkp->np", g, dv[rows]) / self.noise[frame]
+        # each point's row: its distance's gradient in its nearest primitive's values, through their Jacobian
+        J = np.empty((len(k), dv.shape[1]))
+        for primitive in np.unique(k):
+            sel = k == primitive
+            if primitive < N_CAPSULES:
+                J[sel] = grad[sel, :7] @ dv[7 * primitive:7 * primitive + 7]
+            else:
+                J[sel] = grad[sel] @ dv[7 * N_CAPSULES:]
+        J /= self.noise[frame]
         if view is not None:
             d_ends = capsule_ends(prims, dv)[1]
             J = np.vstack([J, np.einsum("ncj,njp->ncp", G_view, d_ends).reshape(-1, dv.shape[1])])
