@@ -111,8 +111,8 @@ def test_capsule_ends_jacobian_against_finite_differences():
 
 def test_silhouette_rows_cost_only_what_lies_beyond_the_mask():
     """A depth frame's hand mask in the fit, the hand's every length 12 % longer than the rendered one's: one row
-    per capsule end and middle, never negative, positive for the ends that reach beyond the mask, and those inside
-    it neither cost nor pull (zero Jacobian rows). The SR305 command test below shows what it does to a fit."""
+    per digit tip, never negative, positive for the tips that reach beyond the mask, and those inside it neither
+    cost nor pull (zero Jacobian rows). The SR305 command test below shows what it does to a fit."""
     from estimation.calibration.fit import _problem, _surface_model, _views
     from estimation.calibration.sequence import _depth_camera
     from estimation.depth import SR305_INTRINSICS, depth_observation, visible_points
@@ -129,7 +129,8 @@ def test_silhouette_rows_cost_only_what_lies_beyond_the_mask():
                                      placed, points, np.array([0.0015]), [np.zeros(len(points[0]))], params, views)
     r, J = problem._residuals(theta, X, R0s, 0, True)
     beyond = r[len(points[0]):]
-    assert beyond.shape == (45,) and np.all(beyond >= 0) and np.sum(beyond > 0.5) >= 3
+    print(beyond)
+    assert beyond.shape == (5,) and np.all(beyond >= 0) and np.sum(beyond > 0.5) >= 2
     assert np.all(J[len(points[0]):][beyond == 0] == 0)
 
 

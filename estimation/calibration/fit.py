@@ -32,7 +32,7 @@ import numpy as np
 from handkin.dimensions import HandDimensions
 from handkin.model import HandModel
 
-from .parameters import Parameters, palm_length
+from .parameters import DIGIT_SEGMENTS, Parameters, palm_length
 from .surface import N_CAPSULES, HandSurfaceModel, Primitives
 
 __all__ = [
@@ -263,7 +263,7 @@ class _Problem:
         r = (out[0] + self.offsets[frame]) / self.noise[frame]
         view = self.views[frame]
         if view is not None:  # the capsules' ends and middles inside every silhouette, in noise units
-            r_view, G_view = view.residuals(capsule_ends(prims), np.zeros(3 * N_CAPSULES))
+            r_view, G_view = view.residuals(capsule_ends(prims)[_TIP_ENDS], np.zeros(len(_TIP_ENDS)))
             r = np.concatenate([r, r_view.ravel()])
         if not gradient:
             return r, None
@@ -279,7 +279,7 @@ class _Problem:
                 J[sel] = grad[sel] @ dv[7 * N_CAPSULES:]
         J /= self.noise[frame]
         if view is not None:
-            d_ends = capsule_ends(prims, dv)[1]
+            d_ends = capsule_ends(prims, dv)[1][_TIP_ENDS]
             J = np.vstack([J, np.einsum("ncj,njp->ncp", G_view, d_ends).reshape(-1, dv.shape[1])])
         return r, J
 
@@ -322,6 +322,13 @@ class _Problem:
         C_prior = basis.T @ (basis / p.sigma[:, None] ** 2)
         g_t = g_t - basis.T @ ((theta - p.prior) / p.sigma**2)
         return blocks, C, C_prior, g_t
+
+
+#: The rows of :func:`capsule_ends` that the silhouettes hold: each digit's tip (its distal capsule's far end).
+#: Holding every capsule's ends and middle inside the hand's mask too shortened the SR305 open palm's proximal
+#: phalanges to 0.6 of the prior's and grew its ring metacarpal to 1.3 (a real mask misses pixels along the
+#: fingers' sides), while the tips alone tell where each digit ends.
+_TIP_ENDS = np.array([N_CAPSULES + i for i, n in enumerate(DIGIT_SEGMENTS) if n.endswith("_distal")])
 
 
 def capsule_ends(prims: Primitives, dv: np.ndarray | None = None):
@@ -393,9 +400,9 @@ def fit_calibration(points: list[np.ndarray], q0: np.ndarray, params: Parameters
     hold : iterable of str
         Parameters held at their prior values (reported unconstrained).
     silhouettes : sequence of (sequence of Camera, sequence of (H, W) bool or None), optional
-        Per frame (None for none) its cameras and their silhouettes of the hand: each capsule's two far ends (its
-        axis' ends moved a radius outward along it) and its axis' middle must project inside each of them, a
-        squared penalty on the metric distance beyond the outline in ``noise`` units (the model-to-data term of
+        Per frame (None for none) its cameras and their silhouettes of the hand: each digit's tip (its distal
+        capsule's axis end moved a radius outward along it) must project inside each of them, a squared penalty
+        on the metric distance beyond the outline in ``noise`` units (the model-to-data term of
         :class:`estimation.multiview.SilhouetteView`). It tells what surface points cannot: where a digit ends
         when its last segment shows few points.
 
