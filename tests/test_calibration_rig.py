@@ -65,7 +65,8 @@ def test_calibrate_command_on_a_rig_folder(tmp_path, capsys):
     """handpose calibrate on a recorded rig folder of a hand of other proportions (seed 1, rendered through its
     calibration sequence by the 4-camera rig) writes a URDF whose joint centres and fingertips at the rest pose lie
     less than half as far from the truth's as the adult hand's, and prints the per-parameter table; --intrinsics
-    with --calibration is a usage error."""
+    with --calibration, one frame, or a calibration that is not there are one clear error each, with nothing
+    written."""
     from estimation.cli import main
     from estimation.rig import SyntheticRig
 
@@ -84,5 +85,10 @@ def test_calibrate_command_on_a_rig_folder(tmp_path, capsys):
     own = np.sqrt(np.mean(np.sum((_joints(HandModel(out)) - truth) ** 2, axis=1)))
     adult = np.sqrt(np.mean(np.sum((_joints(HandModel.adult()) - truth) ** 2, axis=1)))
     assert own < 0.5 * adult, (own, adult)
-    assert main(["calibrate", str(folder), "--calibration", str(folder / "calibration"), "--intrinsics",
-                 str(folder / "rig.json"), "--out", str(tmp_path / "x.urdf")]) == 2
+    for extra in (["--intrinsics", str(folder / "rig.json")], ["--frames", "1"]):
+        assert main(["calibrate", str(folder), "--calibration", str(folder / "calibration"), *extra,
+                     "--out", str(tmp_path / "x.urdf")]) == 2
+    assert main(["calibrate", str(folder), "--calibration", str(tmp_path / "missing"), "--out",
+                 str(tmp_path / "x.urdf")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert not (tmp_path / "x.urdf").exists()

@@ -112,7 +112,7 @@ def _start(args, truth, first: int):
 def _calibrate_rig(args, keep_of):
     """A recorded rig folder (:mod:`estimation.rigfolder`) calibrated from its silhouettes' outlines."""
     from ..calibration.rig import calibrate_rig
-    from ..cli import UsageError, _box, _check_outputs, _file_inputs
+    from ..cli import _box, _check_outputs, _file_inputs
     from ..rigfolder import open_rig_folder
 
     _box(args)  # --box is for depth images
@@ -121,9 +121,6 @@ def _calibrate_rig(args, keep_of):
     keep = keep_of(len(rig.frame_numbers), args.frames)
     numbers = {rig.frame_numbers[k] for k in keep}
     q0 = _start(args, rig.truth, keep[0])
-    try:
-        pipeline = rig.pipeline()
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
     frames = (f for f in rig.frames() if f.index in numbers)
-    return calibrate_rig(pipeline, frames, side=args.side, q0=q0), f"{len(keep)} frames of {len(rig.cameras)} cameras"
+    return (calibrate_rig(rig.pipeline(), frames, side=args.side, q0=q0),
+            f"{len(keep)} frames of {len(rig.cameras)} cameras")
