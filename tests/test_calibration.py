@@ -197,7 +197,7 @@ def test_calibrate_command_on_the_sr305_open_palm(tmp_path):
     than the adult hand's and than the hand ``--fit-fingers`` picks (``fit_finger_lengths``: the best of the adult's
     track and those with the four fingers 0.8 and 0.9 times as long, a 0.1 grid), and whose four fingertips reach
     past the hand's pixels less than a third as far as the adult's (the mean distance, pixels, from each fingertip's
-    image to the nearest hand pixel: about 2 against 11 here; the hand's mask holds the fit's capsule ends,
+    image to the nearest hand pixel: 2.2 against 10.8 here; the hand's mask holds the fit's capsule ends,
     ``calibrate_depth(silhouette=True)``). Every other frame of the folder on all sides; ``--fit-fingers``'s default
     0.05 grid over 0.75-1.15 takes about 100 s on these 4 frames and picks 0.85, below the calibrated hand too
     (docs/benchmarks.md, "The thumb")."""
