@@ -36,11 +36,34 @@ from handkin.model import HandModel
 __all__ = [
     "RAY_WEIGHT",
     "SilhouetteView",
+    "signed_distance",
 ]
 
 #: Weight of the data-to-model (ray) term against the model-to-data term at the same sigma.
 RAY_WEIGHT = 1.0
 _PAD = 24  # pixels of signed distance kept around each silhouette's bounding box
+
+
+def signed_distance(window: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A mask's signed distance transform and its gradient, by OpenCV.
+
+    Parameters
+    ----------
+    window : (h, w) uint8, non-zero inside the silhouette
+
+    Returns
+    -------
+    sdf : (h, w) float32, pixels: positive outside, negative inside, half a pixel either side of the outline (the
+        boundary between an inside and an outside pixel centre; -0.5 at an inside pixel with an outside one among
+        its four neighbours)
+    d_du, d_dv : (h, w) float32, its derivatives along the columns and the rows (Sobel), per pixel
+    """
+    outside = cv2.distanceTransform(1 - window, cv2.DIST_L2, 5)
+    inside = cv2.distanceTransform(window, cv2.DIST_L2, 5)
+    sdf = outside - np.float32(0.5)
+    np.subtract(np.float32(0.5), inside, out=sdf, where=window.view(bool))
+    return (sdf, cv2.Sobel(sdf, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
+            cv2.Sobel(sdf, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
 
 
 class _CameraSilhouette:
@@ -52,14 +75,7 @@ class _CameraSilhouette:
         self.r0, self.r1 = max(int(rows[0]) - _PAD, 0), min(int(rows[-1]) + _PAD + 1, h)
         self.c0, self.c1 = max(int(cols[0]) - _PAD, 0), min(int(cols[-1]) + _PAD + 1, w)
         win = np.ascontiguousarray(mask[self.r0:self.r1, self.c0:self.c1], dtype=np.uint8)
-        outside = cv2.distanceTransform(1 - win, cv2.DIST_L2, 5)
-        inside = cv2.distanceTransform(win, cv2.DIST_L2, 5)
-        # half a pixel either side of the outline: the boundary between an inside and an outside pixel centre
-        sdf = outside - np.float32(0.5)
-        np.subtract(np.float32(0.5), inside, out=sdf, where=win.view(bool))
-        self.sdf = sdf
-        self.d_du = cv2.Sobel(sdf, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        self.d_dv = cv2.Sobel(sdf, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        self.sdf, self.d_du, self.d_dv = signed_distance(win)
         self.camera = camera
         self.rvec = camera.rvec
         self.K = np.asarray(camera.K)

@@ -262,7 +262,7 @@ class _Problem:
         out = surface_distances(prims, self.points[frame], gradient)
         r = (out[0] + self.offsets[frame]) / self.noise[frame]
         view = self.views[frame]
-        if view is not None:  # the capsules' ends and middles inside every silhouette, in noise units
+        if view is not None:  # the digits' tips inside every silhouette, in noise units
             r_view, G_view = view.residuals(capsule_ends(prims)[_TIP_ENDS], np.zeros(len(_TIP_ENDS)))
             r = np.concatenate([r, r_view.ravel()])
         if not gradient:

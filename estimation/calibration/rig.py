@@ -10,7 +10,8 @@ as ICP does, since the nearest point moves with the model) is a surface point of
 The frames are tracked first by the rig pipeline's own tracker (hull voxels and silhouette view terms,
 :meth:`estimation.pipeline.RigPipeline.tracker`, the adult hand at an estimated size).
 
-The outline's pixels and their rays are OpenCV's (distance transforms, :meth:`~estimation.cameras.Camera.pixel_to_ray`);
+The outline's pixels and their rays are OpenCV's (the silhouette view's distance transform,
+:func:`estimation.multiview.signed_distance`, and :meth:`~estimation.cameras.Camera.pixel_to_ray`);
 the ray-to-model match is the silhouette view's compiled one (:func:`estimation._multiview_kernels.nearest_solids`).
 """
 
@@ -21,12 +22,12 @@ import math
 import time
 from collections.abc import Iterable, Sequence
 
-import cv2
 import numpy as np
 
 from handkin.dimensions import HandDimensions
 from handkin.model import HandModel
 
+from ..multiview import signed_distance
 from .fit import CalibrationResult, fit_calibration
 from .parameters import LENGTH_PRIOR, RADIUS_PRIOR, Parameters
 from .sequence import _result
@@ -86,12 +87,8 @@ def outline_rays(cameras: Sequence, masks: Sequence, *, per_camera: int = OUTLIN
         r0, c0 = max(int(rows[0]) - 2, 0), max(int(cols[0]) - 2, 0)
         r1, c1 = min(int(rows[-1]) + 3, mask.shape[0]), min(int(cols[-1]) + 3, mask.shape[1])
         win = np.ascontiguousarray(mask[r0:r1, c0:c1], dtype=np.uint8)
-        inside = cv2.distanceTransform(win, cv2.DIST_L2, 5)
-        outside = cv2.distanceTransform(1 - win, cv2.DIST_L2, 5)
-        sdf = np.where(win > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
-        du = cv2.Sobel(sdf, cv2.CV_32F, 1, 0, ksize=3)
-        dv = cv2.Sobel(sdf, cv2.CV_32F, 0, 1, ksize=3)
-        vv, uu = np.nonzero((win > 0) & (inside <= 1.0))
+        sdf, du, dv = signed_distance(win)
+        vv, uu = np.nonzero((win > 0) & (sdf >= -0.5))  # the inside pixels with an outside 4-neighbour
         if uu.size == 0:
             continue
         stride = max(1, int(math.ceil(uu.size / max(int(per_camera), 1))))
@@ -188,23 +185,18 @@ def calibrate_rig(pipeline, frames: Iterable, *, side: str = "right", q0="auto",
         track = pipeline.tracker(HandModel.adult(side=side), size="estimate").track(observations, q0)
     if len(track.q) != len(observations):
         raise ValueError(f"the track has {len(track.q)} frames, the calibration {len(observations)}")
-    from ..tracker import FLAG_BITS
-
-    flags = np.asarray(track.flags if track.flags is not None else np.zeros(len(track.q)), dtype=np.int64)
-    keep = [k for k, obs in enumerate(observations) if obs.image is not None and not flags[k] & FLAG_BITS["no-hand"]]
+    keep = [k for k, obs in enumerate(observations) if obs.image is not None]  # the others are flagged no-hand
     if not keep:
         raise ValueError("no calibration frame holds a hand")
     scale = float(np.asarray(track.extras.get("scale", [1.0]))[0])
     cams = tuple(pipeline.cameras)
     ray_sets = [outline_rays(cams, masks[k], per_camera=rays) for k in keep]
-    q_start = _restart(pipeline, HandModel.adult(side=side).scaled(scale), [observations[k] for k in keep],
-                       np.asarray(track.q, dtype=float)[keep], ray_sets)
+    hand = HandModel.adult(side=side).scaled(scale)
+    q = _restart(pipeline, hand, [observations[k] for k in keep], np.asarray(track.q, dtype=float)[keep], ray_sets)
     t1 = time.perf_counter()
     params = Parameters.about(HandDimensions.adult(side=side).scaled(scale), length_prior=length_prior,
                               radius_prior=radius_prior)
-    theta, q = None, q_start
-    hand = HandModel.adult(side=side).scaled(scale)
-    t_points, t_fit, result = 0.0, 0.0, None
+    theta, t_points, t_fit, result = None, 0.0, 0.0, None
     log.info("calibrating from %d rig frames, %d outline rays each on average, the tracked size %.3f times the "
              "adult's", len(keep), int(np.mean([len(o) for o, _ in ray_sets])), scale)
     for _round in range(int(rounds)):
@@ -217,10 +209,8 @@ def calibrate_rig(pipeline, frames: Iterable, *, side: str = "right", q0="auto",
         theta = np.array([p.value for p in result.parameters])
         q = result.q
         hand = HandModel.from_dimensions(result.dimensions)
-    out = _result(result, {"track": t1 - t0, "points": t_points})
-    out.timings["fit"] = t_fit
-    out.seconds = float(sum(out.timings.values()))
-    return out
+    result.seconds = t_fit  # every round's fit
+    return _result(result, {"track": t1 - t0, "points": t_points})
 
 
 def _restart(pipeline, hand: HandModel, observations: list, q: np.ndarray, ray_sets: list) -> np.ndarray:

@@ -60,7 +60,7 @@ def cmd_calibrate(args) -> int:
     if args.calibration is not None and args.intrinsics is not None:
         raise UsageError("give --intrinsics (depth images) or --calibration (a rig folder), not both")
     if args.calibration is not None:
-        result, what = _calibrate_rig(args, keep_of=_pick)
+        result, what = _calibrate_rig(args)
     elif args.intrinsics is not None:
         from ..depth import folder_observations, list_depth_images, load_intrinsics
 
@@ -109,7 +109,7 @@ def _start(args, truth, first: int):
     return "auto"
 
 
-def _calibrate_rig(args, keep_of):
+def _calibrate_rig(args):
     """A recorded rig folder (:mod:`estimation.rigfolder`) calibrated from its silhouettes' outlines."""
     from ..calibration.rig import calibrate_rig
     from ..cli import _box, _check_outputs, _file_inputs
@@ -118,7 +118,7 @@ def _calibrate_rig(args, keep_of):
     _box(args)  # --box is for depth images
     rig = open_rig_folder(args.dir, args.calibration)  # every file checked before the work
     _check_outputs({"--out": args.out}, _file_inputs(args))
-    keep = keep_of(len(rig.frame_numbers), args.frames)
+    keep = _pick(len(rig.frame_numbers), args.frames)
     numbers = {rig.frame_numbers[k] for k in keep}
     q0 = _start(args, rig.truth, keep[0])
     frames = (f for f in rig.frames() if f.index in numbers)
