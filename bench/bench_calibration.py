@@ -67,23 +67,29 @@ def _errors(hand, track, truth_hand, truth_q) -> tuple[float, float]:
     return float(np.mean(tip)) * 1e3, float(np.mean(joint)) * 1e3
 
 
+def _rig_frames(hand: HandModel, qs, rig_state: dict):
+    """The rendered rig's frames of poses qs (a lazy source) and the world poses they show; the rig, its noise and
+    its pipeline made once into ``rig_state``."""
+    if "rig" not in rig_state:
+        from estimation.pipeline import RigPipeline
+        from estimation.rig import SilhouettePipeline, SyntheticRig
+
+        rig = SyntheticRig(seed=0)
+        rng = np.random.default_rng(0)
+        rig_state["rig"], rig_state["rng"] = rig, rng
+        silhouettes = SilhouettePipeline().fit(*rig.backgrounds(rng, 20))
+        rig_state["pipe"] = RigPipeline(rig.rig, silhouettes, rig.bounds, voxel_size=0.0025)
+    rig = rig_state["rig"]
+    placed = np.array([rig.place(hand, q) for q in qs])
+    return rig.frames(hand, placed, rig_state["rng"]), placed
+
+
 def _frames(kind: str, hand: HandModel, qs, rig_state: dict):
     """The input frames of poses qs (world poses for voxels), and the poses they show."""
     if kind in ("vox6", "vox2.5"):
         return rendered_voxels(hand, qs, 0.006 if kind == "vox6" else 0.0025), qs
     if kind == "sfs":
-        from estimation.pipeline import RigPipeline
-        from estimation.rig import SilhouettePipeline, SyntheticRig
-
-        if "rig" not in rig_state:
-            rig = SyntheticRig(seed=0)
-            rng = np.random.default_rng(0)
-            rig_state["rig"], rig_state["rng"] = rig, rng
-            silhouettes = SilhouettePipeline().fit(*rig.backgrounds(rng, 20))
-            rig_state["pipe"] = RigPipeline(rig.rig, silhouettes, rig.bounds, voxel_size=0.0025)
-        rig = rig_state["rig"]
-        placed = np.array([rig.place(hand, q) for q in qs])
-        frames = rig.frames(hand, placed, rig_state["rng"])
+        frames, placed = _rig_frames(hand, qs, rig_state)
         return list(rig_state["pipe"].observations(frames, threads=False)), placed
     from estimation.depth import SR305_INTRINSICS, depth_observation
 
@@ -132,12 +138,10 @@ def main() -> None:
             dims = random_hand(seed)
             truth_hand = HandModel.from_dimensions(dims)
             cal_q = calibration_poses(truth_hand)
-            if kind != "sfs":
-                frames, shown = _frames(kind, truth_hand, cal_q, rig_state)
+            if kind == "sfs":  # the rig's frames themselves: the calibration segments and carves them
+                frames, shown = _rig_frames(truth_hand, cal_q, rig_state)
             else:
-                _frames(kind, truth_hand, cal_q[:1], rig_state)  # the rig, once
-                shown = np.array([rig_state["rig"].place(truth_hand, q) for q in cal_q])
-                frames = rig_state["rig"].frames(truth_hand, shown, rig_state["rng"])
+                frames, shown = _frames(kind, truth_hand, cal_q, rig_state)
             t0 = time.perf_counter()
             if kind == "depth":
                 from estimation.depth import SR305_INTRINSICS
